@@ -1,0 +1,1 @@
+"""Vehicle agent processes (one OS process per vehicle) over Zenoh."""

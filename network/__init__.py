@@ -1,0 +1,1 @@
+"""The network shim: Zenoh router, topology enforcement, link models."""
