@@ -43,3 +43,46 @@ class TraceError(CpfError):
 
 class CausalityError(CpfError):
     """An agent was asked to apply an event before its current time."""
+
+
+class ModelError(CpfError):
+    """A vehicle model is invalid (M not symmetric positive definite, bad parameter, ...)."""
+
+
+class UnknownPresetError(ModelError):
+    """A named vehicle preset does not exist; ``valid`` lists the known names."""
+
+    def __init__(self, name: str, valid: tuple[str, ...]) -> None:
+        self.name = name
+        self.valid = valid
+        super().__init__(f"unknown vehicle preset {name!r}; valid presets: {', '.join(valid)}")
+
+
+class PathError(CpfError):
+    """A path, path segment or path reparameterization is invalid."""
+
+
+class PathDiscontinuityError(PathError):
+    """Consecutive path segments do not meet; ``joint`` is the index of the later segment."""
+
+    def __init__(self, joint: int, gap: float) -> None:
+        self.joint = joint
+        self.gap = gap
+        super().__init__(
+            f"path is discontinuous at joint {joint} (between segments {joint - 1} and {joint}):"
+            f" gap {gap:.3e} m exceeds 1e-9 m"
+        )
+
+
+class ControlParameterError(CpfError):
+    """A control-law parameter (gain, ...) is invalid."""
+
+
+class CoordinationParameterError(ControlParameterError):
+    """A coordination parameter is out of range (h <= 0, k_ci <= 0 where d_i > 0, k_max <= 0,
+    wrong length, not finite); ``name`` names the parameter."""
+
+    def __init__(self, name: str, message: str) -> None:
+        self.name = name
+        self.message = message
+        super().__init__(f"{name}: {message}")

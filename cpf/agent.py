@@ -1,0 +1,485 @@
+"""The per-vehicle step code: plant + path following (Sec. V) + coordination (6)-(8).
+
+``AgentCore`` is pure (no I/O, no clock): the reference simulator (``cpf.sim``) and
+the vehicle process (``agents.process``) both drive it with the same calls, so a
+lockstep fleet reproduces ``cpf simulate`` exactly.
+
+State of a vehicle with a plant, integrated by fixed-step RK4:
+``(x, y, psi, u, v, r, chi)`` -- eta (m, m, rad; inertial frame), nu (m/s, m/s,
+rad/s; body frame) and the information state chi_i = xi_i - phi_i (m of xi).
+A virtual leader integrates chi alone.  The path parameter is algebraic,
+gamma = gamma(xi) (the reparameterisation of Sec. III), and the predictors of the
+neighbours' information states are exact affine functions of time, (7):
+chi_hat_j(t) = c_j + v_L (t - t_c_j) between resets.
+
+Event semantics (see ARCHITECTURE.md):
+
+* integration runs on the fixed grid ``t0 + m dt``; a step is split only at the
+  agent's own event instants (telemetry samples, transmissions, deliveries and
+  topology switches addressed to it), never at a grant boundary, so the result
+  does not depend on how a scheduler slices time;
+* on *arriving* at an instant t the agent samples telemetry and transmits
+  chi_i(t^-);
+* events (predictor resets, topology switches) stamped t are applied when
+  integration *leaves* t, so their arrival order does not matter.
+"""
+
+from __future__ import annotations
+
+import enum
+import heapq
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from cpf.errors import CausalityError, CpfError
+from cpf.formation import FormationComponent
+from cpf.pathfollow import PFGains, lyapunov, pf_control
+from cpf.paths import CompositePath, Reparam, closest_gamma
+from cpf.vehicle import VesselModel, plant_derivative
+
+#: Two instants closer than this are the same instant (s).  Event times are computed
+#: as t0 + k*h etc. and may differ from grid points t0 + m*dt by rounding only.
+TIME_TOL = 1e-9
+
+
+class Compensation(enum.Enum):
+    """How a delivered chi_j(t_send) resets the predictor at delivery time t_now."""
+
+    NONE = "none"  #: plain reset (8): chi_hat_j = chi_j(t_send)
+    DELAY = "delay"  #: predictor model (7): chi_hat_j = chi_j(t_send) + v_L (t_now - t_send)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The physical part of a vehicle.
+
+    Attributes:
+        model: 3-DOF vessel model (M, f), (1)-(2).
+        gains: path-following gains K1, K2 (Sec. V).
+        path: desired path eta_d(gamma), gamma = arc length (m).
+        reparam: xi -> gamma reparameterisation with scale R(xi) (Sec. III).
+        eta0: initial pose (x m, y m, psi rad), inertial frame.
+        nu0: initial body velocity (u m/s, v m/s, r rad/s).
+        gamma0: initial path parameter (m); None selects the closest point (the paper).
+    """
+
+    model: VesselModel
+    gains: PFGains
+    path: CompositePath
+    reparam: Reparam
+    eta0: tuple[float, float, float]
+    nu0: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gamma0: float | None = None
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Everything one vehicle needs to know, fixed for the run.
+
+    Attributes:
+        vehicle_id: id of this vehicle (>= 1).
+        t0: initial time and first update instant, s.
+        dt: RK4 step, s.
+        h: communication period, s; update instants t_k = t0 + k h.
+        v_L: leader speed, 1/s (m of xi per s).
+        kc: coordination gain k_ci, 1/s.
+        neighbors: ids this vehicle receives from (N_i).
+        formation: phi_i(t) of this vehicle.
+        telemetry_period: period of telemetry samples, s.
+        plant: the vehicle's plant, or None for a virtual leader.
+        xi0: initial xi of a virtual vehicle (ignored with a plant), m.
+        compensation: predictor reset rule on delayed deliveries.
+        tx_offset: transmission offset within the period (TDMA), s, 0 <= offset < h.
+    """
+
+    vehicle_id: int
+    t0: float
+    dt: float
+    h: float
+    v_L: float
+    kc: float
+    neighbors: tuple[int, ...]
+    formation: FormationComponent
+    telemetry_period: float
+    plant: PlantConfig | None
+    xi0: float = 0.0
+    compensation: Compensation = Compensation.NONE
+    tx_offset: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("t0", "dt", "h", "v_L", "kc", "telemetry_period", "xi0", "tx_offset"):
+            if not math.isfinite(getattr(self, name)):
+                raise CpfError(f"agent {self.vehicle_id}: {name} is not finite")
+        if self.dt <= 0 or self.h <= 0 or self.telemetry_period <= 0:
+            raise CpfError(f"agent {self.vehicle_id}: dt, h and telemetry_period must be > 0")
+        if self.kc < 0:
+            raise CpfError(f"agent {self.vehicle_id}: kc must be >= 0")
+        if not 0.0 <= self.tx_offset < self.h:
+            raise CpfError(f"agent {self.vehicle_id}: tx_offset must lie in [0, h)")
+        if self.vehicle_id in self.neighbors:
+            raise CpfError(f"agent {self.vehicle_id}: a vehicle cannot be its own neighbour")
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """A neighbour's information state handed to this vehicle by the network.
+
+    Attributes:
+        t_deliver: instant at which the reset applies, s.
+        src: sender id j.
+        chi: chi_j(t_send), m of xi.
+        t_send: send instant, s.
+        seq: sender's transmission sequence number.
+    """
+
+    t_deliver: float
+    src: int
+    chi: float
+    t_send: float
+    seq: int
+
+
+@dataclass(frozen=True)
+class TopologySwitch:
+    """New neighbour set and gain applied from ``t_effective`` (s) on."""
+
+    t_effective: float
+    version: int
+    neighbors: tuple[int, ...]
+    kc: float
+
+
+@dataclass(frozen=True)
+class Transmission:
+    """chi_i(t^-) sent at its transmission instant."""
+
+    src: int
+    seq: int
+    t: float
+    chi: float
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """One telemetry sample (DESIGN.md ``state``); plant fields are None for a virtual vehicle.
+
+    Units: t s; eta (m, m, rad); nu (m/s, m/s, rad/s); tau (N, N, N m); gamma m;
+    xi, chi, phi m of xi; phi_dot m/s; pf_error m; zeta, v_d m/s; z1 (m, m, rad)
+    body frame; z2 (m/s, m/s, rad/s); V Lyapunov function of Sec. V.
+    """
+
+    vehicle_id: int
+    seq: int
+    t: float
+    update: bool
+    xi: float
+    chi: float
+    phi: float
+    phi_dot: float
+    chi_hat: tuple[tuple[int, float], ...]
+    topology_version: int
+    eta: tuple[float, float, float] | None = None
+    nu: tuple[float, float, float] | None = None
+    tau: tuple[float, float, float] | None = None
+    gamma: float | None = None
+    pf_error: float | None = None
+    zeta: float | None = None
+    v_d: float | None = None
+    z1: tuple[float, float, float] | None = None
+    z2: tuple[float, float, float] | None = None
+    V: float | None = None
+
+
+Output = Transmission | Telemetry
+
+
+@dataclass(order=True)
+class _Queued:
+    t: float
+    order: int
+    event: Delivery | TopologySwitch = field(compare=False)
+
+
+class AgentCore:
+    """One vehicle's plant and controllers, advanced by grants.
+
+    Use: ``queue(event)`` for every delivery/topology switch addressed to this
+    vehicle (at any time before integration reaches it), ``advance(T)`` to
+    integrate up to the grant T; it returns the outputs produced on the way
+    (telemetry samples and transmissions, in time order).
+    """
+
+    def __init__(self, config: AgentConfig) -> None:
+        self.config = config
+        c = config
+        self._t = c.t0
+        self._m = 0  # index of the last grid point reached (t0 + m dt)
+        self._started = False
+        self._kc = c.kc
+        self._neighbors = c.neighbors
+        self._topology_version = 0
+        self._queue: list[_Queued] = []
+        self._order = 0
+        self._tx_seq = 0
+        self._tm_seq = 0
+        self._k_send = 0  # index of the next transmission instant
+        self._q_sample = 0  # index of the next periodic sample
+        phi0 = c.formation.at(c.t0)[0]
+        plant = c.plant
+        if plant is None:
+            xi0 = c.xi0
+            self._x: tuple[float, ...] = (xi0 - phi0,)
+        else:
+            g0 = (
+                plant.gamma0
+                if plant.gamma0 is not None
+                else closest_gamma(plant.path, (plant.eta0[0], plant.eta0[1]))
+            )
+            xi0 = plant.reparam.xi_of_gamma(g0)
+            self._x = (*plant.eta0, *plant.nu0, xi0 - phi0)
+        chi0 = self._x[-1]
+        # Predictors before any delivery: the agent's own chi (no coordination force
+        # from a neighbour never heard from); the first reset at t0 overwrites them.
+        self._hat: dict[int, tuple[float, float]] = {j: (chi0, c.t0) for j in c.neighbors}
+        self._hat_sum0 = 0.0
+        self._recompute_hat_sum()
+        self.rejected_events = 0
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def t(self) -> float:
+        """Time up to which the agent has integrated, s."""
+        return self._t
+
+    @property
+    def vehicle_id(self) -> int:
+        return self.config.vehicle_id
+
+    @property
+    def chi(self) -> float:
+        return self._x[-1]
+
+    @property
+    def neighbors(self) -> tuple[int, ...]:
+        return self._neighbors
+
+    def send_instant(self, k: int) -> float:
+        """The k-th transmission instant t_k + offset_i, s."""
+        c = self.config
+        return c.t0 + k * c.h + c.tx_offset
+
+    def next_send_time(self) -> float:
+        """The next transmission instant not yet reached (or reached but not yet sent)."""
+        return self.send_instant(self._k_send)
+
+    def chi_hat(self, t: float) -> dict[int, float]:
+        """Predictor values chi_hat_j(t) for the current neighbours (m of xi)."""
+        v = self.config.v_L
+        return {j: cj + v * (t - tj) for j, (cj, tj) in self._hat.items()}
+
+    # ------------------------------------------------------------------ events
+    def queue(self, event: Delivery | TopologySwitch) -> None:
+        """Schedule a predictor reset or topology switch at its instant."""
+        te = event.t_deliver if isinstance(event, Delivery) else event.t_effective
+        if not math.isfinite(te) or te < self._t - TIME_TOL:
+            self.rejected_events += 1
+            raise CausalityError(
+                f"agent {self.vehicle_id}: event at t={te} is before the agent's time {self._t}"
+            )
+        self._order += 1
+        heapq.heappush(self._queue, _Queued(te, self._order, event))
+
+    def _apply_due_events(self) -> None:
+        """Apply queued events stamped at the current instant (leaving it)."""
+        q = self._queue
+        changed = False
+        while q and q[0].t <= self._t + TIME_TOL:
+            ev = heapq.heappop(q).event
+            if isinstance(ev, Delivery):
+                if ev.src not in self._hat:
+                    # not (or no longer) a neighbour: the network should not have sent it
+                    self.rejected_events += 1
+                    continue
+                value = ev.chi
+                if self.config.compensation is Compensation.DELAY:
+                    value = ev.chi + self.config.v_L * (self._t - ev.t_send)
+                self._hat[ev.src] = (value, self._t)
+            else:
+                old = self._hat
+                chi_now = self._x[-1]
+                self._hat = {j: old.get(j, (chi_now, self._t)) for j in ev.neighbors}
+                self._neighbors = ev.neighbors
+                self._kc = ev.kc
+                self._topology_version = ev.version
+            changed = True
+        if changed:
+            self._recompute_hat_sum()
+
+    def _recompute_hat_sum(self) -> None:
+        v = self.config.v_L
+        # sum_j chi_hat_j(t) = hat_sum0 + d v_L t
+        self._hat_sum0 = sum(cj - v * tj for cj, tj in self._hat.values())
+
+    # ------------------------------------------------------------------ dynamics
+    def _coordination(self, t: float, chi: float) -> tuple[float, float, float, float]:
+        """(chi_dot, phi, phi_dot, phi_ddot) at t for information state chi."""
+        c = self.config
+        d = len(self._hat)
+        phi, phid, phidd = c.formation.at(t)
+        hat_sum = self._hat_sum0 + d * c.v_L * t
+        chi_dot = c.v_L - self._kc * (d * chi - hat_sum)
+        return chi_dot, phi, phid, phidd
+
+    def _deriv(self, t: float, x: tuple[float, ...]) -> tuple[float, ...]:
+        chi = x[-1]
+        chi_dot, phi, phid, phidd = self._coordination(t, chi)
+        plant = self.config.plant
+        if plant is None:
+            return (chi_dot,)
+        v_L = self.config.v_L
+        xi = chi + phi
+        rep = plant.reparam
+        gamma, R = rep.gamma_R_of_xi(xi)
+        v_d = R * (v_L + phid)
+        v_d_dot = R * phidd
+        eta = (x[0], x[1], x[2])
+        nu = (x[3], x[4], x[5])
+        sample = plant.path.eval(gamma)
+        g = plant.gains
+        tau, _, _ = pf_control(plant.model, g.K1, g.K2, eta, nu, sample, v_d, v_d_dot)
+        eta_dot, nu_dot = plant_derivative(plant.model, eta, nu, tau)
+        return (*eta_dot, *nu_dot, chi_dot)
+
+    def _rk4(self, t: float, x: tuple[float, ...], h: float) -> tuple[float, ...]:
+        f = self._deriv
+        k1 = f(t, x)
+        h2 = 0.5 * h
+        k2 = f(t + h2, tuple(a + h2 * b for a, b in zip(x, k1, strict=True)))
+        k3 = f(t + h2, tuple(a + h2 * b for a, b in zip(x, k2, strict=True)))
+        k4 = f(t + h, tuple(a + h * b for a, b in zip(x, k3, strict=True)))
+        h6 = h / 6.0
+        return tuple(
+            a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+            for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)
+        )
+
+    # ------------------------------------------------------------------ outputs
+    def telemetry(self, update: bool) -> Telemetry:
+        """A telemetry sample of the current state (left limit at the current instant)."""
+        t = self._t
+        x = self._x
+        chi = x[-1]
+        chi_dot, phi, phid, phidd = self._coordination(t, chi)
+        xi = chi + phi
+        hats = tuple(sorted(self.chi_hat(t).items()))
+        self._tm_seq += 1
+        plant = self.config.plant
+        if plant is None:
+            return Telemetry(
+                vehicle_id=self.vehicle_id,
+                seq=self._tm_seq,
+                t=t,
+                update=update,
+                xi=xi,
+                chi=chi,
+                phi=phi,
+                phi_dot=phid,
+                chi_hat=hats,
+                topology_version=self._topology_version,
+            )
+        rep = plant.reparam
+        gamma, R = rep.gamma_R_of_xi(xi)
+        v_d = R * (self.config.v_L + phid)
+        gamma_dot = R * (chi_dot + phid)
+        eta = (x[0], x[1], x[2])
+        nu = (x[3], x[4], x[5])
+        sample = plant.path.eval(gamma)
+        g = plant.gains
+        tau, z1, z2 = pf_control(plant.model, g.K1, g.K2, eta, nu, sample, v_d, R * phidd)
+        pf_error = math.hypot(x[0] - sample[0], x[1] - sample[1])
+        return Telemetry(
+            vehicle_id=self.vehicle_id,
+            seq=self._tm_seq,
+            t=t,
+            update=update,
+            xi=xi,
+            chi=chi,
+            phi=phi,
+            phi_dot=phid,
+            chi_hat=hats,
+            topology_version=self._topology_version,
+            eta=eta,
+            nu=nu,
+            tau=tau,
+            gamma=gamma,
+            pf_error=pf_error,
+            zeta=gamma_dot - v_d,
+            v_d=v_d,
+            z1=z1,
+            z2=z2,
+            V=lyapunov(plant.model, z1, z2),
+        )
+
+    def _arrive(self, out: list[Output]) -> None:
+        """Outputs due on arriving at the current instant."""
+        c = self.config
+        t = self._t
+        is_send = abs(t - self.send_instant(self._k_send)) <= TIME_TOL
+        while c.t0 + self._q_sample * c.telemetry_period < t - TIME_TOL:
+            self._q_sample += 1
+        is_sample = abs(t - (c.t0 + self._q_sample * c.telemetry_period)) <= TIME_TOL
+        if is_sample or is_send:
+            out.append(self.telemetry(update=is_send))
+        if is_sample:
+            self._q_sample += 1
+        if is_send:
+            out.append(Transmission(src=self.vehicle_id, seq=self._tx_seq, t=t, chi=self._x[-1]))
+            self._tx_seq += 1
+            self._k_send += 1
+
+    # ------------------------------------------------------------------ stepping
+    def _next_event_time(self) -> float:
+        c = self.config
+        nxt = min(
+            c.t0 + (self._m + 1) * c.dt,
+            self.send_instant(self._k_send),
+            c.t0 + self._q_sample * c.telemetry_period,
+        )
+        if self._queue:
+            nxt = min(nxt, self._queue[0].t)
+        return nxt
+
+    def advance(self, t_grant: float) -> list[Output]:
+        """Integrate up to the grant ``t_grant`` (s) and return the outputs on the way.
+
+        The agent stops at its last own event instant <= t_grant (grid points are own
+        events), so the slicing of time by grants never changes the trajectory.
+        """
+        out: list[Output] = []
+        if not self._started:
+            self._started = True
+            self._arrive(out)
+        c = self.config
+        while True:
+            nxt = self._next_event_time()
+            if nxt > t_grant + TIME_TOL:
+                break
+            self._apply_due_events()
+            nxt = self._next_event_time()
+            if nxt > t_grant + TIME_TOL:
+                break
+            grid = c.t0 + (self._m + 1) * c.dt
+            if abs(nxt - grid) <= TIME_TOL:
+                nxt = grid
+                self._m += 1
+            if nxt - self._t > TIME_TOL:
+                self._x = self._rk4(self._t, self._x, nxt - self._t)
+            self._t = nxt
+            self._arrive(out)
+        return out
+
+
+def chi_hat_sum(hats: Sequence[tuple[int, float]]) -> float:
+    """Sum of predictor values (convenience for analysis)."""
+    return math.fsum(v for _, v in hats)

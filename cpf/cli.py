@@ -1,0 +1,51 @@
+"""The ``cpf`` command line.
+
+Subcommands are registered by the module that implements them; this file only
+assembles the parser.  Every subcommand returns an exit code: 0 success, 2 bad
+input (one line on stderr naming the bad field or value), 3 a graph without a
+globally reachable vertex, 1 a failed run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from cpf import __version__
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cpf import commands
+    from cpf.gains import add_gains_parser
+
+    parser = argparse.ArgumentParser(
+        prog="cpf",
+        description=(
+            "Coordinated path following of networked vehicles with periodic communications "
+            "(Almeida, Silvestre, Pascoal). Simulate a scenario in one process, design "
+            "coordination gains, and (see 'cpf run --help') run it as a fleet of processes."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"cpf {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    commands.add_simulate_parser(sub)
+    add_gains_parser(sub)
+    commands.add_extra_parsers(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc: int = args.func(args)
+    except KeyboardInterrupt:
+        print("cpf: interrupted", file=sys.stderr)
+        return 130
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

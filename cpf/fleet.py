@@ -1,0 +1,177 @@
+"""From a validated scenario to the objects that run it (pure, shared by simulator and fleet).
+
+``build_fleet(scenario)`` designs the gains (SOCP (15) or as given), builds the
+initial topology announcement and one :class:`cpf.agent.AgentConfig` per vehicle.
+The simulator, the network shim and every agent process call it on the same
+scenario, so they agree on everything without exchanging it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from cpf.agent import AgentConfig, AgentCore, Compensation, PlantConfig
+from cpf.errors import ScenarioError
+from cpf.formation import FormationSchedule, Transition
+from cpf.gains import DEFAULT_K_MAX, design_gains
+from cpf.graphs import Digraph
+from cpf.messages import TopologyAnnouncement
+from cpf.pathfollow import PFGains
+from cpf.paths import Arc, CompositePath, Line, Reparam
+from cpf.scenario import ArcSpec, GainMode, LineSpec, PathSpec, Scenario
+from cpf.theory import coordination_rho
+from cpf.vehicle import preset
+
+
+@dataclass(frozen=True)
+class Gains:
+    """The coordination gains of a run.
+
+    Attributes:
+        mode: how they were obtained (auto = SOCP (15)).
+        kc: the restricted scalar k_c (None for explicit per-vehicle gains).
+        Kc: per-vehicle k_ci in id order, 1/s.
+        rho: spectral radius of E11 with these gains (predicted contraction per period).
+        design: the full JSON of the SOCP design when mode is auto.
+    """
+
+    mode: GainMode
+    kc: float | None
+    Kc: tuple[float, ...]
+    rho: float
+    design: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Fleet:
+    """Everything needed to run a scenario."""
+
+    scenario: Scenario
+    graph: Digraph
+    gains: Gains
+    topology: TopologyAnnouncement
+    configs: dict[int, AgentConfig]
+    formation: FormationSchedule
+
+    def make_agents(self) -> dict[int, AgentCore]:
+        return {vid: AgentCore(cfg) for vid, cfg in self.configs.items()}
+
+    @property
+    def t_end(self) -> float:
+        return self.scenario.time.t0 + self.scenario.time.duration
+
+
+def scenario_graph(scn: Scenario) -> Digraph:
+    return Digraph(ids=scn.topology.ids, edges=frozenset(scn.topology.edges))
+
+
+def compute_gains(scn: Scenario, graph: Digraph) -> Gains:
+    """Gains as the scenario asks: SOCP (auto), restricted k_c h^-1 D^+, or explicit."""
+    h = scn.time.h
+    coord = scn.coordination
+    if coord.gains is GainMode.AUTO:
+        k_max = coord.k_max if coord.k_max is not None else DEFAULT_K_MAX
+        d = design_gains(graph, h, k_max)
+        return Gains(GainMode.AUTO, d.kc, tuple(d.Kc), d.rho, d.to_json_dict())
+    if coord.gains is GainMode.RESTRICTED:
+        if coord.kc is None:
+            raise ScenarioError("coordination.kc", "required when gains = 'restricted'")
+        dplus = [1.0 / len(graph.neighbors(i)) if graph.neighbors(i) else 0.0 for i in graph.ids]
+        Kc = tuple(coord.kc / h * dp for dp in dplus)
+        return Gains(GainMode.RESTRICTED, coord.kc, Kc, coordination_rho(graph, Kc, h), {})
+    if coord.Kc is None:
+        raise ScenarioError("coordination.Kc", "required when gains = 'explicit'")
+    Kc = tuple(coord.Kc)
+    return Gains(GainMode.EXPLICIT, None, Kc, coordination_rho(graph, Kc, h), {})
+
+
+def build_path(spec: PathSpec) -> tuple[CompositePath, Reparam]:
+    """A path and its xi -> gamma reparameterisation from its scenario spec."""
+    segs: list[Line | Arc] = []
+    for s in spec.segments:
+        if isinstance(s, LineSpec):
+            segs.append(Line(start=s.start, heading=s.heading, length=s.length))
+        elif isinstance(s, ArcSpec):
+            segs.append(
+                Arc(center=s.center, radius=s.radius, start_angle=s.start_angle, sweep=s.sweep)
+            )
+    path = CompositePath(tuple(segs), gamma_start=spec.gamma_start)
+    rep = Reparam.from_path(
+        path, [s.R for s in spec.segments], gamma_ref=spec.gamma_ref, xi_ref=spec.xi_ref
+    )
+    return path, rep
+
+
+def build_formation(scn: Scenario) -> FormationSchedule:
+    f = scn.formation
+    return FormationSchedule(
+        initial=tuple(f.initial),
+        transitions=tuple(
+            Transition(t_start=c.t, phi=tuple(c.phi), duration=c.duration) for c in f.changes
+        ),
+    )
+
+
+def build_fleet(scn: Scenario) -> Fleet:
+    """Design gains and build every agent's configuration for ``scn``."""
+    graph = scenario_graph(scn)
+    graph.require_globally_reachable()
+    gains = compute_gains(scn, graph)
+    formation = build_formation(scn)
+    ids = graph.ids
+    topology = TopologyAnnouncement(
+        version=1,
+        t_effective=scn.time.t0,
+        ids=ids,
+        edges=tuple(sorted(scn.topology.edges)),
+        h=scn.time.h,
+        kc=gains.kc,
+        Kc=gains.Kc,
+        rho=gains.rho,
+        gains_mode=gains.mode.value,
+    )
+    comp = Compensation(scn.coordination.compensation.value)
+    configs: dict[int, AgentConfig] = {}
+    for k, vid in enumerate(ids):
+        v = scn.vehicle(vid)
+        plant: PlantConfig | None = None
+        if not v.is_virtual:
+            assert v.path is not None and v.eta0 is not None
+            path, rep = build_path(scn.path(v.path))
+            ctl = scn.controller_for(vid)
+            plant = PlantConfig(
+                model=preset(v.preset),
+                gains=PFGains(K1=ctl.K1, K2=ctl.K2),
+                path=path,
+                reparam=rep,
+                eta0=v.eta0,
+                nu0=v.nu0 if v.nu0 is not None else (0.0, 0.0, 0.0),
+                gamma0=v.gamma0,
+            )
+        xi0 = v.xi0 if v.xi0 is not None else 0.0
+        if not math.isfinite(xi0):
+            raise ScenarioError(f"vehicles[{k}].xi0", "not finite")
+        configs[vid] = AgentConfig(
+            vehicle_id=vid,
+            t0=scn.time.t0,
+            dt=scn.time.dt,
+            h=scn.time.h,
+            v_L=scn.coordination.v_L,
+            kc=gains.Kc[k],
+            neighbors=graph.neighbors(vid),
+            formation=formation.component(k),
+            telemetry_period=scn.time.telemetry_period,
+            plant=plant,
+            xi0=xi0,
+            compensation=comp,
+        )
+    return Fleet(
+        scenario=scn,
+        graph=graph,
+        gains=gains,
+        topology=topology,
+        configs=configs,
+        formation=formation,
+    )

@@ -1,0 +1,1147 @@
+"""Scenario files: TOML (schema 1) -> typed frozen dataclasses, strictly validated.
+
+A scenario describes one run of the coordinated path-following example: the fleet
+name (used in the Zenoh keys ``cpf/<fleet>/...``), the time grid, the coordination
+law (Sec. VI), the path-following gains (Sec. V), the communication digraph, the
+formation pattern phi(t) (Sec. III), the named paths and the vehicles.
+
+The loader produces pure data only (floats, ints, strings, tuples, enums); it does
+not import the modules that turn the data into objects (paths, graphs, vehicle
+models), so it validates everything that can be checked on the data itself:
+types (a boolean is not a number), finiteness (TOML allows ``inf`` and ``nan``),
+signs, lengths, references between tables, continuity of path segments and
+Theorem 2's premise (the digraph has a globally reachable vertex).
+
+Every refusal raises :class:`cpf.errors.ScenarioError` with ``field`` set to the
+dotted path of the offending entry (``time.dt``, ``vehicles[2].heading_deg``,
+``formation.changes[0].phi``, ``paths.u1.segments[1].radius``; list indices are
+0-based, in file order) and a one-line message saying what was expected and what
+was found.
+
+Conventions:
+
+* angles are given in degrees in the file and stored in radians;
+* edges ``(j, i)`` mean ``j->i``: vehicle i receives from vehicle j (a_ij = 1);
+* vectors "one per vehicle" are in increasing id order (``Scenario.vehicle_ids``),
+  virtual vehicles included;
+* on a path, gamma is arc length (m) starting at ``gamma_start``; the
+  coordination state xi maps to gamma piecewise linearly with slope
+  R = d gamma / d xi on each segment, anchored by xi(gamma_ref) = xi_ref.
+
+Schema extensions beyond the original brief (all optional): ``topology.seed``
+(random family only, default: the scenario seed) and ``vehicles[k].xi0`` (virtual
+vehicles only, their xi(t0), default 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import enum
+import math
+import re
+import tomllib
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+
+from cpf.errors import ScenarioError
+
+SCHEMA_VERSION = 1
+"""The only scenario schema version this loader accepts."""
+
+VIRTUAL_PRESET = "virtual"
+"""Vehicle preset name of a virtual leader (no plant, no path)."""
+
+_NAME_RE = re.compile(r"[a-z0-9_-]+")
+_PATH_NAME_RE = re.compile(r"[A-Za-z0-9_-]+")
+_EDGE_RE = re.compile(r"\s*(-?\d+)\s*->\s*(-?\d+)\s*")
+_E = TypeVar("_E", bound=enum.Enum)
+_CONTINUITY_TOL = 1e-6  # m, relative to max(1, |coordinate|): gap allowed between segments
+
+
+# --------------------------------------------------------------------------- enums
+
+
+class TimeMode(enum.Enum):
+    """How the fleet advances time (DESIGN.md: lockstep grants or wall clock)."""
+
+    LOCKSTEP = "lockstep"
+    REALTIME = "realtime"
+
+
+class GainMode(enum.Enum):
+    """How the coordination gains K_c are chosen (Sec. VI-C)."""
+
+    AUTO = "auto"  # SOCP (15): K_c = k_c* h^-1 D^+ with the optimal k_c*
+    RESTRICTED = "restricted"  # K_c = kc h^-1 D^+ with the given kc
+    EXPLICIT = "explicit"  # K_c = diag(Kc), given per vehicle
+
+
+class Compensation(enum.Enum):
+    """Predictor reset on delivery: plain reset (8) or delay compensated."""
+
+    NONE = "none"
+    DELAY = "delay"
+
+
+class SegmentType(enum.Enum):
+    """Kind of a path segment."""
+
+    LINE = "line"
+    ARC = "arc"
+
+
+class TopologyFamily(enum.Enum):
+    """Named digraph families, expanded into explicit edges by the loader."""
+
+    RING = "ring"
+    BIRING = "biring"
+    CHAIN = "chain"
+    STAR = "star"
+    COMPLETE = "complete"
+    RANDOM = "random"
+    EDGES = "edges"
+
+
+class PathPreset(enum.Enum):
+    """Built-in paths: ``u`` is the paper's reconstructed U path (DESIGN.md, Sec. VII)."""
+
+    U = "u"
+
+
+# --------------------------------------------------------------------------- dataclasses
+
+
+@dataclass(frozen=True)
+class TimeSpec:
+    """Time grid.
+
+    Attributes:
+        t0: initial time, s.
+        duration: length of the run, s (> 0).
+        dt: integration step, s (0 < dt <= h).
+        h: communication period, s; update instants t_k = t0 + k h.
+        telemetry_period: telemetry sampling period, s.
+        mode: lockstep or realtime.
+    """
+
+    t0: float
+    duration: float
+    dt: float
+    h: float
+    telemetry_period: float
+    mode: TimeMode
+
+    @property
+    def t_end(self) -> float:
+        """Final time t0 + duration, s."""
+        return self.t0 + self.duration
+
+
+@dataclass(frozen=True)
+class CoordinationSpec:
+    """Coordination law (Sec. VI).
+
+    Attributes:
+        v_L: leader (reference) speed of xi, 1/s (m of xi per s).
+        gains: gain selection mode.
+        kc: k_c of K_c = k_c h^-1 D^+ (only with ``GainMode.RESTRICTED``).
+        Kc: diagonal of K_c per vehicle in id order, 1/s (only with ``GainMode.EXPLICIT``).
+        k_max: optional upper bound on the gains used by the gain design.
+        compensation: predictor reset compensation.
+    """
+
+    v_L: float
+    gains: GainMode
+    kc: float | None
+    Kc: tuple[float, ...] | None
+    k_max: float | None
+    compensation: Compensation
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """Path-following gains (Sec. V), diagonals of K1 (1/s) and K2 (> 0)."""
+
+    K1: tuple[float, float, float]
+    K2: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class TopologySpec:
+    """Communication digraph.
+
+    Attributes:
+        family: the family named in the file.
+        ids: vertex ids (sorted vehicle ids).
+        edges: expanded edges ``(j, i)`` = ``j->i`` (i receives from j), sorted, no
+            duplicates, no self-loops.
+        leader: the star's centre (star only).
+        p: edge probability (random only).
+        seed: seed of the random expansion (random only).
+    """
+
+    family: TopologyFamily
+    ids: tuple[int, ...]
+    edges: tuple[tuple[int, int], ...]
+    leader: int | None = None
+    p: float | None = None
+    seed: int | None = None
+
+
+@dataclass(frozen=True)
+class FormationChange:
+    """A transition of phi to ``phi`` starting at ``t`` (s) lasting ``duration`` (s, 0 = step)."""
+
+    t: float
+    phi: tuple[float, ...]
+    duration: float
+
+
+@dataclass(frozen=True)
+class FormationSpec:
+    """phi(t0) (m of xi, id order) and the scheduled transitions (sorted, non-overlapping)."""
+
+    initial: tuple[float, ...]
+    changes: tuple[FormationChange, ...]
+
+
+@dataclass(frozen=True)
+class LineSpec:
+    """Straight segment: from ``start`` (m, inertial) with heading ``heading`` (rad) for
+    ``length`` (m); ``R`` = d gamma / d xi on it (m/m)."""
+
+    start: tuple[float, float]
+    heading: float
+    length: float
+    R: float
+    type: SegmentType = field(default=SegmentType.LINE, init=False)
+
+    def start_point(self) -> tuple[float, float]:
+        """First point, m."""
+        return self.start
+
+    def end_point(self) -> tuple[float, float]:
+        """Last point, m."""
+        return (
+            self.start[0] + self.length * math.cos(self.heading),
+            self.start[1] + self.length * math.sin(self.heading),
+        )
+
+
+@dataclass(frozen=True)
+class ArcSpec:
+    """Circular arc of ``radius`` (m) around ``center`` (m), from polar angle
+    ``start_angle`` (rad) sweeping ``sweep`` (rad; < 0 clockwise); ``R`` = d gamma / d xi."""
+
+    center: tuple[float, float]
+    radius: float
+    start_angle: float
+    sweep: float
+    R: float
+    type: SegmentType = field(default=SegmentType.ARC, init=False)
+
+    @property
+    def length(self) -> float:
+        """Arc length radius * |sweep|, m."""
+        return self.radius * abs(self.sweep)
+
+    def _point(self, angle: float) -> tuple[float, float]:
+        return (
+            self.center[0] + self.radius * math.cos(angle),
+            self.center[1] + self.radius * math.sin(angle),
+        )
+
+    def start_point(self) -> tuple[float, float]:
+        """First point, m."""
+        return self._point(self.start_angle)
+
+    def end_point(self) -> tuple[float, float]:
+        """Last point, m."""
+        return self._point(self.start_angle + self.sweep)
+
+
+SegmentSpec = LineSpec | ArcSpec
+"""A path segment (see ``SegmentType``)."""
+
+
+@dataclass(frozen=True)
+class PathSpec:
+    """A named path: segments in order, gamma = arc length from ``gamma_start`` (m).
+
+    xi maps to gamma piecewise linearly with slope R on each segment, with
+    xi(gamma_ref) = xi_ref. A preset path (``preset``, ``index``) is expanded into
+    its segments by the loader; ``preset``/``index`` record where it came from.
+    """
+
+    name: str
+    gamma_start: float
+    segments: tuple[SegmentSpec, ...]
+    xi_ref: float = 0.0
+    gamma_ref: float = 0.0
+    preset: PathPreset | None = None
+    index: int | None = None
+
+    @property
+    def length(self) -> float:
+        """Total arc length, m."""
+        return math.fsum(s.length for s in self.segments)
+
+    @property
+    def gamma_end(self) -> float:
+        """gamma at the end of the last segment, m."""
+        return self.gamma_start + self.length
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle.
+
+    Attributes:
+        id: vehicle id (>= 1).
+        preset: vessel model name, or ``"virtual"`` for a virtual leader.
+        path: name of its path (None for a virtual vehicle).
+        eta0: initial pose (x m, y m, psi rad), inertial frame (None if virtual).
+        nu0: initial body velocity (u m/s, v m/s, r rad/s) (None if virtual).
+        gamma0: initial path parameter, m; None means the closest point on the path
+            (the paper's choice), and is also None for a virtual vehicle.
+        xi0: initial coordination state of a virtual vehicle (None for a real one,
+            whose xi(t0) follows from gamma0).
+        K1, K2: per-vehicle overrides of the path-following gains (None: use the
+            scenario's ``controller``).
+        clock_offset: s, clock_drift: s/s (reserved for a later issue).
+    """
+
+    id: int
+    preset: str
+    path: str | None
+    eta0: tuple[float, float, float] | None
+    nu0: tuple[float, float, float] | None
+    gamma0: float | None
+    xi0: float | None = None
+    K1: tuple[float, float, float] | None = None
+    K2: tuple[float, float, float] | None = None
+    clock_offset: float = 0.0
+    clock_drift: float = 0.0
+
+    @property
+    def is_virtual(self) -> bool:
+        """True for a virtual leader (no plant, no path)."""
+        return self.preset == VIRTUAL_PRESET
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole validated scenario (schema 1); ``vehicles`` are sorted by id."""
+
+    schema: int
+    fleet: str
+    seed: int
+    description: str
+    time: TimeSpec
+    coordination: CoordinationSpec
+    controller: ControllerSpec
+    topology: TopologySpec
+    formation: FormationSpec
+    paths: tuple[PathSpec, ...]
+    vehicles: tuple[VehicleSpec, ...]
+    network: dict[str, Any]
+    events: tuple[dict[str, Any], ...]
+    source_text: str
+    source_path: str | None
+
+    @property
+    def vehicle_ids(self) -> tuple[int, ...]:
+        """Vehicle ids in increasing order (the order of every per-vehicle vector)."""
+        return tuple(sorted(v.id for v in self.vehicles))
+
+    def vehicle(self, vid: int) -> VehicleSpec:
+        """The vehicle with id ``vid`` (KeyError if absent)."""
+        for v in self.vehicles:
+            if v.id == vid:
+                return v
+        raise KeyError(vid)
+
+    def path(self, name: str) -> PathSpec:
+        """The path named ``name`` (KeyError if absent)."""
+        for p in self.paths:
+            if p.name == name:
+                return p
+        raise KeyError(name)
+
+    def controller_for(self, vid: int) -> ControllerSpec:
+        """The path-following gains of vehicle ``vid``: defaults with its overrides."""
+        v = self.vehicle(vid)
+        return ControllerSpec(
+            K1=v.K1 if v.K1 is not None else self.controller.K1,
+            K2=v.K2 if v.K2 is not None else self.controller.K2,
+        )
+
+    def replace(self, **changes: Any) -> Scenario:
+        """A copy with some fields replaced (``dataclasses.replace``; not re-validated)."""
+        return dataclasses.replace(self, **changes)
+
+
+# --------------------------------------------------------------------------- primitives
+
+
+def _join(prefix: str, key: str) -> str:
+    return f"{prefix}.{key}" if prefix else key
+
+
+def _type_name(value: object) -> str:
+    if isinstance(value, bool):
+        return "boolean"
+    if isinstance(value, int):
+        return "integer"
+    if isinstance(value, float):
+        return "float"
+    if isinstance(value, str):
+        return "string"
+    if isinstance(value, list):
+        return "array"
+    if isinstance(value, dict):
+        return "table"
+    if isinstance(value, datetime.datetime | datetime.date | datetime.time):
+        return "datetime"
+    return type(value).__name__
+
+
+def _found(value: object) -> str:
+    text = repr(value)
+    if len(text) > 60:
+        text = text[:57] + "..."
+    return f"{_type_name(value)} {text}"
+
+
+def _check_keys(
+    table: Mapping[str, Any],
+    where: str,
+    allowed: Iterable[str],
+    required: Iterable[str] = (),
+) -> None:
+    allowed_t = tuple(allowed)
+    for key in table:
+        if key not in allowed_t:
+            raise ScenarioError(
+                _join(where, key),
+                f"unknown key {key!r}; allowed keys: {', '.join(allowed_t)}",
+            )
+    for key in required:
+        if key not in table:
+            raise ScenarioError(_join(where, key), "required key is missing")
+
+
+def _table(value: object, where: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise ScenarioError(where, f"expected a table, found {_found(value)}")
+    return value
+
+
+def _float(value: object, where: str) -> float:
+    """A finite number (int or float, not bool)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ScenarioError(where, f"expected a number, found {_found(value)}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise ScenarioError(where, f"expected a finite number, found {x!r}")
+    return x
+
+
+def _positive(value: object, where: str) -> float:
+    x = _float(value, where)
+    if x <= 0.0:
+        raise ScenarioError(where, f"expected a number > 0, found {x!r}")
+    return x
+
+
+def _nonneg(value: object, where: str) -> float:
+    x = _float(value, where)
+    if x < 0.0:
+        raise ScenarioError(where, f"expected a number >= 0, found {x!r}")
+    return x
+
+
+def _int(value: object, where: str, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ScenarioError(where, f"expected an integer, found {_found(value)}")
+    if minimum is not None and value < minimum:
+        raise ScenarioError(where, f"expected an integer >= {minimum}, found {value}")
+    return value
+
+
+def _str(value: object, where: str) -> str:
+    if not isinstance(value, str):
+        raise ScenarioError(where, f"expected a string, found {_found(value)}")
+    return value
+
+
+def _enum(cls: type[_E], value: object, where: str) -> _E:
+    text = _str(value, where)
+    for member in cls:
+        if member.value == text:
+            return member
+    valid = ", ".join(repr(m.value) for m in cls)
+    raise ScenarioError(where, f"expected one of {valid}, found {text!r}")
+
+
+def _vector(
+    value: object,
+    where: str,
+    n: int | None,
+    item: Callable[[object, str], float] = _float,
+) -> tuple[float, ...]:
+    if not isinstance(value, list):
+        raise ScenarioError(where, f"expected an array of numbers, found {_found(value)}")
+    if n is not None and len(value) != n:
+        raise ScenarioError(where, f"expected {n} entries, found {len(value)}")
+    return tuple(item(x, f"{where}[{k}]") for k, x in enumerate(value))
+
+
+def _vec2(value: object, where: str) -> tuple[float, float]:
+    x, y = _vector(value, where, 2)
+    return (x, y)
+
+
+def _vec3(
+    value: object, where: str, item: Callable[[object, str], float] = _float
+) -> tuple[float, float, float]:
+    a, b, c = _vector(value, where, 3, item)
+    return (a, b, c)
+
+
+def _raw(value: object, where: str) -> Any:
+    """A raw TOML value made JSON-safe: refuses non-finite floats and datetimes."""
+    if isinstance(value, dict):
+        return {k: _raw(v, _join(where, k)) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_raw(v, f"{where}[{k}]") for k, v in enumerate(value)]
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ScenarioError(where, f"expected a finite number, found {value!r}")
+    if isinstance(value, datetime.datetime | datetime.date | datetime.time):
+        raise ScenarioError(
+            where, f"expected a string, number, array or table, found {_found(value)}"
+        )
+    return value
+
+
+# --------------------------------------------------------------------------- sections
+
+
+def _parse_time(raw: object) -> TimeSpec:
+    tbl = _table(raw, "time")
+    keys = ("t0", "duration", "dt", "h", "telemetry_period", "mode")
+    _check_keys(tbl, "time", keys, required=("duration", "dt", "h", "telemetry_period"))
+    t0 = _float(tbl.get("t0", 0.0), "time.t0")
+    duration = _positive(tbl["duration"], "time.duration")
+    dt = _positive(tbl["dt"], "time.dt")
+    h = _positive(tbl["h"], "time.h")
+    telemetry = _positive(tbl["telemetry_period"], "time.telemetry_period")
+    if dt > h:
+        raise ScenarioError("time.dt", f"expected dt <= h = {h!r}, found {dt!r}")
+    mode = _enum(TimeMode, tbl.get("mode", TimeMode.LOCKSTEP.value), "time.mode")
+    return TimeSpec(t0=t0, duration=duration, dt=dt, h=h, telemetry_period=telemetry, mode=mode)
+
+
+def _parse_coordination(raw: object, n: int) -> CoordinationSpec:
+    where = "coordination"
+    tbl = _table(raw, where)
+    keys = ("v_L", "gains", "kc", "Kc", "k_max", "compensation")
+    _check_keys(tbl, where, keys, required=("v_L",))
+    v_L = _positive(tbl["v_L"], "coordination.v_L")
+    gains = _enum(GainMode, tbl.get("gains", GainMode.AUTO.value), "coordination.gains")
+    kc: float | None = None
+    Kc: tuple[float, ...] | None = None
+    if gains is GainMode.RESTRICTED:
+        if "kc" not in tbl:
+            raise ScenarioError("coordination.kc", 'required when gains = "restricted"')
+        kc = _positive(tbl["kc"], "coordination.kc")
+    elif "kc" in tbl:
+        raise ScenarioError(
+            "coordination.kc",
+            f'only allowed with gains = "restricted", found gains = {gains.value!r}',
+        )
+    if gains is GainMode.EXPLICIT:
+        if "Kc" not in tbl:
+            raise ScenarioError("coordination.Kc", 'required when gains = "explicit"')
+        Kc = _vector(tbl["Kc"], "coordination.Kc", n, _nonneg)
+    elif "Kc" in tbl:
+        raise ScenarioError(
+            "coordination.Kc",
+            f'only allowed with gains = "explicit", found gains = {gains.value!r}',
+        )
+    k_max = _positive(tbl["k_max"], "coordination.k_max") if "k_max" in tbl else None
+    compensation = _enum(
+        Compensation, tbl.get("compensation", Compensation.NONE.value), "coordination.compensation"
+    )
+    return CoordinationSpec(
+        v_L=v_L, gains=gains, kc=kc, Kc=Kc, k_max=k_max, compensation=compensation
+    )
+
+
+def _parse_controller(raw: object) -> ControllerSpec:
+    tbl = _table(raw, "controller")
+    _check_keys(tbl, "controller", ("K1", "K2"), required=("K1", "K2"))
+    return ControllerSpec(
+        K1=_vec3(tbl["K1"], "controller.K1", _positive),
+        K2=_vec3(tbl["K2"], "controller.K2", _positive),
+    )
+
+
+def _segment(raw: object, where: str) -> SegmentSpec:
+    tbl = _table(raw, where)
+    if "type" not in tbl:
+        raise ScenarioError(_join(where, "type"), "required key is missing")
+    kind = _enum(SegmentType, tbl["type"], _join(where, "type"))
+    R = _positive(tbl.get("R", 1.0), _join(where, "R"))
+    if kind is SegmentType.LINE:
+        keys: tuple[str, ...] = ("type", "start", "heading_deg", "length", "R")
+        _check_keys(tbl, where, keys, required=("start", "heading_deg", "length"))
+        return LineSpec(
+            start=_vec2(tbl["start"], _join(where, "start")),
+            heading=math.radians(_float(tbl["heading_deg"], _join(where, "heading_deg"))),
+            length=_positive(tbl["length"], _join(where, "length")),
+            R=R,
+        )
+    keys = ("type", "center", "radius", "start_angle_deg", "sweep_deg", "R")
+    _check_keys(tbl, where, keys, required=("center", "radius", "start_angle_deg", "sweep_deg"))
+    sweep_deg = _float(tbl["sweep_deg"], _join(where, "sweep_deg"))
+    if sweep_deg == 0.0:
+        raise ScenarioError(_join(where, "sweep_deg"), "expected a non-zero sweep, found 0.0")
+    return ArcSpec(
+        center=_vec2(tbl["center"], _join(where, "center")),
+        radius=_positive(tbl["radius"], _join(where, "radius")),
+        start_angle=math.radians(_float(tbl["start_angle_deg"], _join(where, "start_angle_deg"))),
+        sweep=math.radians(sweep_deg),
+        R=R,
+    )
+
+
+def u_path_spec(name: str, index: int) -> PathSpec:
+    """The paper's reconstructed U path of vehicle ``index`` (DESIGN.md, Sec. VII).
+
+    Line y = -25 + 20 i heading 0 from x = -200 to x = 55 (R = 1, gamma = x there,
+    xi = gamma on it); clockwise half circle of radius 20 i centred on (55, -25)
+    from polar angle 90 deg (R = i, so it spans 20 pi in xi); line y = -25 - 20 i
+    heading -180 deg of length 400 m (R = 1).
+    """
+    if isinstance(index, bool) or not isinstance(index, int) or index < 1:
+        raise ScenarioError(f"paths.{name}.index", f"expected an integer >= 1, found {index!r}")
+    i = float(index)
+    return PathSpec(
+        name=name,
+        gamma_start=-200.0,
+        segments=(
+            LineSpec(start=(-200.0, -25.0 + 20.0 * i), heading=0.0, length=255.0, R=1.0),
+            ArcSpec(
+                center=(55.0, -25.0),
+                radius=20.0 * i,
+                start_angle=math.radians(90.0),
+                sweep=math.radians(-180.0),
+                R=i,
+            ),
+            LineSpec(
+                start=(55.0, -25.0 - 20.0 * i), heading=math.radians(-180.0), length=400.0, R=1.0
+            ),
+        ),
+        xi_ref=0.0,
+        gamma_ref=0.0,
+        preset=PathPreset.U,
+        index=index,
+    )
+
+
+def _parse_path(name: str, raw: object) -> PathSpec:
+    where = f"paths.{name}"
+    if not _PATH_NAME_RE.fullmatch(name):
+        raise ScenarioError(where, f"expected a path name matching [A-Za-z0-9_-]+, found {name!r}")
+    tbl = _table(raw, where)
+    if "preset" in tbl:
+        _check_keys(tbl, where, ("preset", "index"), required=("index",))
+        preset = _enum(PathPreset, tbl["preset"], _join(where, "preset"))
+        index = _int(tbl["index"], _join(where, "index"), minimum=1)
+        if preset is PathPreset.U:
+            return u_path_spec(name, index)
+        raise AssertionError(preset)  # pragma: no cover - every preset handled above
+    keys = ("gamma_start", "segments", "xi_ref", "gamma_ref", "preset", "index")
+    _check_keys(tbl, where, keys, required=("segments",))
+    if "index" in tbl:
+        raise ScenarioError(_join(where, "index"), "only allowed together with 'preset'")
+    raw_segments = tbl["segments"]
+    if not isinstance(raw_segments, list) or not raw_segments:
+        raise ScenarioError(
+            _join(where, "segments"),
+            f"expected a non-empty array of segment tables, found {_found(raw_segments)}",
+        )
+    segments = tuple(_segment(s, f"{where}.segments[{k}]") for k, s in enumerate(raw_segments))
+    for k in range(1, len(segments)):
+        prev_end = segments[k - 1].end_point()
+        start = segments[k].start_point()
+        scale = max(1.0, *(abs(c) for c in (*prev_end, *start)))
+        gap = math.hypot(start[0] - prev_end[0], start[1] - prev_end[1])
+        if gap > _CONTINUITY_TOL * scale:
+            raise ScenarioError(
+                f"{where}.segments[{k}]",
+                f"expected to start where segment {k - 1} ends, at "
+                f"({prev_end[0]:.6g}, {prev_end[1]:.6g}), found a start at "
+                f"({start[0]:.6g}, {start[1]:.6g}) (gap {gap:.3g} m)",
+            )
+    return PathSpec(
+        name=name,
+        gamma_start=_float(tbl.get("gamma_start", 0.0), _join(where, "gamma_start")),
+        segments=segments,
+        xi_ref=_float(tbl.get("xi_ref", 0.0), _join(where, "xi_ref")),
+        gamma_ref=_float(tbl.get("gamma_ref", 0.0), _join(where, "gamma_ref")),
+    )
+
+
+_REAL_KEYS = (
+    "id",
+    "preset",
+    "path",
+    "position",
+    "heading_deg",
+    "nu0",
+    "gamma0",
+    "K1",
+    "K2",
+    "clock_offset",
+    "clock_drift",
+)
+_VIRTUAL_KEYS = ("id", "preset", "xi0", "clock_offset", "clock_drift")
+
+
+def _parse_vehicle(raw: object, where: str, paths: Mapping[str, PathSpec]) -> VehicleSpec:
+    tbl = _table(raw, where)
+    for key in ("id", "preset"):
+        if key not in tbl:
+            raise ScenarioError(_join(where, key), "required key is missing")
+    vid = _int(tbl["id"], _join(where, "id"), minimum=1)
+    preset = _str(tbl["preset"], _join(where, "preset"))
+    if not _NAME_RE.fullmatch(preset):
+        raise ScenarioError(
+            _join(where, "preset"), f"expected a name matching [a-z0-9_-]+, found {preset!r}"
+        )
+    clock_offset = _float(tbl.get("clock_offset", 0.0), _join(where, "clock_offset"))
+    clock_drift = _float(tbl.get("clock_drift", 0.0), _join(where, "clock_drift"))
+    if preset == VIRTUAL_PRESET:
+        for key in tbl:
+            if key in _REAL_KEYS and key not in _VIRTUAL_KEYS:
+                raise ScenarioError(
+                    _join(where, key),
+                    f"not allowed for a virtual vehicle (no plant, no path), found key {key!r}",
+                )
+        _check_keys(tbl, where, _VIRTUAL_KEYS)
+        return VehicleSpec(
+            id=vid,
+            preset=preset,
+            path=None,
+            eta0=None,
+            nu0=None,
+            gamma0=None,
+            xi0=_float(tbl.get("xi0", 0.0), _join(where, "xi0")),
+            clock_offset=clock_offset,
+            clock_drift=clock_drift,
+        )
+    if "xi0" in tbl:
+        raise ScenarioError(
+            _join(where, "xi0"),
+            "only allowed for a virtual vehicle (a real one starts at xi(gamma0))",
+        )
+    _check_keys(tbl, where, _REAL_KEYS, required=("path", "position", "heading_deg"))
+    path_name = _str(tbl["path"], _join(where, "path"))
+    if path_name not in paths:
+        known = ", ".join(sorted(paths)) or "(none)"
+        raise ScenarioError(
+            _join(where, "path"), f"unknown path {path_name!r}; paths defined: {known}"
+        )
+    x, y = _vec2(tbl["position"], _join(where, "position"))
+    psi = math.radians(_float(tbl["heading_deg"], _join(where, "heading_deg")))
+    nu0 = _vec3(tbl["nu0"], _join(where, "nu0")) if "nu0" in tbl else (0.0, 0.0, 0.0)
+    gamma0: float | None = None
+    raw_gamma0 = tbl.get("gamma0", "closest")
+    if isinstance(raw_gamma0, str):
+        if raw_gamma0 != "closest":
+            raise ScenarioError(
+                _join(where, "gamma0"), f'expected "closest" or a number, found {raw_gamma0!r}'
+            )
+    else:
+        gamma0 = _float(raw_gamma0, _join(where, "gamma0"))
+        p = paths[path_name]
+        if not p.gamma_start <= gamma0 <= p.gamma_end:
+            raise ScenarioError(
+                _join(where, "gamma0"),
+                f"expected a value in the domain [{p.gamma_start!r}, {p.gamma_end!r}] of path "
+                f"{path_name!r}, found {gamma0!r}",
+            )
+    K1 = _vec3(tbl["K1"], _join(where, "K1"), _positive) if "K1" in tbl else None
+    K2 = _vec3(tbl["K2"], _join(where, "K2"), _positive) if "K2" in tbl else None
+    return VehicleSpec(
+        id=vid,
+        preset=preset,
+        path=path_name,
+        eta0=(x, y, psi),
+        nu0=nu0,
+        gamma0=gamma0,
+        K1=K1,
+        K2=K2,
+        clock_offset=clock_offset,
+        clock_drift=clock_drift,
+    )
+
+
+def _parse_formation(raw: object, n: int, t0: float) -> FormationSpec:
+    tbl = _table(raw, "formation")
+    _check_keys(tbl, "formation", ("initial", "changes"), required=("initial",))
+    initial = _vector(tbl["initial"], "formation.initial", n)
+    raw_changes = tbl.get("changes", [])
+    if not isinstance(raw_changes, list):
+        raise ScenarioError(
+            "formation.changes", f"expected an array of tables, found {_found(raw_changes)}"
+        )
+    changes: list[FormationChange] = []
+    prev_t = -math.inf
+    prev_end = -math.inf
+    for k, rc in enumerate(raw_changes):
+        where = f"formation.changes[{k}]"
+        ct = _table(rc, where)
+        _check_keys(ct, where, ("t", "phi", "duration"), required=("t", "phi"))
+        t = _float(ct["t"], f"{where}.t")
+        if t < t0:
+            raise ScenarioError(f"{where}.t", f"expected t >= t0 = {t0!r}, found {t!r}")
+        if t <= prev_t:
+            raise ScenarioError(
+                f"{where}.t", f"expected t > {prev_t!r} (strictly increasing), found {t!r}"
+            )
+        if t < prev_end:
+            raise ScenarioError(
+                f"{where}.t",
+                f"expected t >= {prev_end!r} (end of the previous transition), found {t!r}",
+            )
+        duration = _nonneg(ct.get("duration", 0.0), f"{where}.duration")
+        phi = _vector(ct["phi"], f"{where}.phi", n)
+        changes.append(FormationChange(t=t, phi=phi, duration=duration))
+        prev_t, prev_end = t, t + duration
+    return FormationSpec(initial=initial, changes=tuple(changes))
+
+
+# --------------------------------------------------------------------------- topology
+
+
+def _reachable_from(root: int, edges: Iterable[tuple[int, int]]) -> set[int]:
+    """Vertices reachable from ``root`` following arcs j->i (information flow)."""
+    out: dict[int, list[int]] = {}
+    for j, i in edges:
+        out.setdefault(j, []).append(i)
+    seen = {root}
+    stack = [root]
+    while stack:
+        j = stack.pop()
+        for i in out.get(j, ()):
+            if i not in seen:
+                seen.add(i)
+                stack.append(i)
+    return seen
+
+
+def _globally_reachable(ids: Sequence[int], edges: Iterable[tuple[int, int]]) -> tuple[int, ...]:
+    """Vertices from which every vertex can be reached (Theorem 2's premise)."""
+    edge_list = list(edges)
+    every = set(ids)
+    return tuple(r for r in ids if _reachable_from(r, edge_list) >= every)
+
+
+def _parse_edges(text: str, ids: Sequence[int], where: str) -> list[tuple[int, int]]:
+    known = set(ids)
+    edges: list[tuple[int, int]] = []
+    if not text.strip():
+        return edges
+    for item in text.split(","):
+        m = _EDGE_RE.fullmatch(item)
+        if m is None:
+            raise ScenarioError(where, f'expected edges like "2->1,3->2", found item {item!r}')
+        j, i = int(m.group(1)), int(m.group(2))
+        for v in (j, i):
+            if v not in known:
+                raise ScenarioError(
+                    where,
+                    f"unknown vehicle id {v} in edge {j}->{i}; vehicle ids: "
+                    f"{', '.join(map(str, ids))}",
+                )
+        if i == j:
+            raise ScenarioError(where, f"self-loop {j}->{i} is not allowed")
+        if (j, i) in edges:
+            raise ScenarioError(where, f"duplicate edge {j}->{i}")
+        edges.append((j, i))
+    return edges
+
+
+def _random_edges(
+    ids: Sequence[int], p: float, rng: np.random.Generator, virtual: Sequence[int]
+) -> set[tuple[int, int]]:
+    """Random digraph, the same draws as ``cpf.graphs.Digraph.family(RANDOM)``.
+
+    Each arc ``ids[j] -> ids[i]`` is kept when ``draws[i, j] < p`` with
+    ``draws = rng.random((n, n))``; then a root r is drawn uniformly and, while some
+    vertex is not reached from r, an arc from a uniformly drawn reached vertex to a
+    uniformly drawn unreached vertex is added. With a virtual vehicle (which must not
+    receive) the root is that vehicle and no arc into it is kept or added.
+    """
+    n = len(ids)
+    draws = rng.random((n, n))
+    no_input = set(virtual)
+    edges = {
+        (ids[j], ids[i])
+        for i in range(n)
+        for j in range(n)
+        if i != j and ids[i] not in no_input and draws[i, j] < p
+    }
+    root = virtual[0] if virtual else ids[int(rng.integers(n))]
+    while True:
+        reached = _reachable_from(root, edges)
+        unreached = [k for k in ids if k not in reached and k not in no_input]
+        if not unreached:
+            return edges
+        sources = [k for k in ids if k in reached]
+        sender = sources[int(rng.integers(len(sources)))]
+        receiver = unreached[int(rng.integers(len(unreached)))]
+        edges.add((sender, receiver))
+
+
+def _parse_topology(
+    raw: object, ids: tuple[int, ...], virtual: tuple[int, ...], seed: int
+) -> TopologySpec:
+    tbl = _table(raw, "topology")
+    if "family" not in tbl:
+        raise ScenarioError("topology.family", "required key is missing")
+    family = _enum(TopologyFamily, tbl["family"], "topology.family")
+    extra = {
+        TopologyFamily.EDGES: ("edges",),
+        TopologyFamily.STAR: ("leader",),
+        TopologyFamily.RANDOM: ("p", "seed"),
+    }.get(family, ())
+    for key in ("edges", "leader", "p", "seed"):
+        if key in tbl and key not in extra:
+            raise ScenarioError(f"topology.{key}", f"not allowed with family = {family.value!r}")
+    _check_keys(tbl, "topology", ("family", *extra))
+    n = len(ids)
+    leader: int | None = None
+    p: float | None = None
+    rseed: int | None = None
+    edges: set[tuple[int, int]] | list[tuple[int, int]]
+    if family is TopologyFamily.RING:
+        edges = {(ids[(k + 1) % n], ids[k]) for k in range(n)} if n > 1 else set()
+    elif family is TopologyFamily.BIRING:
+        ring = {(ids[(k + 1) % n], ids[k]) for k in range(n)} if n > 1 else set()
+        edges = ring | {(i, j) for j, i in ring}
+    elif family is TopologyFamily.CHAIN:
+        edges = {(ids[k], ids[k + 1]) for k in range(n - 1)}
+    elif family is TopologyFamily.STAR:
+        leader = _int(tbl.get("leader", ids[0]), "topology.leader")
+        if leader not in ids:
+            raise ScenarioError(
+                "topology.leader",
+                f"unknown vehicle id {leader}; vehicle ids: {', '.join(map(str, ids))}",
+            )
+        edges = {(leader, i) for i in ids if i != leader}
+    elif family is TopologyFamily.COMPLETE:
+        edges = {(j, i) for j in ids for i in ids if i != j}
+    elif family is TopologyFamily.EDGES:
+        if "edges" not in tbl:
+            raise ScenarioError("topology.edges", 'required when family = "edges"')
+        edges = _parse_edges(_str(tbl["edges"], "topology.edges"), ids, "topology.edges")
+    else:  # RANDOM
+        if "p" not in tbl:
+            raise ScenarioError("topology.p", 'required when family = "random"')
+        p = _float(tbl["p"], "topology.p")
+        if not 0.0 <= p <= 1.0:
+            raise ScenarioError("topology.p", f"expected a probability in [0, 1], found {p!r}")
+        rseed = _int(tbl.get("seed", seed), "topology.seed", minimum=0)
+        if len(virtual) > 1:
+            raise ScenarioError(
+                "topology.family",
+                f"no globally reachable vertex is possible with {len(virtual)} virtual "
+                "vehicles (none of them receives)",
+            )
+        edges = _random_edges(ids, p, np.random.default_rng(rseed), virtual)
+    where = "topology.edges" if family is TopologyFamily.EDGES else "topology.family"
+    for j, i in sorted(edges):
+        if i in virtual:
+            raise ScenarioError(
+                where,
+                f"virtual vehicle {i} cannot receive (it has no coordination input), "
+                f"found edge {j}->{i}",
+            )
+    if not _globally_reachable(ids, edges):
+        shown = ",".join(f"{j}->{i}" for j, i in sorted(edges)) or "(no edges)"
+        raise ScenarioError(where, f"no globally reachable vertex (Theorem 2 premise) in {shown}")
+    return TopologySpec(
+        family=family, ids=ids, edges=tuple(sorted(edges)), leader=leader, p=p, seed=rseed
+    )
+
+
+# --------------------------------------------------------------------------- entry points
+
+_TOP_KEYS = (
+    "schema",
+    "fleet",
+    "seed",
+    "description",
+    "time",
+    "coordination",
+    "controller",
+    "topology",
+    "formation",
+    "paths",
+    "vehicles",
+    "network",
+    "events",
+)
+_TOP_REQUIRED = (
+    "schema",
+    "fleet",
+    "seed",
+    "time",
+    "coordination",
+    "controller",
+    "topology",
+    "formation",
+    "paths",
+    "vehicles",
+)
+
+
+def parse_scenario(text: str, source: str = "<string>") -> Scenario:
+    """Parse and validate scenario TOML text (schema 1).
+
+    Args:
+        text: the TOML document.
+        source: where it came from (a file path, or ``"<string>"``); stored as
+            ``source_path`` unless it is ``"<string>"``.
+
+    Raises:
+        ScenarioError: with the dotted field path and a one-line message;
+            ``field == "<toml>"`` for TOML syntax errors.
+    """
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError("<toml>", f"invalid TOML in {source}: {exc}") from exc
+
+    if "schema" in doc:
+        schema = _int(doc["schema"], "schema")
+        if schema != SCHEMA_VERSION:
+            raise ScenarioError("schema", f"expected {SCHEMA_VERSION}, found {schema}")
+    _check_keys(doc, "", _TOP_KEYS, required=_TOP_REQUIRED)
+    fleet = _str(doc["fleet"], "fleet")
+    if not _NAME_RE.fullmatch(fleet):
+        raise ScenarioError("fleet", f"expected a name matching [a-z0-9_-]+, found {fleet!r}")
+    seed = _int(doc["seed"], "seed", minimum=0)
+    description = _str(doc.get("description", ""), "description")
+
+    time = _parse_time(doc["time"])
+
+    raw_paths = _table(doc["paths"], "paths")
+    paths = {name: _parse_path(name, rp) for name, rp in raw_paths.items()}
+
+    raw_vehicles = doc["vehicles"]
+    if not isinstance(raw_vehicles, list) or not raw_vehicles:
+        raise ScenarioError(
+            "vehicles", f"expected a non-empty array of tables, found {_found(raw_vehicles)}"
+        )
+    vehicles: list[VehicleSpec] = []
+    seen: dict[int, int] = {}
+    for k, rv in enumerate(raw_vehicles):
+        v = _parse_vehicle(rv, f"vehicles[{k}]", paths)
+        if v.id in seen:
+            raise ScenarioError(
+                f"vehicles[{k}].id", f"duplicate vehicle id {v.id} (also vehicles[{seen[v.id]}])"
+            )
+        seen[v.id] = k
+        vehicles.append(v)
+    vehicles.sort(key=lambda v: v.id)
+    ids = tuple(v.id for v in vehicles)
+    virtual = tuple(v.id for v in vehicles if v.is_virtual)
+    n = len(ids)
+
+    coordination = _parse_coordination(doc["coordination"], n)
+    controller = _parse_controller(doc["controller"])
+    topology = _parse_topology(doc["topology"], ids, virtual, seed)
+    formation = _parse_formation(doc["formation"], n, time.t0)
+
+    network = _raw(_table(doc.get("network", {}), "network"), "network")
+    raw_events = doc.get("events", [])
+    if not isinstance(raw_events, list):
+        raise ScenarioError("events", f"expected an array of tables, found {_found(raw_events)}")
+    events: list[dict[str, Any]] = []
+    for k, re_ in enumerate(raw_events):
+        where = f"events[{k}]"
+        et = _table(re_, where)
+        if "t" not in et:
+            raise ScenarioError(f"{where}.t", "required key is missing")
+        t = _float(et["t"], f"{where}.t")
+        if t < time.t0:
+            raise ScenarioError(f"{where}.t", f"expected t >= t0 = {time.t0!r}, found {t!r}")
+        events.append(_raw(et, where))
+
+    return Scenario(
+        schema=SCHEMA_VERSION,
+        fleet=fleet,
+        seed=seed,
+        description=description,
+        time=time,
+        coordination=coordination,
+        controller=controller,
+        topology=topology,
+        formation=formation,
+        paths=tuple(paths.values()),
+        vehicles=tuple(vehicles),
+        network=network,
+        events=tuple(events),
+        source_text=text,
+        source_path=None if source == "<string>" else source,
+    )
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file (UTF-8 TOML, schema 1).
+
+    Raises:
+        ScenarioError: ``field == "<file>"`` if the file cannot be read, otherwise as
+            :func:`parse_scenario`.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError("<file>", f"cannot read scenario {str(p)!r}: {exc}") from exc
+    return parse_scenario(text, source=str(p))
+
+
+def _to_jsonable(obj: object) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if isinstance(obj, dict):
+        return {str(k): _to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_to_jsonable(v) for v in obj]
+    return obj
+
+
+def scenario_to_dict(scn: Scenario, *, include_source: bool = True) -> dict[str, Any]:
+    """A JSON-serialisable dict of the validated scenario (for run metadata).
+
+    Enums become their string values, tuples become lists, angles are in radians
+    (as stored), topology edges are expanded ``[j, i]`` pairs. ``source_text`` (the
+    raw TOML) is left out when ``include_source`` is False.
+    """
+    out: dict[str, Any] = _to_jsonable(scn)
+    if not include_source:
+        out.pop("source_text")
+    return out
