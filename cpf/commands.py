@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import itertools
 import json
 import os
 import platform
@@ -115,7 +116,7 @@ class Summary:
             mx = self.pf_max_after.get(vid)
             mxs = "" if mx is None else f"  max after t={self.settle_t:g}s: {mx:.3e} m"
             out.append(f"vehicle {vid}: t={tm.t:g}s  pf_error={pf}{mxs}  xi={tm.xi:.4f}")
-        for a, b in zip(ids, ids[1:], strict=False):
+        for a, b in itertools.pairwise(ids):
             ta, tb = self.last[a], self.last[b]
             out.append(f"xi_{a} - xi_{b} = {ta.xi - tb.xi:+.4f}  (desired {ta.phi - tb.phi:+.4f})")
         return out

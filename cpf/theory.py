@@ -21,6 +21,7 @@ take the per-vehicle gains ``kc`` in id order and check Theorem 2's premise.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -81,6 +82,11 @@ class GraphMatrices:
     def n(self) -> int:
         """Number of vehicles."""
         return int(self.A.shape[0])
+
+    @functools.cached_property
+    def spectral_blocks(self) -> tuple[SpectralBlock, ...]:
+        """Strongly connected components prepared for :func:`e11_spectrum` (computed once)."""
+        return _compute_blocks(self)
 
     @classmethod
     def from_adjacency(cls, A: ArrayLike) -> GraphMatrices:
@@ -235,37 +241,71 @@ def spectral_radius(M: ArrayLike) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(mat))))
 
 
-def _blockwise_spectrum(m: GraphMatrices, w: FloatArray) -> NDArray[np.complex128]:
-    """``sigma(I_{n-1} - G diag(w) D^+ F)`` via the strongly connected components.
+@dataclass(frozen=True, eq=False)
+class SpectralBlock:
+    """One strongly connected component of the information flow, for :func:`e11_spectrum`.
 
-    ``T = I_n - diag(w) D^+ L`` has the same spectrum plus one eigenvalue 1 (``XY``/``YX``).
-    Ordering vehicles by strongly connected components (sources first) makes ``T`` block
-    lower-triangular, so ``sigma(T)`` is the union of the diagonal blocks' spectra. The unique
-    source component (the globally reachable vertices) receives only from itself; its block
-    carries the eigenvalue 1, which is removed exactly by evaluating the ``E11`` form on that
-    sub-graph. This avoids ``eigvals`` on a matrix with large Jordan blocks (chains, trees),
-    where rounding would move eigenvalues by ``O(eps^(1/m))``.
+    Attributes:
+        members: matrix indices of the component's vehicles.
+        root: True for the unique source component (the globally reachable vertices).
+        DpL: ``(D^+ L)[C, C]`` for a non-root block (empty for the root).
+        G_sub, DpF_sub: ``G_c`` and ``D_c^+ F_c`` of the root component's own factorization
+            (empty unless root with more than one vehicle).
     """
-    n = m.n
+
+    members: NDArray[np.intp]
+    root: bool
+    DpL: FloatArray
+    G_sub: FloatArray
+    DpF_sub: FloatArray
+
+
+def _compute_blocks(m: GraphMatrices) -> tuple[SpectralBlock, ...]:
     n_comp, labels = scipy.sparse.csgraph.connected_components(
         m.A, directed=True, connection="strong"
     )
-    values: list[NDArray[np.complex128]] = []
-    t = np.eye(n) - (w * np.diag(m.D_plus))[:, None] * m.L
+    dpl = m.D_plus @ m.L
+    empty = np.zeros((0, 0))
+    blocks: list[SpectralBlock] = []
     for comp in range(n_comp):
         members = np.flatnonzero(labels == comp)
         outside = np.flatnonzero(labels != comp)
         if np.any(m.A[np.ix_(members, outside)] != 0.0):
-            values.append(np.linalg.eigvals(t[np.ix_(members, members)]).astype(complex))
+            blocks.append(
+                SpectralBlock(members, False, _frozen(dpl[np.ix_(members, members)]), empty, empty)
+            )
         elif members.size > 1:
             sub = GraphMatrices.from_adjacency(m.A[np.ix_(members, members)])
-            e_sub = np.eye(members.size - 1) - sub.G @ (
-                (w[members] * np.diag(sub.D_plus))[:, None] * sub.F
-            )
-            values.append(np.linalg.eigvals(e_sub).astype(complex))
+            blocks.append(SpectralBlock(members, True, empty, sub.G, _frozen(sub.D_plus @ sub.F)))
+        else:
+            blocks.append(SpectralBlock(members, True, empty, empty, empty))
+    if sum(b.root for b in blocks) != 1:  # pragma: no cover - rank L = n - 1 was checked
+        raise GraphError("internal error: expected exactly one source component")
+    return tuple(blocks)
+
+
+def _blockwise_spectrum(m: GraphMatrices, w: FloatArray) -> NDArray[np.complex128]:
+    """``sigma(I_{n-1} - G diag(w) D^+ F)`` via the strongly connected components.
+
+    ``T = I_n - diag(w) D^+ L`` has the same spectrum plus one eigenvalue 1 (``XY``/``YX``
+    share their non-zero spectrum). Ordering vehicles by strongly connected components
+    (sources first) makes ``T`` block lower-triangular, so ``sigma(T)`` is the union of the
+    diagonal blocks' spectra. The unique source component (the globally reachable vertices)
+    receives only from itself; its block carries the eigenvalue 1, which is removed exactly by
+    evaluating the ``E11`` form on that sub-graph. This avoids ``eigvals`` on matrices with
+    large Jordan blocks (chains, trees), where rounding moves eigenvalues by ``O(eps^(1/m))``.
+    """
+    values: list[NDArray[np.complex128]] = []
+    for block in m.spectral_blocks:
+        w_c = w[block.members]
+        if not block.root:
+            t = np.eye(block.members.size) - w_c[:, None] * block.DpL
+        elif block.members.size > 1:
+            t = np.eye(block.members.size - 1) - block.G_sub @ (w_c[:, None] * block.DpF_sub)
+        else:
+            continue
+        values.append(np.linalg.eigvals(t).astype(complex))
     out = np.concatenate(values) if values else np.zeros(0, dtype=complex)
-    if out.size != n - 1:  # pragma: no cover - guaranteed by the globally reachable vertex
-        raise GraphError(f"internal error: {out.size} eigenvalues for n - 1 = {n - 1}")
     order = np.lexsort((-out.imag.round(12), out.real.round(12)))
     return np.asarray(out[order], dtype=np.complex128)
 

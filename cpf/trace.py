@@ -168,7 +168,7 @@ class TraceWriter:
         wall_clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if isinstance(output, str | Path):
-            self._stream: IO[bytes] = open(output, "wb")  # noqa: SIM115 - closed in finish()
+            self._stream: IO[bytes] = open(output, "wb")  # closed in finish()
             self._owns = True
         else:
             self._stream = output

@@ -147,9 +147,14 @@ def test_heading_error_is_wrapped() -> None:
     for turns in (-2, -1, 1, 3):
         eta = (s[0], s[1], s[2] + 0.1 + 2 * math.pi * turns)
         tau, z1, _ = pf_control(MODEL, K1, K2, eta, (0.0, 0.0, 0.0), s, 1.0, 0.0)
-        tau0, z10, _ = pf_control(MODEL, K1, K2, (s[0], s[1], s[2] + 0.1), (0, 0, 0), s, 1.0, 0.0)
+        eta0 = (s[0], s[1], s[2] + 0.1)
+        tau0, _, _ = pf_control(MODEL, K1, K2, eta0, (0.0, 0.0, 0.0), s, 1.0, 0.0)
         assert z1[2] == pytest.approx(0.1, abs=1e-12)
         assert_allclose(tau, tau0, rtol=1e-10, atol=1e-9)  # |psi| up to 20 rad: cos/sin rounding
+    # the boundary: a heading error of exactly -pi maps to +pi (interval (-pi, pi])
+    flat = CompositePath((Line(start=(0.0, 0.0), heading=0.0, length=1.0),)).eval(0.5)
+    _, z1, _ = pf_control(MODEL, K1, K2, (0.5, 0.0, -math.pi), (0.0, 0.0, 0.0), flat, 1.0, 0.0)
+    assert z1[2] == math.pi
 
 
 def _v_d_profile(t: float) -> tuple[float, float]:
@@ -159,6 +164,49 @@ def _v_d_profile(t: float) -> tuple[float, float]:
 
 def _shift(x: tuple[float, ...], d: tuple[float, ...], h: float) -> tuple[float, ...]:
     return tuple(a + h * b for a, b in zip(x, d, strict=True))
+
+
+def _shift3(x: Vec3, d: Vec3, h: float) -> Vec3:
+    return (x[0] + h * d[0], x[1] + h * d[1], x[2] + h * d[2])
+
+
+def _alpha_along(
+    path: CompositePath,
+    eta: Vec3,
+    eta_dot: Vec3,
+    nu: Vec3,
+    gamma: float,
+    gamma_dot: float,
+    t: float,
+    hh: float,
+) -> np.ndarray:
+    """alpha at the point reached after moving hh along (eta_dot, gamma_dot, t_dot = 1)."""
+    v_d, v_d_dot = _v_d_profile(t + hh)
+    sample = path.eval(gamma + hh * gamma_dot)
+    return pf_terms(MODEL, K1, K2, _shift3(eta, eta_dot, hh), nu, sample, v_d, v_d_dot).alpha
+
+
+def _V_along(
+    model: VesselModel,
+    k1: Vec3,
+    k2: Vec3,
+    path: CompositePath,
+    eta: Vec3,
+    eta_dot: Vec3,
+    nu: Vec3,
+    nu_dot: Vec3,
+    gamma: float,
+    gamma_dot: float,
+    t: float,
+    hh: float,
+) -> float:
+    """V at the point reached after moving hh along the closed-loop vector field."""
+    v_d, v_d_dot = _v_d_profile(t + hh)
+    sample = path.eval(gamma + hh * gamma_dot)
+    e = _shift3(eta, eta_dot, hh)
+    n = _shift3(nu, nu_dot, hh)
+    _, z1, z2 = pf_control(model, k1, k2, e, n, sample, v_d, v_d_dot)
+    return lyapunov(model, z1, z2)
 
 
 @pytest.mark.parametrize("name", ["line", "ccw-arc", "cw-arc", "u-path-2"])
@@ -172,18 +220,10 @@ def test_alpha_dot_equals_alpha_t_plus_alpha_gamma_gamma_dot(name: str) -> None:
         t = float(rng.uniform(0.0, 30.0))
         gamma_dot = float(rng.uniform(-0.5, 2.0))
         eta_dot, _ = plant_derivative(MODEL, eta, nu, (0.0, 0.0, 0.0))
-
-        def alpha(hh: float, eta: Vec3 = eta, eta_dot: Vec3 = eta_dot) -> np.ndarray:
-            tt = t + hh
-            v_d, v_d_dot = _v_d_profile(tt)
-            e = _shift(eta, eta_dot, hh)
-            return pf_terms(
-                MODEL, K1, K2, e, nu, path.eval(gamma + hh * gamma_dot), v_d, v_d_dot
-            ).alpha
-
         v_d, v_d_dot = _v_d_profile(t)
         terms = pf_terms(MODEL, K1, K2, eta, nu, path.eval(gamma), v_d, v_d_dot)
-        fd = (alpha(h) - alpha(-h)) / (2 * h)
+        args = (path, eta, eta_dot, nu, gamma, gamma_dot, t)
+        fd = (_alpha_along(*args, h) - _alpha_along(*args, -h)) / (2 * h)
         # central difference, h = 1e-6 on |alpha| <~ 10: rounding ~ eps*10/h = 2e-9,
         # truncation h^2/6 |alpha'''| ~ 1e-12 -> atol 1e-7
         assert_allclose(fd, terms.alpha_t + terms.alpha_gamma * gamma_dot, rtol=0.0, atol=1e-7)
@@ -207,15 +247,8 @@ def test_closed_loop_v_dot_identity(model: VesselModel, name: str) -> None:
         eta_dot, nu_dot = plant_derivative(model, eta, nu, tau)
         gamma_dot = v_d + zeta
 
-        def V(hh: float, eta: Vec3 = eta, nu: Vec3 = nu, ed: Vec3 = eta_dot, nd: Vec3 = nu_dot) -> float:  # noqa: E501
-            vd, vdd = _v_d_profile(t + hh)
-            e = _shift(eta, ed, hh)
-            n = _shift(nu, nd, hh)
-            s = path.eval(gamma + hh * gamma_dot)
-            _, a, b = pf_control(model, k1, k2, e, n, s, vd, vdd)  # type: ignore[arg-type]
-            return lyapunov(model, a, b)
-
-        fd = (V(h) - V(-h)) / (2 * h)
+        args_v = (model, k1, k2, path, eta, eta_dot, nu, nu_dot, gamma, gamma_dot, t)
+        fd = (_V_along(*args_v, h) - _V_along(*args_v, -h)) / (2 * h)
         m = mu(model, k1, eta, sample, v_d, z1, z2)
         terms = (
             -sum(k * z * z for k, z in zip(k1, z1, strict=True)),
