@@ -261,7 +261,7 @@ def pf_terms(
     alpha_gamma = K1m @ J.T @ eta_d_g + J.T @ eta_d_gg * v_d
     alpha_t = (
         -K1m @ (nu_a - r * S_MATRIX @ z1)
-        + r * S_MATRIX @ J.T @ eta_d_g * v_d
+        - r * S_MATRIX @ J.T @ eta_d_g * v_d
         + J.T @ eta_d_g * v_d_dot
     )
     z2 = nu_a - alpha
