@@ -15,13 +15,11 @@ from typing import Any
 from cpf.agent import AgentConfig, AgentCore, Compensation, PlantConfig
 from cpf.errors import ScenarioError
 from cpf.formation import FormationSchedule, Transition
-from cpf.gains import DEFAULT_K_MAX, design_gains
 from cpf.graphs import Digraph
 from cpf.messages import TopologyAnnouncement
 from cpf.pathfollow import PFGains
 from cpf.paths import Arc, CompositePath, Line, Reparam
 from cpf.scenario import ArcSpec, GainMode, LineSpec, PathSpec, Scenario
-from cpf.theory import coordination_rho
 from cpf.vehicle import preset
 
 
@@ -42,6 +40,18 @@ class Gains:
     Kc: tuple[float, ...]
     rho: float
     design: dict[str, Any]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"mode": self.mode.value, "kc": self.kc, "Kc": list(self.Kc), "rho": self.rho,
+                "design": self.design}
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any]) -> Gains:
+        """Inverse of :meth:`to_json` (for gains computed once per run and shared)."""
+        kc = obj.get("kc")
+        return cls(mode=GainMode(obj["mode"]), kc=None if kc is None else float(kc),
+                   Kc=tuple(float(k) for k in obj["Kc"]), rho=float(obj["rho"]),
+                   design=dict(obj.get("design", {})))
 
 
 @dataclass(frozen=True)
@@ -68,7 +78,14 @@ def scenario_graph(scn: Scenario) -> Digraph:
 
 
 def compute_gains(scn: Scenario, graph: Digraph) -> Gains:
-    """Gains as the scenario asks: SOCP (auto), restricted k_c h^-1 D^+, or explicit."""
+    """Gains as the scenario asks: SOCP (auto), restricted k_c h^-1 D^+, or explicit.
+
+    cvxpy and scipy are imported here, not at module level: agent processes receive
+    the gains computed once per run and start without them.
+    """
+    from cpf.gains import DEFAULT_K_MAX, design_gains
+    from cpf.theory import coordination_rho
+
     h = scn.time.h
     coord = scn.coordination
     if coord.gains is GainMode.AUTO:
@@ -114,11 +131,14 @@ def build_formation(scn: Scenario) -> FormationSchedule:
     )
 
 
-def build_fleet(scn: Scenario) -> Fleet:
-    """Design gains and build every agent's configuration for ``scn``."""
+def build_fleet(scn: Scenario, gains: Gains | None = None) -> Fleet:
+    """Design gains (unless given) and build every agent's configuration for ``scn``."""
     graph = scenario_graph(scn)
     graph.require_globally_reachable()
-    gains = compute_gains(scn, graph)
+    if gains is None:
+        gains = compute_gains(scn, graph)
+    elif len(gains.Kc) != graph.n:
+        raise ScenarioError("coordination.Kc", f"{len(gains.Kc)} gains for {graph.n} vehicles")
     formation = build_formation(scn)
     ids = graph.ids
     topology = TopologyAnnouncement(

@@ -53,6 +53,7 @@ __all__ = [
     "add_gains_parser",
     "design_gains",
     "gains_from_graph",
+    "graph_from_args",
     "per_vehicle_search",
     "restricted_gains",
     "run_gains",
