@@ -264,6 +264,16 @@ class AgentCore:
     def neighbors(self) -> tuple[int, ...]:
         return self._neighbors
 
+    @property
+    def last_telemetry_seq(self) -> int:
+        """Sequence number of the last telemetry sample produced (0: none yet)."""
+        return self._tm_seq
+
+    @property
+    def last_transmission_seq(self) -> int:
+        """Sequence number of the last transmission (-1: none yet)."""
+        return self._tx_seq - 1
+
     def send_instant(self, k: int) -> float:
         """The k-th transmission instant t_k + offset_i, s."""
         c = self.config
@@ -273,15 +283,34 @@ class AgentCore:
         """The next transmission instant not yet reached (or reached but not yet sent)."""
         return self.send_instant(self._k_send)
 
+    def next_wake_time(self) -> float:
+        """Next instant at which this agent produces output or applies an event, s.
+
+        (Grid points excluded: a realtime driver need not wake for them.)
+        """
+        c = self.config
+        nxt = min(self.send_instant(self._k_send), c.t0 + self._q_sample * c.telemetry_period)
+        if self._queue:
+            nxt = min(nxt, self._queue[0].t)
+        return nxt
+
     def chi_hat(self, t: float) -> dict[int, float]:
         """Predictor values chi_hat_j(t) for the current neighbours (m of xi)."""
         v = self.config.v_L
         return {j: cj + v * (t - tj) for j, (cj, tj) in self._hat.items()}
 
     # ------------------------------------------------------------------ events
-    def queue(self, event: Delivery | TopologySwitch) -> None:
-        """Schedule a predictor reset or topology switch at its instant."""
+    def queue(self, event: Delivery | TopologySwitch, at: float | None = None) -> None:
+        """Schedule a predictor reset or topology switch at its instant.
+
+        ``at`` (s) overrides the instant of application; a realtime driver passes its
+        current time for a delivery that arrived after its delivery time.  Such a late
+        reset is extrapolated with the predictor model (7) from ``t_deliver`` to the
+        instant of application, so it equals the on-time reset followed by the model.
+        """
         te = event.t_deliver if isinstance(event, Delivery) else event.t_effective
+        if at is not None:
+            te = at
         if not math.isfinite(te) or te < self._t - TIME_TOL:
             self.rejected_events += 1
             raise CausalityError(
@@ -301,10 +330,12 @@ class AgentCore:
                     # not (or no longer) a neighbour: the network should not have sent it
                     self.rejected_events += 1
                     continue
+                # reset at t_deliver: (8), or (7) over the modelled delay with compensation
                 value = ev.chi
                 if self.config.compensation is Compensation.DELAY:
-                    value = ev.chi + self.config.v_L * (self._t - ev.t_send)
-                self._hat[ev.src] = (value, self._t)
+                    value = ev.chi + self.config.v_L * (ev.t_deliver - ev.t_send)
+                # applied late (realtime transport): extrapolate with the model (7)
+                self._hat[ev.src] = (value, ev.t_deliver)
             else:
                 old = self._hat
                 chi_now = self._x[-1]

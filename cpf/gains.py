@@ -401,6 +401,11 @@ def add_gains_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentPar
         metavar="EDGES",
         help='edges "j->i,..." (i receives from j), e.g. "2->1,3->2,1->3"',
     )
+    graph.add_argument(
+        "--scenario",
+        metavar="FILE",
+        help="take the graph, h and k_max from a scenario TOML (--period overrides h)",
+    )
     parser.add_argument("--vehicles", type=int, metavar="N", help="number of vehicles (ids 1..N)")
     parser.add_argument("--leader", type=int, help="leader id for --topology star")
     parser.add_argument("--period", type=float, metavar="H", help="update period h, s")
@@ -471,10 +476,20 @@ def run_gains(args: argparse.Namespace) -> int:
     3 (no globally reachable vertex) or 1 (solver failure).
     """
     try:
+        rng = np.random.default_rng(args.seed)
+        if getattr(args, "scenario", None) is not None:
+            from cpf.scenario import load_scenario
+
+            scn = load_scenario(args.scenario)
+            graph = Digraph(ids=scn.topology.ids, edges=frozenset(scn.topology.edges))
+            if args.period is None:
+                args.period = scn.time.h
+            if scn.coordination.k_max is not None and args.k_max == DEFAULT_K_MAX:
+                args.k_max = scn.coordination.k_max
+        else:
+            graph = graph_from_args(args, rng)
         if args.period is None:
             raise CoordinationParameterError("--period", "the update period h (s) is required")
-        rng = np.random.default_rng(args.seed)
-        graph = graph_from_args(args, rng)
         result = gains_from_graph(graph, args.period, args.k_max, args.per_vehicle, rng)
     except NoGloballyReachableVertex as exc:
         print(f"cpf gains: error: {exc}", file=sys.stderr)

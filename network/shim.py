@@ -1,0 +1,482 @@
+"""The network shim: the fleet's only route between vehicles.
+
+``python -m network.shim --run-dir DIR``
+
+Opens the Zenoh session in router mode (every other process connects to it as a
+client, with per-run credentials and an ACL that confines each vehicle to its own
+keys), forwards each transmission of chi_j along the edges j->i of the current
+topology only, publishes one ``cpf/F/net/event`` per transmission per edge, and in
+lockstep mode is the time authority.
+
+Lockstep: each grant is a Zenoh query to every vehicle's inbox carrying "advance to
+T" and the deliveries due by T; T is the earliest pending transmission instant of
+any vehicle, so a run costs O(duration / h) rounds.  The routing is
+:class:`cpf.sim.Router`, exactly as in ``cpf simulate``, in the same order (by
+vehicle id, then time), so the trace equals the simulator's.
+
+Realtime: transmissions are routed as they arrive; each delivery is put to the
+receiver's inbox after its sampled delay (a timer heap; zero with the ideal link).
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from cpf.agent import TIME_TOL, Delivery, Transmission
+from cpf.errors import CpfError, MessageError
+from cpf.fleet import Fleet, build_fleet
+from cpf.messages import (
+    SCHEMA_VERSION,
+    SequenceTracker,
+    delivery_to_wire,
+    dumps,
+    key_alive,
+    key_inbox,
+    key_net_event,
+    key_topology,
+    loads,
+    net_event_to_wire,
+    topology_to_wire,
+    transmission_from_wire,
+    vehicle_id_from_key,
+)
+from cpf.scenario import load_scenario
+from cpf.sim import IdealLink, Router, grant_times
+from network.rundir import Mode, Role, RunInfo, user_name
+
+GAINS_FILE = "gains.json"
+#: Wall seconds a vehicle may take to answer one grant before the run is failed.
+GRANT_TIMEOUT_S = 30.0
+#: Wall seconds to wait for every process to come alive.
+READY_TIMEOUT_S = 60.0
+#: Wall seconds to wait for the logger to leave after the end of the run.
+LOGGER_EXIT_TIMEOUT_S = 30.0
+
+
+def key_status(fleet: str) -> str:
+    return f"cpf/{fleet}/net/status"
+
+
+def key_reject(fleet: str) -> str:
+    return f"cpf/{fleet}/net/reject"
+
+
+class ShimError(CpfError):
+    """The run cannot continue (a vehicle stopped answering, ...)."""
+
+
+class StopRequested(Exception):
+    pass
+
+
+@dataclass
+class Liveness:
+    """Which roles/ids hold a liveliness token, fed by a liveliness subscriber."""
+
+    fleet: str
+    alive: set[str] = field(default_factory=set)
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    departed: list[str] = field(default_factory=list)
+
+    def on_sample(self, sample: Any) -> None:
+        import zenoh
+
+        key = str(sample.key_expr)
+        with self.cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(key)
+            else:
+                self.alive.discard(key)
+                self.departed.append(key)
+            self.cond.notify_all()
+
+    def wait(self, pred: Callable[[set[str]], bool], timeout: float,
+             stop: threading.Event) -> bool:
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while not pred(self.alive):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                if stop.is_set():
+                    raise StopRequested()
+                self.cond.wait(min(left, 0.2))
+            return True
+
+
+@dataclass
+class Accounts:
+    """Last sequence numbers seen per key (for the end-of-run status) and rejects."""
+
+    tracker: SequenceTracker = field(default_factory=SequenceTracker)
+    last: dict[str, int] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def seen(self, key: str, seq: int) -> None:
+        self.last[key] = max(seq, self.last.get(key, -1))
+
+
+class Shim:
+    """Zenoh adapter around :class:`cpf.sim.Router` and the lockstep scheduler."""
+
+    def __init__(self, run: RunInfo, fleet: Fleet, session: Any, stop: threading.Event,
+                 log: Callable[[str], None]) -> None:
+        import zenoh
+
+        self.run = run
+        self.fleet = fleet
+        self.session = session
+        self.stop = stop
+        self.log = log
+        self.F = run.fleet
+        self.ids = fleet.graph.ids
+        self.router = Router(topology=fleet.topology, link=IdealLink())
+        self.accounts = Accounts()
+        kw = {
+            "congestion_control": zenoh.CongestionControl.BLOCK,
+            "reliability": zenoh.Reliability.RELIABLE,
+        }
+        self._pub_event = session.declare_publisher(key_net_event(self.F), **kw)
+        self._pub_topology = session.declare_publisher(key_topology(self.F), **kw)
+        self._pub_status = session.declare_publisher(key_status(self.F), **kw)
+        self._pub_reject = session.declare_publisher(key_reject(self.F), **kw)
+        self._inbox = {i: session.declare_publisher(key_inbox(self.F, i), **kw) for i in self.ids}
+        self.liveness = Liveness(self.F)
+        self._live_sub = session.liveliness().declare_subscriber(
+            f"cpf/{self.F}/alive/**", self.liveness.on_sample, history=True
+        )
+        # Telemetry/transmission sequence accounting (for the end-of-run status).
+        self._rx: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self._sub_vehicle = session.declare_subscriber(
+            f"cpf/{self.F}/vehicle/*/*", self._on_vehicle_sample
+        )
+        self._status_q = session.declare_queryable(
+            f"cpf/{self.F}/control/status", self._on_status_query
+        )
+        self.t = fleet.scenario.time.t0
+        self.grants = 0
+        self.token = session.liveliness().declare_token(key_alive(self.F, "shim", 0))
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_vehicle_sample(self, sample: Any) -> None:
+        key = str(sample.key_expr)
+        if key.endswith("/inbox"):
+            return
+        self._rx.put((key, sample.payload.to_bytes()))
+
+    def _on_status_query(self, query: Any) -> None:
+        status = self.status("running")
+        query.reply(query.key_expr, dumps(status))
+
+    def status(self, state: str) -> dict[str, Any]:
+        return {
+            "v": SCHEMA_VERSION,
+            "state": state,
+            "t": self.t,
+            "mode": self.run.mode.value,
+            "fleet": self.F,
+            "grants": self.grants,
+            "delivered": self.router.delivered,
+            "dropped": self.router.dropped,
+            "alive": sorted(self.liveness.alive),
+            "rejected": dict(self.accounts.rejected),
+        }
+
+    # ------------------------------------------------------------------ validation
+    def reject(self, key: str, reason: str, detail: str) -> None:
+        self.accounts.rejected[reason] = self.accounts.rejected.get(reason, 0) + 1
+        self.log(f"shim: rejected message on {key} ({reason}): {detail}")
+        self._pub_reject.put(dumps({"v": SCHEMA_VERSION, "t": self.t, "key": key,
+                                    "reason": reason, "detail": detail}))
+
+    def drain_vehicle_samples(
+        self, first: tuple[str, bytes] | None = None
+    ) -> list[Transmission]:
+        """Validate what vehicles published; return the chi transmissions in arrival order."""
+        txs: list[Transmission] = []
+        while True:
+            if first is not None:
+                key, raw = first
+                first = None
+            else:
+                try:
+                    key, raw = self._rx.get_nowait()
+                except queue.Empty:
+                    return txs
+            try:
+                obj = loads(raw)
+                vid = vehicle_id_from_key(key)
+                if obj.get("id") != vid:
+                    raise MessageError("sender", f"id {obj.get('id')!r} on the key of {vid}")
+                seq = obj.get("seq")
+                if not isinstance(seq, int) or isinstance(seq, bool):
+                    raise MessageError("type", "field 'seq' is not an integer")
+                self.accounts.tracker.check(key, seq)
+                self.accounts.seen(key, seq)
+                if key.endswith("/chi"):
+                    txs.append(transmission_from_wire(obj, key_id=vid))
+            except MessageError as exc:
+                self.reject(key, exc.reason, exc.detail)
+
+    # ------------------------------------------------------------------ common
+    def expected_roles(self) -> set[str]:
+        keys = {key_alive(self.F, "vehicle", i) for i in self.ids}
+        keys.add(key_alive(self.F, "logger", 0))
+        return keys
+
+    def wait_for_fleet(self) -> None:
+        want = self.expected_roles()
+        self.log(f"shim: waiting for {len(want)} processes to come alive")
+        if not self.liveness.wait(lambda alive: want <= alive, READY_TIMEOUT_S, self.stop):
+            missing = sorted(want - self.liveness.alive)
+            raise ShimError(f"not alive after {READY_TIMEOUT_S:g} s: {', '.join(missing)}")
+        self.log("shim: every process is alive")
+
+    def publish_route(self, tx: Transmission) -> list[tuple[int, Delivery]]:
+        out: list[tuple[int, Delivery]] = []
+        for dst, dl, ev in self.router.route(tx):
+            self._pub_event.put(dumps(net_event_to_wire(ev)))
+            if dl is not None:
+                out.append((dst, dl))
+        return out
+
+    def final_chi_seq(self, vid: int) -> int:
+        """Sequence number of vehicle ``vid``'s last transmission at or before t_end."""
+        c = self.fleet.configs[vid]
+        return math.floor((self.fleet.t_end - c.t0 - c.tx_offset) / c.h + 1e-9)
+
+    def finish(self) -> None:
+        """Wait for the vehicles to leave, announce the end, wait for the logger."""
+        vehicles = {key_alive(self.F, "vehicle", i) for i in self.ids}
+        self.liveness.wait(lambda alive: not (vehicles & alive), GRANT_TIMEOUT_S, self.stop)
+        # Tokens and samples reach us through different callback threads: make sure the
+        # last transmissions are in before closing the books (bounded).
+        want = {f"cpf/{self.F}/vehicle/{i}/chi": self.final_chi_seq(i) for i in self.ids}
+        deadline = time.monotonic() + 5.0
+        while True:
+            for tx in self.drain_vehicle_samples():
+                self.publish_route(tx)
+            if all(self.accounts.last.get(k, -1) >= v for k, v in want.items()):
+                break
+            if time.monotonic() > deadline:
+                short = [k for k, v in want.items() if self.accounts.last.get(k, -1) < v]
+                self.log(f"shim: final transmissions missing from {', '.join(short)}")
+                break
+            try:
+                item = self._rx.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            for tx in self.drain_vehicle_samples(item):
+                self.publish_route(tx)
+        expected = dict(self.accounts.last)
+        expected[key_net_event(self.F)] = self.router.event_seq - 1
+        status = self.status("ended")
+        status["expected"] = expected
+        self._pub_status.put(dumps(status))
+        self.log(f"shim: run ended at t = {self.t:.3f} s; waiting for the logger to finish")
+        logger = key_alive(self.F, "logger", 0)
+        if not self.liveness.wait(lambda alive: logger not in alive, LOGGER_EXIT_TIMEOUT_S,
+                                  self.stop):
+            raise ShimError(f"logger did not finish within {LOGGER_EXIT_TIMEOUT_S:g} s")
+
+    # ------------------------------------------------------------------ lockstep
+    def run_lockstep(self) -> None:
+        t_end = self.fleet.t_end
+        pending: dict[int, list[Delivery]] = {i: [] for i in self.ids}
+        next_send = {i: self.fleet.configs[i].t0 + self.fleet.configs[i].tx_offset
+                     for i in self.ids}
+        self._pub_topology.put(dumps(topology_to_wire(self.router.topology)))
+        n = 0
+        while True:
+            if self.stop.is_set():
+                raise StopRequested()
+            T = grant_times(next_send.values(), t_end)
+            final = T >= t_end - TIME_TOL
+            handlers = {}
+            for i in self.ids:
+                grant = {
+                    "v": SCHEMA_VERSION, "kind": "grant", "n": n, "T": T, "final": final,
+                    "deliveries": [delivery_to_wire(d) for d in pending[i]],
+                }
+                pending[i] = []
+                handlers[i] = self.session.get(
+                    key_inbox(self.F, i), payload=dumps(grant), timeout=GRANT_TIMEOUT_S
+                )
+            txs: list[Transmission] = []
+            for i in self.ids:
+                ack = self._one_ack(i, handlers[i], n)
+                next_send[i] = float(ack["next_send"])
+                for leaf, field_name in (("state", "state_seq"), ("chi", "chi_seq")):
+                    seq = ack.get(field_name)
+                    if isinstance(seq, int) and not isinstance(seq, bool) and seq >= 0:
+                        self.accounts.seen(f"cpf/{self.F}/vehicle/{i}/{leaf}", seq)
+                for raw in ack["transmissions"]:
+                    txs.append(transmission_from_wire(raw, key_id=i))
+            for tx in txs:
+                for dst, dl in self.publish_route(tx):
+                    pending[dst].append(dl)
+            self.t = T
+            self.grants += 1
+            self.drain_vehicle_samples()
+            n += 1
+            if final:
+                return
+
+    def _one_ack(self, vid: int, handler: Any, n: int) -> dict[str, Any]:
+        replies = list(handler)
+        oks = [r.ok for r in replies if r.ok is not None]
+        if not oks:
+            errs = [r.err.payload.to_bytes().decode(errors="replace") for r in replies
+                    if r.err is not None]
+            why = f"error reply {errs[0]}" if errs else "no reply (process gone or timed out)"
+            raise ShimError(f"vehicle {vid} did not acknowledge grant {n}: {why}")
+        try:
+            ack = loads(oks[0].payload.to_bytes())
+            if ack.get("kind") != "ack" or ack.get("n") != n or ack.get("id") != vid:
+                raise MessageError("type", f"not the ack of grant {n} from {vid}: {ack!r:.200}")
+            if not isinstance(ack.get("transmissions"), list):
+                raise MessageError("type", "ack field 'transmissions' is not a list")
+            ns = ack.get("next_send")
+            if isinstance(ns, bool) or not isinstance(ns, int | float):
+                raise MessageError("type", "ack field 'next_send' is not a number")
+        except MessageError as exc:
+            raise ShimError(f"vehicle {vid}: bad acknowledgement: {exc}") from None
+        return ack
+
+    # ------------------------------------------------------------------ realtime
+    def run_realtime(self) -> None:
+        t0 = self.fleet.scenario.time.t0
+        t_end = None if self.run.forever else self.fleet.t_end
+        speed = self.run.speed
+        self._pub_topology.put(dumps(topology_to_wire(self.router.topology)))
+        wall0 = time.time()
+        start = dumps({"v": SCHEMA_VERSION, "kind": "start", "wall0": wall0, "t0": t0,
+                       "speed": speed})
+        for i in self.ids:
+            self._inbox[i].put(start)
+        timers: list[tuple[float, int, int, Delivery]] = []
+        order = 0
+        vehicles = {key_alive(self.F, "vehicle", i) for i in self.ids}
+        first: tuple[str, bytes] | None = None
+        while True:
+            if self.stop.is_set():
+                raise StopRequested()
+            for tx in self.drain_vehicle_samples(first):
+                for dst, dl in self.publish_route(tx):
+                    order += 1
+                    heapq.heappush(timers, (dl.t_deliver, order, dst, dl))
+            now_sim = t0 + (time.time() - wall0) * speed
+            self.t = now_sim
+            while timers and timers[0][0] <= now_sim + TIME_TOL:
+                _, _, dst, dl = heapq.heappop(timers)
+                self._inbox[dst].put(dumps(delivery_to_wire(dl)))
+            if t_end is not None and now_sim >= t_end and not (vehicles & self.liveness.alive):
+                return
+            # Block until a vehicle publishes or the next delivery timer is due (or a
+            # short poll, to notice SIGTERM and the vehicles' departure).
+            wait = 0.1 if not timers else max(0.0, (timers[0][0] - now_sim) / speed)
+            try:
+                first = self._rx.get(timeout=min(wait, 0.1))
+            except queue.Empty:
+                first = None
+
+    def close(self) -> None:
+        self.token.undeclare()
+
+
+def write_shared_gains(run: RunInfo, fleet: Fleet) -> None:
+    p = run.path / GAINS_FILE
+    tmp = p.with_suffix(".tmp")
+    tmp.write_text(json.dumps(fleet.gains.to_json(), sort_keys=True))
+    tmp.replace(p)
+
+
+def router_config_for_run(run: RunInfo, vehicle_ids: tuple[int, ...]) -> Any:
+    """The router of a run: loopback port, the run's credentials, the fleet ACL.
+
+    Vehicles additionally answer the lockstep grants: a queryable on their own inbox
+    (ingress declare_queryable and reply, egress query on that key only).
+    """
+    from network.zenoh_config import AclFlow, AclMessage, AclRule, fleet_acl, router_config
+
+    extra = []
+    for i in vehicle_ids:
+        u = user_name(Role.VEHICLE, i)
+        inbox = (key_inbox(run.fleet, i),)
+        extra += [
+            AclRule(u, (AclMessage.DECLARE_QUERYABLE, AclMessage.REPLY), inbox,
+                    (AclFlow.INGRESS,)),
+            AclRule(u, (AclMessage.QUERY,), inbox, (AclFlow.EGRESS,)),
+        ]
+    acl = fleet_acl(run.fleet, vehicle_ids, extra_rules=extra)
+    return router_config(run.router_port, credentials_file=run.credentials_file, acl=acl)
+
+
+def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
+    import zenoh
+
+    say = log or (lambda s: print(s, file=sys.stderr, flush=True))
+    run = RunInfo.load(run_dir)
+    fleet = build_fleet(load_scenario(run.scenario_path))
+    write_shared_gains(run, fleet)
+    stop = threading.Event()
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    cfg = router_config_for_run(run, fleet.graph.ids)
+    with zenoh.open(cfg) as session:
+        shim = Shim(run, fleet, session, stop, say)
+        say(f"shim: router listening on {run.router_endpoint}, fleet {run.fleet}, "
+            f"mode {run.mode.value}")
+        try:
+            shim.wait_for_fleet()
+            t_wall = time.perf_counter()
+            if run.mode is Mode.LOCKSTEP:
+                shim.run_lockstep()
+            else:
+                shim.run_realtime()
+            say(f"shim: {shim.grants} grants, {shim.router.delivered} delivered, "
+                f"{shim.router.dropped} dropped in {time.perf_counter() - t_wall:.2f} s wall")
+            shim.finish()
+        except StopRequested:
+            say(f"shim: stop requested at t = {shim.t:.3f} s")
+        except ShimError as exc:
+            say(f"shim: error: {exc}")
+            return 1
+        finally:
+            shim.close()
+    return 0
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m network.shim",
+        description="The network shim of a fleet run (started by 'cpf run'/'cpf up').",
+    )
+    p.add_argument("--run-dir", required=True, type=Path, help="the run directory")
+    args = p.parse_args(argv)
+    try:
+        return main(args.run_dir)
+    except CpfError as exc:
+        print(f"shim: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())
