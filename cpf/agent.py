@@ -379,17 +379,39 @@ class AgentCore:
         sample = plant.path.eval(gamma)
         g = plant.gains
         tau, _, _ = pf_control(plant.model, g.K1, g.K2, eta, nu, sample, v_d, v_d_dot)
-        eta_dot, nu_dot = plant_derivative(plant.model, eta, nu, tau)
-        return (*eta_dot, *nu_dot, chi_dot)
+        (e0, e1, e2), (n0, n1, n2) = plant_derivative(plant.model, eta, nu, tau)
+        return (e0, e1, e2, n0, n1, n2, chi_dot)
 
     def _rk4(self, t: float, x: tuple[float, ...], h: float) -> tuple[float, ...]:
+        """One classical RK4 step of size h (s) from (t, x)."""
         f = self._deriv
-        k1 = f(t, x)
         h2 = 0.5 * h
+        h6 = h / 6.0
+        if len(x) == 7:  # plant + chi, unrolled (hot path)
+            x0, x1, x2, x3, x4, x5, x6 = x
+            a0, a1, a2, a3, a4, a5, a6 = f(t, x)
+            b0, b1, b2, b3, b4, b5, b6 = f(t + h2, (
+                x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2, x3 + h2 * a3, x4 + h2 * a4,
+                x5 + h2 * a5, x6 + h2 * a6))
+            c0, c1, c2, c3, c4, c5, c6 = f(t + h2, (
+                x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2, x3 + h2 * b3, x4 + h2 * b4,
+                x5 + h2 * b5, x6 + h2 * b6))
+            d0, d1, d2, d3, d4, d5, d6 = f(t + h, (
+                x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, x4 + h * c4,
+                x5 + h * c5, x6 + h * c6))
+            return (
+                x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0),
+                x1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1),
+                x2 + h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2),
+                x3 + h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3),
+                x4 + h6 * (a4 + 2.0 * b4 + 2.0 * c4 + d4),
+                x5 + h6 * (a5 + 2.0 * b5 + 2.0 * c5 + d5),
+                x6 + h6 * (a6 + 2.0 * b6 + 2.0 * c6 + d6),
+            )
+        k1 = f(t, x)
         k2 = f(t + h2, tuple(a + h2 * b for a, b in zip(x, k1, strict=True)))
         k3 = f(t + h2, tuple(a + h2 * b for a, b in zip(x, k2, strict=True)))
         k4 = f(t + h, tuple(a + h * b for a, b in zip(x, k3, strict=True)))
-        h6 = h / 6.0
         return tuple(
             a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
             for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)
