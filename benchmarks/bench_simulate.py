@@ -19,10 +19,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.scenarios import line_fleet_toml  # noqa: E402
-from cpf.commands import Summary, simulate  # noqa: E402
-from cpf.fleet import build_fleet  # noqa: E402
-from cpf.scenario import load_scenario, parse_scenario  # noqa: E402
+from benchmarks.scenarios import line_fleet_toml
+from cpf.commands import Summary, simulate
+from cpf.fleet import build_fleet
+from cpf.scenario import load_scenario, parse_scenario
 
 TARGET = 1500.0
 
