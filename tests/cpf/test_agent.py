@@ -1,0 +1,139 @@
+"""AgentCore event semantics, against closed forms of the coordination law (6)-(8)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from numpy.testing import assert_allclose
+
+from cpf.agent import (
+    AgentConfig,
+    AgentCore,
+    Compensation,
+    Delivery,
+    Telemetry,
+    TopologySwitch,
+    Transmission,
+)
+from cpf.errors import CausalityError, CpfError
+from cpf.formation import FormationComponent
+
+FLAT = FormationComponent(initial=0.0, starts=(), durations=(), targets=())
+
+
+def _virtual(vid: int = 1, neighbors: tuple[int, ...] = (), kc: float = 0.0,
+             comp: Compensation = Compensation.NONE, xi0: float = 0.0) -> AgentCore:
+    return AgentCore(AgentConfig(
+        vehicle_id=vid, t0=0.0, dt=0.05, h=10.0, v_L=1.0, kc=kc, neighbors=neighbors,
+        formation=FLAT, telemetry_period=1.0, plant=None, xi0=xi0, compensation=comp,
+    ))
+
+
+def test_leader_without_neighbours_moves_at_v_L() -> None:
+    a = _virtual(xi0=2.0)
+    outs = a.advance(25.0)
+    tms = [o for o in outs if isinstance(o, Telemetry)]
+    txs = [o for o in outs if isinstance(o, Transmission)]
+    assert [tx.t for tx in txs] == [0.0, 10.0, 20.0]
+    assert [tx.seq for tx in txs] == [0, 1, 2]
+    for tm in tms:  # chi_dot = v_L exactly; RK4 integrates a constant exactly (rounding only)
+        assert_allclose(tm.chi, 2.0 + tm.t, atol=1e-12)
+    assert len(tms) == 26  # samples at 0..25 s, update instants coincide with samples
+    assert sum(tm.update for tm in tms) == 3
+
+
+def test_follower_closed_form_after_reset() -> None:
+    """One neighbour reset to c at t0: chi_hat = c + t, so
+    e = chi - chi_hat obeys e' = -k e: chi(t) = c + t + (chi0 - c) exp(-k t)."""
+    k = 0.07
+    a = _virtual(vid=2, neighbors=(1,), kc=k, xi0=5.0)
+    a.advance(0.0)
+    a.queue(Delivery(t_deliver=0.0, src=1, chi=1.0, t_send=0.0, seq=0))
+    outs = a.advance(9.0)
+    for tm in (o for o in outs if isinstance(o, Telemetry)):
+        # RK4 global error ~ (k dt)^4 k t ~ 1e-12: atol 1e-10
+        assert_allclose(tm.chi, 1.0 + tm.t + 4.0 * math.exp(-k * tm.t), atol=1e-10)
+        assert_allclose(dict(tm.chi_hat)[1], 1.0 + tm.t, atol=1e-12)
+
+
+def test_resets_at_one_instant_do_not_depend_on_arrival_order() -> None:
+    def run(order: list[int]) -> list[Telemetry]:
+        a = _virtual(vid=3, neighbors=(1, 2), kc=0.05, xi0=1.0)
+        a.advance(10.0)
+        dl = {1: Delivery(10.0, 1, 4.0, 10.0, 1), 2: Delivery(10.0, 2, -3.0, 10.0, 1)}
+        for j in order:
+            a.queue(dl[j])
+        return [o for o in a.advance(20.0) if isinstance(o, Telemetry)]
+
+    assert run([1, 2]) == run([2, 1])
+
+
+def test_delay_compensation_is_the_predictor_model() -> None:
+    """chi_hat_j = chi_j(t_send) + v_L (t_now - t_send) with compensation; plain reset otherwise."""
+    for comp, expected in ((Compensation.DELAY, 3.0 + 0.5), (Compensation.NONE, 3.0)):
+        a = _virtual(vid=2, neighbors=(1,), kc=0.05, comp=comp)
+        a.advance(0.0)
+        a.queue(Delivery(t_deliver=10.5, src=1, chi=3.0, t_send=10.0, seq=1))
+        outs = a.advance(12.0)
+        tm = next(o for o in outs if isinstance(o, Telemetry) and o.t == 11.0)
+        assert_allclose(dict(tm.chi_hat)[1], expected + 0.5, atol=1e-12)  # + v_L * 0.5 s
+
+
+def test_late_application_extrapolates_with_the_model() -> None:
+    """A delivery for t = 10 applied at 10.3 (realtime transport) holds the same predictor
+    value from then on as one applied on time."""
+    on_time = _virtual(vid=2, neighbors=(1,))
+    late = _virtual(vid=2, neighbors=(1,))
+    for a in (on_time, late):
+        a.advance(10.0)
+    d = Delivery(t_deliver=10.0, src=1, chi=7.0, t_send=10.0, seq=1)
+    on_time.queue(d)
+    late.advance(10.3)
+    late.queue(d, at=late.t)
+    for a in (on_time, late):
+        a.advance(11.0)
+        assert_allclose(a.chi_hat(11.0)[1], 8.0, atol=1e-12)
+
+
+def test_causality_and_unknown_senders() -> None:
+    a = _virtual(vid=2, neighbors=(1,))
+    a.advance(5.0)
+    with pytest.raises(CausalityError):
+        a.queue(Delivery(t_deliver=1.0, src=1, chi=0.0, t_send=1.0, seq=0))
+    a.queue(Delivery(t_deliver=6.0, src=9, chi=0.0, t_send=6.0, seq=0))  # not a neighbour
+    a.advance(7.0)
+    assert a.rejected_events == 2
+
+
+def test_topology_switch_changes_neighbours_at_its_instant() -> None:
+    a = _virtual(vid=2, neighbors=(1,), kc=0.05)
+    a.advance(0.0)
+    a.queue(TopologySwitch(t_effective=20.0, version=2, neighbors=(1, 3), kc=0.025))
+    outs = a.advance(30.0)
+    before = next(o for o in outs if isinstance(o, Telemetry) and o.t == 20.0)
+    after = next(o for o in outs if isinstance(o, Telemetry) and o.t == 21.0)
+    assert before.topology_version == 0 and [j for j, _ in before.chi_hat] == [1]
+    assert after.topology_version == 2 and [j for j, _ in after.chi_hat] == [1, 3]
+
+
+def test_grant_boundaries_off_the_grid_do_not_split_steps() -> None:
+    ref = _virtual(vid=2, neighbors=(1,), kc=0.3, xi0=3.0)
+    sliced = _virtual(vid=2, neighbors=(1,), kc=0.3, xi0=3.0)
+    for a in (ref, sliced):
+        a.advance(0.0)
+        a.queue(Delivery(0.0, 1, 0.0, 0.0, 0))
+    ref_out = ref.advance(9.0)
+    sliced_out = []
+    for T in (0.013, 0.5071, 3.3333, 7.77, 9.0):
+        sliced_out += sliced.advance(T)
+    assert ref_out == sliced_out
+
+
+def test_bad_config_refused() -> None:
+    with pytest.raises(CpfError, match="own neighbour"):
+        _virtual(vid=1, neighbors=(1,))
+    with pytest.raises(CpfError, match="tx_offset"):
+        AgentCore(AgentConfig(vehicle_id=1, t0=0.0, dt=0.05, h=10.0, v_L=1.0, kc=0.0,
+                              neighbors=(), formation=FLAT, telemetry_period=1.0, plant=None,
+                              tx_offset=10.0))
