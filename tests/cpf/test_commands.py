@@ -15,7 +15,9 @@ from cpf.trace import read_attachments, read_metadata
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_simulate_writes_trace_and_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_simulate_writes_trace_and_summary(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "leader.mcap"
     rc = main(["simulate", str(ROOT / "scenarios" / "leader6.toml"), "--out", str(out), "-q"])
     assert rc == 0
