@@ -232,7 +232,7 @@ def add_simulate_parser(sub: Any) -> None:
 
 def add_extra_parsers(sub: Any) -> None:
     """Subcommands implemented outside the core (fleet, analysis), if installed."""
-    for modname in ("agents.cli", "network.cli", "cpf.analysis.cli"):
+    for modname in ("deploy.cli", "cpf.analysis.cli"):
         try:
             mod = __import__(modname, fromlist=["add_parsers"])
         except ModuleNotFoundError as exc:

@@ -14,6 +14,7 @@ of steps executed in order:
 * ``["live_get", key]``     ``liveliness().get``; record the alive tokens
 * ``["wait_token", key]``   wait (bounded) until a token matching key is alive
 * ``["wait_marker"]``       wait (bounded) for the marker sample
+* ``["wait_line"]``         block until the test writes a line on stdin
 * ``["hold"]``              block until stdin is closed by the test
 
 At the end (or at the first failure) one JSON report is printed on stdout:
@@ -114,6 +115,8 @@ def main(argv: list[str]) -> int:
                 report["tokens"][step[1]] = wait_for_liveliness(session, step[1], timeout=WAIT_S)
             elif op == "wait_marker":
                 report["marker"] = marker.wait(WAIT_S)
+            elif op == "wait_line":
+                sys.stdin.readline()
             elif op == "hold":
                 sys.stdin.read()
             else:

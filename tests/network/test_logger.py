@@ -41,11 +41,27 @@ WALL = 1_700_000_000_000_000_000  # ns, an arbitrary wall receive time
 
 def tm(vid: int, seq: int, t: float) -> bytes:
     """A telemetry sample of vehicle ``vid`` as the agent puts it on the wire."""
-    return dumps(telemetry_to_wire(Telemetry(
-        vehicle_id=vid, seq=seq, t=t, update=False, xi=0.5 * t, chi=0.5 * t, phi=0.0,
-        phi_dot=0.0, chi_hat=((2, 0.25),), topology_version=1, eta=(1.0, 2.0, 0.1),
-        nu=(0.5, 0.0, 0.0), tau=(0.0, 0.0, 0.0), gamma=1.0, pf_error=0.2,
-    )))
+    return dumps(
+        telemetry_to_wire(
+            Telemetry(
+                vehicle_id=vid,
+                seq=seq,
+                t=t,
+                update=False,
+                xi=0.5 * t,
+                chi=0.5 * t,
+                phi=0.0,
+                phi_dot=0.0,
+                chi_hat=((2, 0.25),),
+                topology_version=1,
+                eta=(1.0, 2.0, 0.1),
+                nu=(0.5, 0.0, 0.0),
+                tau=(0.0, 0.0, 0.0),
+                gamma=1.0,
+                pf_error=0.2,
+            )
+        )
+    )
 
 
 def tx(vid: int, seq: int, t: float) -> bytes:
@@ -97,9 +113,11 @@ def rejects(path: Path) -> list[dict]:
         (key_chi(F, 1), b'{"v": 1, "id": 1, "seq": 0, "t": 0.0, "chi": -Infinity}', "nonfinite"),
         (key_chi(F, 1), b'{"v": 1, "id": 1, "seq": 0, "t": 0.0, "chi": 1e999}', "nonfinite"),
         # non-finite deep inside an unsequenced message is rejected too
-        (f"cpf/{F}/net/status", b'{"v": 1, "state": "running", "x": [1, {"y": NaN}]}',
-         "nonfinite"),
+        (f"cpf/{F}/net/status", b'{"v": 1, "state": "running", "x": [1, {"y": NaN}]}', "nonfinite"),
         (key_chi(F, 1), b'{"v": 1, "id": 1, "seq": "3", "t": 0.0, "chi": 0.0}', "type"),
+        # t beyond a uint64 of ns (~584 years)
+        (key_chi(F, 1), b'{"v": 1, "id": 1, "seq": 0, "t": 2e10, "chi": 0.0}', "type"),
+        (key_status(F), b'{"v": 1, "state": "running", "t": 1e300}', "type"),
         (key_net_event(F), b'{"v": 1, "seq": 0, "src": 1}', "missing"),
         (key_status(F), b'{"v": 1, "state": "ended", "t": 1.0, "expected": [1]}', "type"),
         (key_status(F), b'{"v": 1, "state": "ended", "t": 1.0, "expected": {"k": 1.5}}', "type"),
@@ -107,8 +125,9 @@ def rejects(path: Path) -> list[dict]:
         (f"cpf/{F}/vehicle/x/chi", tx(1, 0, 0.0), "sender"),
     ],
 )
-def test_bad_messages_are_rejected_with_reason(key: str, payload: bytes, reason: str,
-                                               tmp_path: Path) -> None:
+def test_bad_messages_are_rejected_with_reason(
+    key: str, payload: bytes, reason: str, tmp_path: Path
+) -> None:
     sink = new_sink(tmp_path / "t.mcap")
     assert sink.feed(key, payload, WALL) == reason
     sink.close(EndReason.SIGNAL)
@@ -124,15 +143,28 @@ def test_bad_messages_are_rejected_with_reason(key: str, payload: bytes, reason:
 
 
 def test_valid_messages_of_every_kind_pass(tmp_path: Path) -> None:
-    ev = net_event_to_wire(NetEvent(seq=0, src=1, dst=2, tx_seq=0, t_send=10.0,
-                                    outcome=Outcome.DROPPED, reason="loss"))
+    ev = net_event_to_wire(
+        NetEvent(seq=0, src=1, dst=2, tx_seq=0, t_send=10.0, outcome=Outcome.DROPPED, reason="loss")
+    )
     cases = [
         (key_state(F, 1), tm(1, 0, 0.0), 0),
         (key_chi(F, 2), tx(2, 4, 10.0), 4),
         (key_net_event(F), dumps(ev), 0),
-        (f"cpf/{F}/vehicle/2/inbox",
-         dumps({"v": 1, "kind": "delivery", "t_deliver": 10.0, "src": 1, "chi": 0.5,
-                "t_send": 10.0, "seq": 3}), None),
+        (
+            f"cpf/{F}/vehicle/2/inbox",
+            dumps(
+                {
+                    "v": 1,
+                    "kind": "delivery",
+                    "t_deliver": 10.0,
+                    "src": 1,
+                    "chi": 0.5,
+                    "t_send": 10.0,
+                    "seq": 3,
+                }
+            ),
+            None,
+        ),
         (f"cpf/{F}/vehicle/2/inbox", dumps({"v": 1, "kind": "start", "wall0": 1.5}), None),
         (key_status(F), status_ended(20.0, {key_state(F, 1): 0}), None),
     ]
@@ -142,8 +174,17 @@ def test_valid_messages_of_every_kind_pass(tmp_path: Path) -> None:
 
 
 def test_inbox_delivery_is_type_checked(tmp_path: Path) -> None:
-    bad = dumps({"v": 1, "kind": "delivery", "t_deliver": "soon", "src": 1, "chi": 0.5,
-                 "t_send": 10.0, "seq": 3})
+    bad = dumps(
+        {
+            "v": 1,
+            "kind": "delivery",
+            "t_deliver": "soon",
+            "src": 1,
+            "chi": 0.5,
+            "t_send": 10.0,
+            "seq": 3,
+        }
+    )
     sink = new_sink(tmp_path / "t.mcap")
     assert sink.feed(f"cpf/{F}/vehicle/2/inbox", bad, WALL) == "type"
     sink.close(EndReason.SIGNAL)
@@ -187,9 +228,20 @@ def test_rejected_message_does_not_advance_the_sequence(tmp_path: Path) -> None:
 
 def test_topology_is_sequenced_by_version(tmp_path: Path) -> None:
     def top(version: int) -> bytes:
-        return dumps({"v": 1, "version": version, "t": 0.0, "t_effective": 0.0, "ids": [1, 2],
-                      "edges": [[1, 2]], "h": 10.0, "kc": 0.5, "Kc": [0.0, 0.05],
-                      "rho": 0.5})
+        return dumps(
+            {
+                "v": 1,
+                "version": version,
+                "t": 0.0,
+                "t_effective": 0.0,
+                "ids": [1, 2],
+                "edges": [[1, 2]],
+                "h": 10.0,
+                "kc": 0.5,
+                "Kc": [0.0, 0.05],
+                "rho": 0.5,
+            }
+        )
 
     sink = new_sink(tmp_path / "t.mcap")
     k = f"cpf/{F}/topology"
@@ -211,8 +263,12 @@ def test_log_time_is_t_and_publish_time_is_wall(tmp_path: Path) -> None:
     sink.close(EndReason.SIGNAL)
     got = sorted((m.publish_time_ns, m.log_time_ns) for m in messages(path))
     # before any valid t the log time is 0
-    assert got == [(5, 0), (WALL, 12_250_000_000), (WALL + 1, 12_250_000_000),
-                   (WALL + 2, 12_250_000_000)]
+    assert got == [
+        (5, 0),
+        (WALL, 12_250_000_000),
+        (WALL + 1, 12_250_000_000),
+        (WALL + 2, 12_250_000_000),
+    ]
 
 
 def test_simulator_trace_passes_unchanged(paper_trace: Path, tmp_path: Path) -> None:
@@ -245,7 +301,11 @@ def test_metadata_and_attachment_written_once(tmp_path: Path) -> None:
     assert meta["cpf.run"] == run_meta
     lg = meta["cpf.logger"]
     assert (lg["received"], lg["written"], lg["rejected_total"], lg["end"]) == (
-        "2", "1", "1", "ended")
+        "2",
+        "1",
+        "1",
+        "ended",
+    )
     assert json.loads(lg["rejected"]) == {"nonfinite": 1}
     assert json.loads(meta["cpf.sequence"][key_state(F, 1)])["last_seq"] == 0
     assert read_attachments(path) == {"scenario.toml": b"schema = 1\n"}
@@ -295,10 +355,14 @@ def test_pump_ends_when_every_expected_seq_arrived(tmp_path: Path) -> None:
     ks, kc = key_state(F, 1), key_chi(F, 1)
     expected = {ks: 2, kc: 0, key_net_event(F): -1}  # -1: nothing was sent there
     # the status overtakes the vehicle's last messages (different routes through the router)
-    for item in [(ks, tm(1, 0, 0.0)), (ks, tm(1, 1, 1.0)),
-                 (key_status(F), status_ended(2.0, expected)),
-                 (kc, tx(1, 0, 0.0)), (ks, tm(1, 2, 2.0)),
-                 (ks, tm(1, 3, 3.0))]:
+    for item in [
+        (ks, tm(1, 0, 0.0)),
+        (ks, tm(1, 1, 1.0)),
+        (key_status(F), status_ended(2.0, expected)),
+        (kc, tx(1, 0, 0.0)),
+        (ks, tm(1, 2, 2.0)),
+        (ks, tm(1, 3, 3.0)),
+    ]:
         rx.put((item[0], item[1], WALL))
     end = pump(sink, rx, threading.Event(), end_wait=60.0, poll=0.01)
     assert end is EndReason.ENDED
@@ -334,3 +398,71 @@ def test_pump_stops_on_signal_flag(tmp_path: Path) -> None:
     stop.set()
     assert pump(sink, queue.Queue(), stop, poll=0.01) is EndReason.SIGNAL
     sink.close(EndReason.SIGNAL)
+
+
+def test_mutated_messages_never_crash_the_sink(tmp_path: Path) -> None:
+    """Every field of every kind replaced by values of the wrong type: rejected or written,
+    never an exception (the logger must survive any payload)."""
+    import numpy as np
+
+    ev = net_event_to_wire(
+        NetEvent(
+            seq=0,
+            src=1,
+            dst=2,
+            tx_seq=0,
+            t_send=10.0,
+            outcome=Outcome.DELIVERED,
+            t_deliver=10.0,
+            delay=0.0,
+        )
+    )
+    top = {
+        "v": 1,
+        "version": 1,
+        "t": 0.0,
+        "t_effective": 0.0,
+        "ids": [1, 2],
+        "edges": [[1, 2]],
+        "h": 10.0,
+        "kc": 0.5,
+        "Kc": [0.0, 0.05],
+        "rho": 0.5,
+    }
+    inbox = {
+        "v": 1,
+        "kind": "delivery",
+        "t_deliver": 10.0,
+        "src": 1,
+        "chi": 0.5,
+        "t_send": 10.0,
+        "seq": 3,
+    }
+    base = [
+        (key_state(F, 1), json.loads(tm(1, 0, 0.0))),
+        (key_chi(F, 1), json.loads(tx(1, 0, 0.0))),
+        (key_net_event(F), ev),
+        (f"cpf/{F}/topology", top),
+        (f"cpf/{F}/vehicle/1/inbox", inbox),
+        (key_status(F), json.loads(status_ended(1.0, {key_state(F, 1): 0}))),
+    ]
+    odd = [None, True, -1, 2**70, 1e308, "x", [], {}, [None], {"a": []}, [[1, "2"]]]
+    rng = np.random.default_rng(7)
+    sink = new_sink(tmp_path / "t.mcap")
+    n = 0
+    for key, obj in base:
+        for field in obj:
+            for val in odd:
+                bad = dict(obj)
+                bad[field] = val
+                sink.feed(key, json.dumps(bad).encode(), WALL)
+                n += 1
+        raw = json.dumps(obj).encode()
+        for _ in range(50):  # random byte flips
+            b = bytearray(raw)
+            b[int(rng.integers(len(b)))] = int(rng.integers(256))
+            sink.feed(key, bytes(b), WALL)
+            n += 1
+    sink.close(EndReason.SIGNAL)
+    assert sink.received == n and sink.written + sink.rejected_total == n
+    assert sink.rejected_total > 0

@@ -62,7 +62,9 @@ def test_client_config_is_loopback_client_without_scouting() -> None:
     assert d["mode"] == "client"
     assert d["connect"]["endpoints"] == ["tcp/127.0.0.1:7447"]
     assert d["listen"]["endpoints"] == []
-    assert d["scouting"] == {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+    assert d["scouting"] == {
+        "delay": 0, "multicast": {"enabled": False}, "gossip": {"enabled": False}
+    }
     assert d["transport"]["auth"]["usrpwd"] == {"user": "vehicle-1", "password": "pw"}
     assert "auth" not in client_config_dict(7447, user=None, password=None)["transport"]
 
@@ -171,7 +173,7 @@ class Router:
 @pytest.fixture(params=[True, False], ids=["acl", "no-acl"])
 def router(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Router]:
     """The shim's router: ephemeral port, usrpwd, fleet ACL (or none)."""
-    creds = generate_credentials([vehicle_user(1), vehicle_user(2), "operator"])
+    creds = generate_credentials([vehicle_user(1), vehicle_user(2), "logger", "operator"])
     cred_file = write_credentials_file(creds, tmp_path / "credentials.txt")
     acl = fleet_acl(F, [1, 2]) if request.param else None
     session = zenoh.open(router_config(0, credentials_file=cred_file, acl=acl, adminspace=True))
@@ -317,32 +319,28 @@ def test_vehicle_receives_only_its_inbox_and_topology(router: Router) -> None:
 
 @pytest.mark.integration
 @pytest.mark.timeout(20)
-def test_vehicle_can_wait_for_the_shim_token(router: Router) -> None:
+def test_vehicle_can_see_the_shim_token(router: Router) -> None:
     shim = alive_key(F, "shim", 0)
-    proc = _spawn(
-        router.port,
-        "vehicle-1",
-        router.creds["vehicle-1"],
-        [
-            ["token", alive_key(F, "vehicle", 1)],
-            ["wait_token", shim],
-            ["live_get", f"cpf/{F}/alive/shim/*"],
-        ],
-    )
+    actions = [
+        ["token", alive_key(F, "vehicle", 1)],
+        ["wait_line"],
+        ["live_get", f"cpf/{F}/alive/shim/*"],  # get BEFORE any liveliness subscriber
+        ["wait_token", shim],  # liveliness subscriber, history=True
+    ]
+    proc = _spawn(router.port, "vehicle-1", router.creds["vehicle-1"], actions)
+    token = None
     try:
-        # the client is connected and waiting (its token is up) before the shim's token exists
         assert wait_for_liveliness(router.session, alive_key(F, "vehicle", 1), timeout=WAIT_S)
         token = router.session.liveliness().declare_token(shim)
-        try:
-            report = _report(proc)
-        finally:
-            token.undeclare()
+        assert proc.stdin is not None
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        report = _report(proc)
+        if token is not None:
+            token.undeclare()
     assert report["error"] is None
-    assert report["tokens"] == {shim: True, f"cpf/{F}/alive/shim/*": [shim]}
+    assert report["tokens"] == {f"cpf/{F}/alive/shim/*": [shim], shim: True}
 
 
 @pytest.mark.integration
@@ -385,6 +383,28 @@ def test_operator_queries_and_commands(router: Router) -> None:
     assert report["matching"] == {f"cpf/{F}/control/cmd": True}
     spoof = (f"cpf/{F}/vehicle/1/inbox", "spoof")
     assert (spoof in got) is (not acl_on)
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(20)
+def test_logger_receives_the_whole_fleet(router: Router) -> None:
+    keys = [f"cpf/{F}/topology", f"cpf/{F}/vehicle/1/inbox", f"cpf/{F}/vehicle/2/state"]
+    actions = [
+        ["sub", f"cpf/{F}/**"],
+        ["marker", f"cpf/{F}/net/event"],
+        ["token", alive_key(F, "logger", 0)],
+        ["wait_marker"],
+    ]
+    proc = _spawn(router.port, "logger", router.creds["logger"], actions)
+    try:
+        assert wait_for_liveliness(router.session, alive_key(F, "logger", 0), timeout=WAIT_S)
+        for key in [*keys, f"cpf/{F}/net/event"]:
+            router.session.put(key, key, congestion_control=zenoh.CongestionControl.BLOCK)
+    finally:
+        report = _report(proc)
+    assert report["marker"] and report["error"] is None
+    # the marker itself may or may not be in the FIFO yet (it races the marker callback)
+    assert [k for k, _ in report["received"][f"cpf/{F}/**"]][:3] == keys
 
 
 def test_extra_rules_append() -> None:

@@ -1,0 +1,166 @@
+"""``cpf run``, ``cpf up``, ``cpf status``, ``cpf down``: the fleet as real processes.
+
+Registered into the ``cpf`` command by :func:`add_parsers` (``cpf/commands.py``
+``add_extra_parsers``); ``python -m deploy.cli ...`` runs the same commands alone.
+
+Exit codes: 0 success; 1 a failed run (or, for status, not everything RUNNING);
+2 bad input, including a scenario that does not load (one line on stderr);
+130 interrupted (SIGINT/SIGTERM).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from cpf.errors import CpfError, ScenarioError
+
+
+def _fail(cmd: str, msg: str) -> int:
+    print(f"cpf {cmd}: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _speed(cmd: str, text: str) -> float | None:
+    try:
+        s = float(text)
+    except ValueError:
+        s = math.nan
+    if not (math.isfinite(s) and s > 0):
+        _fail(cmd, f"--speed must be a finite number > 0 (sim seconds per wall second), "
+                   f"got {text!r}")
+        return None
+    return s
+
+
+def _launch(args: argparse.Namespace, cmd: str, *, forever: bool) -> int:
+    from deploy.launcher import LaunchError, launch, prepare_run
+    from network.rundir import Mode
+
+    speed = _speed(cmd, args.speed)
+    if speed is None:
+        return 2
+    mode_text = getattr(args, "mode", None)
+    mode: Mode | None = Mode.REALTIME if forever else None
+    if mode_text is not None:
+        try:
+            mode = Mode(mode_text)
+        except ValueError:
+            return _fail(cmd, f"--mode must be one of {', '.join(m.value for m in Mode)}, "
+                              f"got {mode_text!r}")
+    out: Path | None = None
+    if args.out is not None:
+        out = Path(args.out)
+        if out.is_dir():
+            return _fail(cmd, f"--out {args.out}: is a directory, expected an MCAP file name")
+        if not out.resolve().parent.is_dir():
+            return _fail(cmd, f"--out {args.out}: directory {out.resolve().parent} does not "
+                              "exist")
+    elif not forever:
+        return _fail(cmd, "--out FILE.mcap is required (the trace the logger writes)")
+    try:
+        info = prepare_run(args.scenario, out, mode, speed, forever, args.run_dir)
+    except ScenarioError as exc:
+        return _fail(cmd, f"{args.scenario}: {exc}")
+    except (LaunchError, CpfError, OSError) as exc:
+        return _fail(cmd, str(exc))
+    return launch(info, detach=forever)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    return _launch(args, "run", forever=False)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    return _launch(args, "up", forever=True)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from deploy.launcher import status
+
+    try:
+        return status(args.run_dir)
+    except CpfError as exc:
+        return _fail("status", str(exc))
+
+
+def cmd_down(args: argparse.Namespace) -> int:
+    from deploy.launcher import down
+
+    try:
+        return down(args.run_dir)
+    except CpfError as exc:
+        return _fail("down", str(exc))
+
+
+_RUN_DIR_HELP = "the run directory (default: the most recent one under ./runs that is up)"
+
+
+def add_parsers(sub: Any) -> None:
+    """Add ``run``, ``up``, ``status`` and ``down`` to the ``cpf`` subcommands."""
+    p = sub.add_parser(
+        "run",
+        help="run a scenario as a fleet of processes over Zenoh and write an MCAP trace",
+        description=(
+            "Run SCENARIO as real OS processes under supervisord: the network shim (Zenoh "
+            "router, topology, time authority), the logger and one process per vehicle. "
+            "Waits until the run ends, prints each process's exit status, and exits "
+            "non-zero if any failed. Ctrl-C stops the whole fleet (exit 130)."
+        ),
+    )
+    p.add_argument("scenario", help="scenario TOML file (see scenarios/paper.toml)")
+    p.add_argument("--out", "-o", metavar="FILE.mcap", help="MCAP trace to write (required)")
+    p.add_argument("--mode", metavar="MODE",
+                   help="lockstep (virtual time granted by the shim) or realtime (wall clock "
+                        "x speed); default: the scenario's time.mode")
+    p.add_argument("--speed", default="1.0", metavar="S",
+                   help="realtime pacing: simulated seconds per wall second (default 1)")
+    p.add_argument("--run-dir", metavar="DIR",
+                   help="run directory to create (default runs/<fleet>-<time>-<hex>)")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser(
+        "up",
+        help="start a scenario's fleet in realtime and leave it running (see cpf down)",
+        description=(
+            "Start the fleet of SCENARIO in realtime mode, running until 'cpf down'. "
+            "Returns once every process is alive, printing the run directory and fleet."
+        ),
+    )
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--speed", default="1.0", metavar="S",
+                   help="simulated seconds per wall second (default 1)")
+    p.add_argument("--out", "-o", metavar="FILE.mcap",
+                   help="MCAP trace to write (default RUN/trace.mcap)")
+    p.add_argument("--run-dir", metavar="DIR", help="run directory to create")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("status", help="state and pid of each process of a running fleet",
+                       description="Print each program's state and pid; exit 0 if all are "
+                                   "RUNNING, else 1.")
+    p.add_argument("--run-dir", metavar="DIR", help=_RUN_DIR_HELP)
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("down", help="stop a fleet started by cpf up",
+                       description="Stop every process of the run (vehicles, shim, logger), "
+                                   "shut supervisord down and check nothing of the run remains.")
+    p.add_argument("--run-dir", metavar="DIR", help=_RUN_DIR_HELP)
+    p.set_defaults(func=cmd_down)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="cpf", description="Fleet commands of cpf.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    add_parsers(sub)
+    args = parser.parse_args(argv)
+    rc: int = args.func(args)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,517 @@
+"""The logger process: one MCAP file per fleet run.
+
+``python -m network.logger --run-dir DIR``
+
+Connects to the shim's router as Zenoh user ``logger``, subscribes to the whole
+fleet key space ``cpf/F/**`` and writes every valid message to the run's MCAP
+file with :class:`cpf.trace.TraceWriter` (one channel per key, JSON schema
+encoding, zstd chunks, flushed at least every second of wall time):
+
+* ``log_time`` = the message's simulated time ``t`` (s -> ns); a message without a
+  valid ``t`` is stamped with the last valid ``t`` seen (0 before any);
+* ``publish_time`` = the wall-clock receive time (ns since the epoch).
+
+Every message is validated (:func:`validate`): a JSON object, schema version
+``v == 1``, only finite numbers, for ``vehicle/<i>/...`` keys an ``id`` equal to
+``i``, the typed decoders of :mod:`cpf.messages` for the known kinds, and per-key
+increasing sequence numbers (``seq`` of state/chi/net-event, ``version`` of the
+topology).  A rejected message is not written to its data channel; it is counted
+by reason and recorded on the topic ``cpf/F/logger/reject`` (key, reason, detail,
+the start of the payload), so nothing is dropped silently.
+
+Readiness: the token ``cpf/F/alive/logger/0`` is declared only after the
+subscriber.  End of run (``fleet_contract.md``): on ``cpf/F/net/status`` with
+``state == "ended"`` and ``expected`` ``{key: last_seq}`` the logger waits
+(at most :data:`END_WAIT_S` wall seconds) until every expected key has reached its
+last sequence number, reports what is missing, finishes the MCAP (metadata
+``cpf.run``, ``cpf.sequence``, ``cpf.logger``, attachment ``scenario.toml``),
+then releases its token and exits 0.  SIGTERM/SIGINT finish the MCAP the same
+way.
+
+The validation and accounting live in :class:`LogSink` and :func:`pump`, which
+need no Zenoh (the unit tests feed them bytes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import enum
+import json
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from cpf.errors import CpfError, MessageError
+from cpf.fleet import Fleet, Gains, build_fleet
+from cpf.messages import (
+    SCHEMA_VERSION,
+    Reason,
+    SequenceTracker,
+    delivery_from_wire,
+    key_alive,
+    net_event_from_wire,
+    telemetry_from_wire,
+    topology_from_wire,
+    transmission_from_wire,
+    vehicle_id_from_key,
+)
+from cpf.scenario import load_scenario
+from cpf.trace import METADATA_RUN, Kind, TraceWriter, kind_of_topic, seconds_to_ns
+from network.rundir import Role, RunInfo, read_processes, read_secret, user_name
+
+#: Wall seconds to wait, after the shim's "ended", for the expected sequence numbers.
+END_WAIT_S = 10.0
+#: Wall seconds the main loop blocks on the queue before checking flags and flushing.
+POLL_S = 0.25
+#: Wall seconds between flushes of the open MCAP chunk.
+FLUSH_S = 1.0
+#: Bytes of a rejected payload kept in its reject record.
+REJECT_PAYLOAD_BYTES = 512
+#: Rejections reported on stderr one by one (the rest are only counted).
+REJECT_REPORT_LINES = 20
+
+_MCAP_TIME_LIMIT_NS = 2**64  # MCAP log_time is a uint64 of ns
+
+METADATA_SEQUENCE = "cpf.sequence"
+METADATA_LOGGER = "cpf.logger"
+GAINS_FILE = "gains.json"  # written by the shim (network/shim.py), read by every process
+
+
+def key_status(fleet: str) -> str:
+    """The shim's run status topic (same key as ``network.shim.key_status``)."""
+    return f"cpf/{fleet}/net/status"
+
+
+def key_logger_reject(fleet: str) -> str:
+    """Topic of the logger's reject records."""
+    return f"cpf/{fleet}/logger/reject"
+
+
+class EndReason(enum.Enum):
+    """Why the logger stopped recording."""
+
+    ENDED = "ended"  # the shim announced the end and every expected seq arrived
+    INCOMPLETE = "incomplete"  # the shim announced the end; the bounded wait ran out
+    SIGNAL = "signal"  # SIGTERM/SIGINT (cpf down, or the launcher stopping the run)
+    ERROR = "error"  # the logger could not run (Zenoh session failed, ...)
+
+
+# --------------------------------------------------------------------------- validation
+def _reject_constant(name: str) -> float:
+    raise MessageError(Reason.NONFINITE.value, f"{name} is not a finite number")
+
+
+def _finite_float(text: str) -> float:
+    x = float(text)
+    if not math.isfinite(x):
+        raise MessageError(Reason.NONFINITE.value, f"{text} overflows a float")
+    return x
+
+
+def _bounded_int(text: str) -> int:
+    n = int(text)
+    try:
+        float(n)
+    except OverflowError:
+        raise MessageError(Reason.NONFINITE.value, f"integer of {len(text)} digits") from None
+    return n
+
+
+def parse_payload(payload: bytes) -> dict[str, Any]:
+    """Decode one message: a JSON object with ``v == 1`` and only finite numbers.
+
+    ``json.loads`` accepts ``NaN``/``Infinity`` and turns ``1e999`` into inf; both
+    are rejected here (reason ``nonfinite``).
+    """
+    try:
+        obj = json.loads(
+            payload,
+            parse_constant=_reject_constant,
+            parse_float=_finite_float,
+            parse_int=_bounded_int,
+        )
+    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
+        raise MessageError(Reason.JSON.value, f"not JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise MessageError(Reason.TYPE.value, f"message is a JSON {type(obj).__name__}, "
+                                              "not an object")
+    v = obj.get("v")
+    if isinstance(v, bool) or v != SCHEMA_VERSION:
+        raise MessageError(Reason.SCHEMA.value, f"schema version {v!r} != {SCHEMA_VERSION}")
+    return obj
+
+
+def _expected_of(obj: Mapping[str, Any]) -> dict[str, int]:
+    raw = obj.get("expected")
+    if not isinstance(raw, dict):
+        raise MessageError(Reason.TYPE.value, "'ended' status without an 'expected' object")
+    out: dict[str, int] = {}
+    for key, last in raw.items():
+        if isinstance(last, bool) or not isinstance(last, int):
+            raise MessageError(Reason.TYPE.value, f"expected[{key!r}] is not an integer")
+        out[key] = last
+    return out
+
+
+@dataclass(frozen=True)
+class Accepted:
+    """A message that passed validation.
+
+    Attributes:
+        obj: the decoded JSON object.
+        seq: its per-key sequence number (None for unsequenced keys).
+        t: its simulated time ``t``, s (None when absent or not a number).
+        expected: for the shim's "ended" status, the last seq per key it announced.
+    """
+
+    obj: dict[str, Any]
+    seq: int | None
+    t: float | None
+    expected: dict[str, int] | None = None
+
+
+def validate(fleet: str, key: str, payload: bytes) -> Accepted:
+    """Validate one message received on ``key``; MessageError (with a reason) if bad.
+
+    Sequenced keys: ``vehicle/<i>/state`` and ``vehicle/<i>/chi`` (``seq``),
+    ``net/event`` (``seq``), ``topology`` (``version``).  Other keys (inbox,
+    status, control, rejects of the shim) carry no per-key sequence.
+    """
+    prefix = f"cpf/{fleet}/"
+    if not key.startswith(prefix):
+        raise MessageError(Reason.SENDER.value, f"key {key!r} is outside {prefix}**")
+    obj = parse_payload(payload)
+    kind = kind_of_topic(key)
+    parts = key.split("/")
+    vid: int | None = None
+    if len(parts) >= 3 and parts[2] == "vehicle":
+        vid = vehicle_id_from_key(key)
+        if "id" in obj:
+            ident = obj["id"]
+            if isinstance(ident, bool) or not isinstance(ident, int):
+                raise MessageError(Reason.TYPE.value, f"field 'id' {ident!r} is not an integer")
+            if ident != vid:
+                raise MessageError(
+                    Reason.SENDER.value, f"id {ident} does not match the key's id {vid}"
+                )
+        elif kind in (Kind.STATE, Kind.CHI):
+            raise MessageError(Reason.MISSING.value, "field 'id' missing")
+    seq: int | None = None
+    expected: dict[str, int] | None = None
+    if kind is Kind.STATE:
+        seq = telemetry_from_wire(obj, key_id=vid).seq
+    elif kind is Kind.CHI:
+        seq = transmission_from_wire(obj, key_id=vid).seq
+    elif kind is Kind.NET_EVENT:
+        seq = net_event_from_wire(obj).seq
+    elif kind is Kind.TOPOLOGY:
+        seq = topology_from_wire(obj).version
+    elif kind is Kind.INBOX and obj.get("kind") == "delivery":
+        delivery_from_wire(obj)
+    elif key == key_status(fleet) and obj.get("state") == "ended":
+        expected = _expected_of(obj)
+    t_raw = obj.get("t")
+    t = None if isinstance(t_raw, bool) or not isinstance(t_raw, int | float) else float(t_raw)
+    if t is not None and t * 1e9 >= _MCAP_TIME_LIMIT_NS:
+        raise MessageError(Reason.TYPE.value, f"field 't' = {t:g} s is beyond an MCAP timestamp")
+    return Accepted(obj=obj, seq=seq, t=t, expected=expected)
+
+
+# --------------------------------------------------------------------------- the sink
+class LogSink:
+    """Validates, accounts and writes the messages of one run (no I/O but the writer).
+
+    Args:
+        fleet: the run's key-space fleet name F.
+        writer: the MCAP writer; :meth:`close` finishes it (exactly once).
+        report: where one-line rejection reports go (the first few only).
+    """
+
+    def __init__(
+        self, fleet: str, writer: TraceWriter, *, report: Callable[[str], None] | None = None
+    ) -> None:
+        self.fleet = fleet
+        self.writer = writer
+        self.tracker = SequenceTracker()
+        self.received = 0
+        self.written = 0
+        self.rejected: dict[str, int] = {}
+        self.rejected_by_key: dict[str, int] = {}
+        self.last_t: float | None = None
+        self.expected: dict[str, int] | None = None
+        self.t_end: float | None = None
+        self._report = report
+        self._closed = False
+
+    # ------------------------------------------------------------------ input
+    def feed(self, key: str, payload: bytes, wall_ns: int) -> str | None:
+        """Take one received message; None if written, else the reason it was rejected."""
+        self.received += 1
+        try:
+            acc = validate(self.fleet, key, payload)
+            if acc.seq is not None:
+                self.tracker.check(key, acc.seq)
+        except MessageError as exc:
+            self._reject(key, exc.reason, exc.detail, payload, wall_ns)
+            return exc.reason
+        if acc.t is not None:
+            self.last_t = acc.t
+        self.writer.write(key, self._log_time_ns(), payload, wall_ns)
+        self.written += 1
+        if acc.expected is not None:
+            # Announced twice? The later announcement wins (it knows at least as much).
+            self.expected = acc.expected
+            self.t_end = acc.t
+        return None
+
+    def _log_time_ns(self) -> int:
+        return seconds_to_ns(self.last_t if self.last_t is not None else 0.0)
+
+    def _reject(self, key: str, reason: str, detail: str, payload: bytes, wall_ns: int) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self.rejected_by_key[key] = self.rejected_by_key.get(key, 0) + 1
+        record = {
+            "v": SCHEMA_VERSION,
+            "t": self.last_t if self.last_t is not None else 0.0,
+            "key": key,
+            "reason": reason,
+            "detail": detail,
+            "size": len(payload),
+            "payload": payload[:REJECT_PAYLOAD_BYTES].decode("utf-8", errors="replace"),
+        }
+        data = json.dumps(record, separators=(",", ":"), allow_nan=False).encode()
+        self.writer.write(key_logger_reject(self.fleet), self._log_time_ns(), data, wall_ns)
+        total = sum(self.rejected.values())
+        if self._report is not None and total <= REJECT_REPORT_LINES:
+            more = " (further rejections are only counted)" if total == REJECT_REPORT_LINES else ""
+            self._report(f"logger: rejected message on {key} ({reason}): {detail}{more}")
+
+    # ------------------------------------------------------------------ end of run
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def missing(self) -> dict[str, dict[str, int | None]]:
+        """Expected keys whose last sequence number has not arrived yet (empty before "ended").
+
+        A last_seq below 0 means the sender sent nothing; it is never missing.
+        """
+        if self.expected is None:
+            return {}
+        out: dict[str, dict[str, int | None]] = {}
+        for key, last in sorted(self.expected.items()):
+            have = self.tracker.last.get(key)
+            if last >= 0 and (have is None or have < last):
+                out[key] = {"expected_last_seq": last, "last_seq": have}
+        return out
+
+    def logger_metadata(self, end: EndReason) -> dict[str, str]:
+        """The ``cpf.logger`` metadata record: counts, end reason, what was missing."""
+        return {
+            "received": str(self.received),
+            "written": str(self.written),
+            "rejected_total": str(self.rejected_total),
+            "rejected": json.dumps(dict(sorted(self.rejected.items()))),
+            "rejected_by_key": json.dumps(dict(sorted(self.rejected_by_key.items()))),
+            "end": end.value,
+            "t_end": json.dumps(self.t_end),
+            "t_last": json.dumps(self.last_t),
+            "expected": json.dumps(self.expected, sort_keys=True),
+            "missing_at_end": json.dumps(self.missing(), sort_keys=True),
+        }
+
+    def sequence_metadata(self) -> dict[str, str]:
+        """The ``cpf.sequence`` metadata record: SequenceTracker.account() per sender key."""
+        return {k: json.dumps(v, sort_keys=True) for k, v in self.tracker.account().items()}
+
+    def close(
+        self,
+        end: EndReason,
+        *,
+        run_metadata: Mapping[str, str] | None = None,
+        scenario_toml: str | None = None,
+    ) -> None:
+        """Write the metadata and attachment and finish the MCAP file (once; idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if run_metadata is not None:
+                self.writer.add_metadata(METADATA_RUN, run_metadata)
+            self.writer.add_metadata(METADATA_SEQUENCE, self.sequence_metadata())
+            self.writer.add_metadata(METADATA_LOGGER, self.logger_metadata(end))
+            if scenario_toml is not None:
+                self.writer.add_attachment(
+                    "scenario.toml", scenario_toml.encode(), "application/toml"
+                )
+        finally:
+            self.writer.finish()
+
+
+Item = tuple[str, bytes, int]
+"""What the Zenoh callback enqueues: (key, payload bytes, wall receive time ns)."""
+
+
+def drain(sink: LogSink, rx: queue.Queue[Item]) -> int:
+    """Feed everything already queued (no blocking); the number of messages fed."""
+    n = 0
+    while True:
+        try:
+            item = rx.get_nowait()
+        except queue.Empty:
+            return n
+        sink.feed(*item)
+        n += 1
+
+
+def pump(
+    sink: LogSink,
+    rx: queue.Queue[Item],
+    stop: threading.Event,
+    *,
+    end_wait: float = END_WAIT_S,
+    poll: float = POLL_S,
+    clock: Callable[[], float] = time.monotonic,
+) -> EndReason:
+    """Feed queued messages to ``sink`` until the run ends or ``stop`` is set.
+
+    Returns ENDED once the shim's "ended" status has arrived and every expected
+    sequence number with it, INCOMPLETE if they are still missing ``end_wait``
+    seconds (of ``clock``) after the status, SIGNAL when ``stop`` is set.  The
+    open chunk is flushed at least every writer flush interval, also when idle.
+    """
+    deadline: float | None = None
+    while True:
+        try:
+            item = rx.get(timeout=poll)
+        except queue.Empty:
+            pass
+        else:
+            sink.feed(*item)
+            drain(sink, rx)
+        sink.writer.maybe_flush()
+        if sink.expected is not None:
+            if not sink.missing():
+                return EndReason.ENDED
+            if deadline is None:
+                deadline = clock() + end_wait
+            if clock() >= deadline:
+                return EndReason.INCOMPLETE
+        if stop.is_set():
+            return EndReason.SIGNAL
+
+
+# --------------------------------------------------------------------------- the process
+def _load_fleet(run: RunInfo) -> Fleet:
+    """The run's Fleet, with the gains the shim shared (so no second SOCP)."""
+    scn = load_scenario(run.scenario_path)
+    gains_path = run.path / GAINS_FILE
+    gains = None
+    if gains_path.exists():
+        try:
+            gains = Gains.from_json(json.loads(gains_path.read_text()))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise CpfError(f"{gains_path}: cannot read the shared gains: {exc}") from None
+    return build_fleet(scn, gains=gains)
+
+
+def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
+    """Record the run in ``run_dir`` to its MCAP file until it ends; exit code 0 on success."""
+    import zenoh
+
+    from cpf.commands import run_metadata
+    from network.zenoh_config import client_config
+
+    say = log or (lambda s: print(s, file=sys.stderr, flush=True))
+    run = RunInfo.load(run_dir)
+    fleet = _load_fleet(run)
+    user = user_name(Role.LOGGER)
+    cfg = client_config(run.router_port, user=user, password=read_secret(run, user))
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    rx: queue.Queue[Item] = queue.Queue()
+
+    def on_sample(sample: Any) -> None:
+        payload = sample.payload
+        rx.put((str(sample.key_expr), payload.to_bytes() if payload is not None else b"",
+                time.time_ns()))
+
+    sink = LogSink(run.fleet, TraceWriter(run.out, flush_interval=FLUSH_S), report=say)
+    end = EndReason.ERROR
+    session: Any = None
+    sub: Any = None
+    token: Any = None
+    rc = 1
+    try:
+        try:
+            session = zenoh.open(cfg)
+        except zenoh.ZError as exc:
+            say(f"logger: error: cannot connect to {run.router_endpoint} as {user}: {exc}")
+            return 1
+        sub = session.declare_subscriber(f"cpf/{run.fleet}/**", on_sample)
+        token = session.liveliness().declare_token(key_alive(run.fleet, "logger", 0))
+        say(f"logger: recording cpf/{run.fleet}/** to {run.out}")
+        end = pump(sink, rx, stop)
+        sub.undeclare()
+        sub = None
+        drain(sink, rx)
+        missing = sink.missing()
+        if end is EndReason.INCOMPLETE:
+            say(f"logger: run ended but {len(missing)} keys are incomplete after "
+                f"{END_WAIT_S:g} s: " + ", ".join(
+                    f"{k} (last seq {v['last_seq']}, expected {v['expected_last_seq']})"
+                    for k, v in missing.items()))
+        rc = 0
+    finally:
+        try:
+            meta: dict[str, str] | None = None
+            try:
+                meta = dict(run_metadata(fleet, run.mode.value, read_processes(run)))
+                meta.update(run_fleet=run.fleet, run_id=run.run_id, speed=repr(run.speed),
+                            forever=json.dumps(run.forever))
+            finally:
+                sink.close(end, run_metadata=meta, scenario_toml=fleet.scenario.source_text)
+            say(f"logger: {end.value}; received {sink.received}, written {sink.written}, "
+                f"rejected {sink.rejected_total} {sink.rejected or ''}; trace {run.out}")
+        finally:
+            if token is not None:
+                token.undeclare()
+            if sub is not None:
+                sub.undeclare()
+            if session is not None:
+                session.close()
+    return rc
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m network.logger",
+        description="The logger of a fleet run (started by 'cpf run'/'cpf up'): writes "
+        "every message of the fleet's key space to the run's MCAP file.",
+    )
+    p.add_argument("--run-dir", required=True, type=Path, help="the run directory")
+    args = p.parse_args(argv)
+    try:
+        return main(args.run_dir)
+    except CpfError as exc:
+        print(f"logger: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())

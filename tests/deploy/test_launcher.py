@@ -1,0 +1,435 @@
+"""The fleet launcher (deploy/): run preparation, supervisord config, CLI checks, and real runs.
+
+The integration tests start the real fleet (supervisord, shim, logger, one process per
+vehicle, all over Zenoh on localhost) and check with psutil that no process of the run
+survives: after ``cpf run``, after ``cpf down``, after a vehicle is killed with SIGKILL
+mid-run and after Ctrl-C (SIGINT to the launcher's process group).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import re
+import signal
+import stat
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import psutil
+import pytest
+
+from cpf.trace import iter_messages, read_metadata
+from deploy import cli
+from deploy.launcher import (
+    CONF_FILE,
+    Launcher,
+    LaunchError,
+    down,
+    fleet_programs,
+    prepare_run,
+    run_processes,
+    socket_path,
+    status,
+)
+from network.rundir import Mode, RunInfo, read_secret
+
+ROOT = Path(__file__).resolve().parents[2]
+PAPER = ROOT / "scenarios" / "paper.toml"
+CPF = [sys.executable, "-m", "cpf.cli"]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+#: Wall seconds a whole fleet may take to start on a loaded 2-core CI machine.
+START_S = 90.0
+
+
+def short_scenario(tmp_path: Path, duration: float) -> Path:
+    """The paper's scenario with a shorter duration (s), written to ``tmp_path``."""
+    text, n = re.subn(r"(?m)^duration = 300\.0", f"duration = {duration}", PAPER.read_text())
+    assert n == 1
+    p = tmp_path / "short.toml"
+    p.write_text(text)
+    return p
+
+
+def leftovers(path: Path) -> list[psutil.Process]:
+    """Live processes whose command line mentions ``path`` (zombies count as gone)."""
+    needle = str(path.resolve())
+    out = []
+    for p in psutil.process_iter(["cmdline", "status"]):
+        if p.pid == os.getpid() or p.info["status"] == psutil.STATUS_ZOMBIE:
+            continue
+        if any(needle in part for part in (p.info["cmdline"] or ())):
+            out.append(p)
+    return out
+
+
+@pytest.fixture
+def guard(tmp_path: Path) -> Iterator[Path]:
+    """``tmp_path``; afterwards nothing started under it may still run (killed if so)."""
+    yield tmp_path
+    left = leftovers(tmp_path)
+    for p in left:
+        p.kill()
+    psutil.wait_procs(left, timeout=10)
+    assert not left, f"processes left behind: {[p.pid for p in left]}"
+
+
+# --------------------------------------------------------------------------- preparation
+
+
+def test_prepare_run_writes_run_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    a = prepare_run(PAPER, None, None, 2.0, False)
+    b = prepare_run(PAPER, tmp_path / "b.mcap", Mode.REALTIME, 1.0, True)
+    rd = Path(a.run_dir)
+    assert rd.parent == tmp_path / "runs"
+    assert re.fullmatch(r"paper-\d{8}-\d{6}-[0-9a-f]{6}", rd.name)
+    assert re.fullmatch(r"paper-[0-9a-f]{6}", a.fleet) and a.fleet.endswith(rd.name[-6:])
+    assert a.fleet != b.fleet and a.router_port > 0
+    assert RunInfo.load(rd) == a
+    assert a.mode is Mode.LOCKSTEP  # the scenario's time.mode
+    assert (a.out, b.out) == (str(rd / "trace.mcap"), str(tmp_path / "b.mcap"))
+    assert (b.mode, b.forever, b.speed) == (Mode.REALTIME, True, 1.0)
+    users = {"logger", "operator", "vehicle-1", "vehicle-2", "vehicle-3"}
+    assert {p.name for p in a.secrets_dir.iterdir()} == users
+    for u in users:
+        assert stat.S_IMODE((a.secrets_dir / u).stat().st_mode) == 0o600
+    lines = a.credentials_file.read_text().splitlines()
+    assert {ln.split(":", 1)[0] for ln in lines} == users
+    assert f"logger:{read_secret(a, 'logger')}" in lines
+    assert (rd / CONF_FILE).is_file() and a.logs_dir.is_dir()
+
+
+def test_prepare_run_refuses_used_run_dir_and_bad_scenario(tmp_path: Path) -> None:
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "x").write_text("")
+    with pytest.raises(LaunchError, match="not empty"):
+        prepare_run(PAPER, None, None, 1.0, False, used)
+    from cpf.errors import ScenarioError
+
+    with pytest.raises(ScenarioError):
+        prepare_run(tmp_path / "missing.toml", None, None, 1.0, False, tmp_path / "r")
+    assert not (tmp_path / "r").exists()
+
+
+def test_supervisord_config_is_what_supervisord_reads(tmp_path: Path) -> None:
+    """Parse the generated file with supervisord's own option parser."""
+    from supervisor.options import ServerOptions
+
+    info = prepare_run(PAPER, None, None, 1.0, False, tmp_path / "run")
+    opts = ServerOptions()
+    opts.realize(["-c", str(tmp_path / "run" / CONF_FILE)])
+    progs = {p.name: p for g in opts.process_group_configs for p in g.process_configs}
+    assert set(progs) == {"shim", "logger", "vehicle-1", "vehicle-2", "vehicle-3"}
+    for name, p in progs.items():
+        assert (p.autostart, p.autorestart, p.startsecs) == (False, False, 0)
+        assert (p.stopasgroup, p.killasgroup, p.stopsignal) == (True, True, signal.SIGTERM)
+        assert (p.stopwaitsecs, p.redirect_stderr) == (10, True)
+        assert p.stdout_logfile == str(info.logs_dir / f"{name}.log")
+        assert p.environment["PYTHONUNBUFFERED"] == "1"
+        assert p.environment["PYTHONPATH"] == str(ROOT)
+        assert p.command.split()[3:5] == ["--run-dir", info.run_dir]
+    assert progs["vehicle-2"].command.split()[:3] == [sys.executable, "-m", "agents.process"]
+    assert progs["vehicle-2"].command.split()[-2:] == ["--vehicle", "2"]
+    assert progs["shim"].command.split()[2] == "network.shim"
+    assert progs["logger"].command.split()[2] == "network.logger"
+    assert opts.nodaemon is True
+    assert opts.logfile == str(tmp_path / "run" / "supervisord.log")
+    assert opts.server_configs[0]["file"] == str(socket_path(info.run_dir))
+    assert [p.name for p in fleet_programs(info, (3, 1, 2))] == [
+        "shim", "logger", "vehicle-1", "vehicle-2", "vehicle-3"]
+
+
+def test_socket_path_fits_a_unix_socket(tmp_path: Path) -> None:
+    short = tmp_path / "r"
+    assert socket_path(short) == short.resolve() / "supervisor.sock"
+    deep = tmp_path / ("d" * 120) / "run"
+    p = socket_path(deep)
+    assert len(os.fsencode(p)) <= 107  # sun_path is 108 bytes including the NUL
+    assert p == socket_path(deep) and p != socket_path(tmp_path / ("d" * 120) / "run2")
+
+
+def test_supervisord_lifecycle_status_and_down(guard: Path) -> None:
+    """Real supervisord, no program started: status says not all RUNNING; down stops it."""
+    info = prepare_run(PAPER, None, None, 1.0, True, guard / "run")
+    launcher = Launcher(info, stop=threading.Event(), detach=True)
+    launcher.start_supervisord()
+    assert launcher.proc is not None
+    pid = launcher.proc.pid
+    assert psutil.pid_exists(pid)
+    assert status(info.run_dir) == 1  # every program STOPPED
+    assert status(None, root=guard) == 1  # found as the most recent run that is up
+    assert down(None, root=guard) == 0
+    assert launcher.proc.wait(timeout=30) == 0
+    assert run_processes(info.run_dir) == []
+    result = json.loads((info.path / "result.json").read_text())
+    assert [p["message"] for p in result["programs"]] == ["not started"] * 5
+
+
+# --------------------------------------------------------------------------- CLI checks
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["run", str(PAPER), "--out", "OUT", "--speed", "0"], "--speed"),
+        (["run", str(PAPER), "--out", "OUT", "--speed", "-1"], "--speed"),
+        (["run", str(PAPER), "--out", "OUT", "--speed", "nan"], "--speed"),
+        (["run", str(PAPER), "--out", "OUT", "--speed", "inf"], "--speed"),
+        (["run", str(PAPER), "--out", "OUT", "--speed", "fast"], "--speed"),
+        (["up", str(PAPER), "--speed", "0"], "--speed"),
+        (["run", str(PAPER), "--out", "OUT", "--mode", "warp"], "--mode"),
+        (["run", str(PAPER)], "--out"),
+        (["run", str(PAPER), "--out", "NODIR/x.mcap"], "does not exist"),
+        (["run", str(PAPER), "--out", "TMP"], "is a directory"),
+        (["run", "MISSING.toml", "--out", "OUT"], "cannot read scenario"),
+        (["run", "BAD.toml", "--out", "OUT"], "time.duration"),
+        (["run", "UNREACHABLE.toml", "--out", "OUT"], "no globally reachable vertex"),
+        (["run", str(PAPER), "--out", "OUT", "--run-dir", "USED"], "not empty"),
+        (["status", "--run-dir", "TMP"], "not a run directory"),
+        (["down", "--run-dir", "TMP"], "not a run directory"),
+    ],
+)
+def test_bad_arguments_exit_2_with_one_line(argv: list[str], needle: str, tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(PAPER.read_text().replace("duration = 300.0", "duration = -5.0"))
+    unreachable = tmp_path / "unreachable.toml"
+    unreachable.write_text(PAPER.read_text().replace('family = "ring"',
+                                                     'family = "edges"\nedges = "2->1"'))
+    (tmp_path / "used").mkdir()
+    (tmp_path / "used" / "x").write_text("")
+    subst = {"OUT": str(tmp_path / "o.mcap"), "NODIR/x.mcap": str(tmp_path / "no" / "x.mcap"),
+             "TMP": str(tmp_path), "MISSING.toml": str(tmp_path / "missing.toml"),
+             "BAD.toml": str(bad), "UNREACHABLE.toml": str(unreachable),
+             "USED": str(tmp_path / "used")}
+    rc = cli.main([subst.get(a, a) for a in argv])
+    err = capsys.readouterr().err
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"cpf {argv[0]}: error: ") and needle in lines[0], lines[0]
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "o.mcap").exists()
+
+
+def test_status_and_down_without_a_fleet_up(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["status"]) == 1
+    assert cli.main(["down"]) == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [f"cpf status: error: no fleet is up under {tmp_path / 'runs'}",
+                     f"cpf down: error: no fleet is up under {tmp_path / 'runs'}"]
+
+
+def test_cpf_has_the_fleet_commands() -> None:
+    """``cpf run/up/status/down`` are registered in the ``cpf`` command (cpf/commands.py)."""
+    from cpf.cli import build_parser
+
+    parser = build_parser()
+    for argv in (["run", "s.toml", "--out", "o.mcap"], ["up", "s.toml"], ["status"], ["down"]):
+        args = parser.parse_args(argv)
+        assert args.func.__module__ == "deploy.cli", argv
+
+
+# --------------------------------------------------------------------------- real fleets
+
+
+class Launched:
+    """``cpf run`` as a child in its own process group; stderr lines streamed to a queue."""
+
+    def __init__(self, args: list[str], cwd: Path) -> None:
+        self.stdout_path = cwd / "launcher.out"
+        self._out = open(self.stdout_path, "w")  # closed in wait()
+        self.proc = subprocess.Popen(
+            [*CPF, *args], cwd=cwd, env=ENV, stdout=self._out, stderr=subprocess.PIPE,
+            text=True, start_new_session=True,
+        )
+        self.lines: queue.Queue[str | None] = queue.Queue()
+        self.err: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.err.append(line)
+            self.lines.put(line)
+        self.lines.put(None)
+
+    def wait_line(self, pattern: str, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise AssertionError(
+                    f"no line /{pattern}/ within {timeout} s: {self.err}") from None
+            if line is None:
+                raise AssertionError(f"launcher ended before /{pattern}/: {self.err}")
+            if re.search(pattern, line):
+                return line
+
+    def wait(self, timeout: float) -> tuple[int, str]:
+        try:
+            rc = self.proc.wait(timeout=timeout)
+        finally:
+            if self.proc.poll() is None:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+                self.proc.wait(timeout=60)
+            self._out.close()
+        return rc, self.stdout_path.read_text()
+
+
+def run_cpf(args: list[str], cwd: Path, timeout: float) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*CPF, *args], cwd=cwd, env=ENV, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_cpf_run_lockstep_writes_the_simulators_trace(guard: Path) -> None:
+    from cpf.commands import Summary, simulate
+    from cpf.fleet import build_fleet
+    from cpf.scenario import load_scenario
+
+    scn = short_scenario(guard, 40.0)
+    out = guard / "fleet.mcap"
+    rd = guard / "run"
+    res = run_cpf(["run", str(scn), "--out", str(out), "--run-dir", str(rd)], guard, 180)
+    assert res.returncode == 0, res.stderr + res.stdout
+    assert re.search(r"starting shim \.\.\. alive \(\d+\.\d s\)", res.stderr), res.stderr
+    assert "ok" in res.stdout.splitlines()[-1]
+    assert leftovers(guard) == []
+
+    result = json.loads((rd / "result.json").read_text())
+    assert result["ok"] is True and result["rc"] == 0
+    assert [(p["program"], p["state"], p["exitstatus"]) for p in result["programs"]] == [
+        (n, "EXITED", 0) for n in ("shim", "logger", "vehicle-1", "vehicle-2", "vehicle-3")]
+    procs = json.loads((rd / "processes.json").read_text())
+    assert sorted((p["role"], p["id"]) for p in procs) == [
+        ("logger", 0), ("shim", 0), ("vehicle", 1), ("vehicle", 2), ("vehicle", 3)]
+
+    fleet = RunInfo.load(rd).fleet
+    meta = read_metadata(out)
+    lg = meta["cpf.logger"]
+    assert (lg["end"], lg["rejected_total"], json.loads(lg["missing_at_end"])) == (
+        "ended", "0", {})
+    assert json.loads(meta["cpf.run"]["processes"]) == procs
+    assert meta["cpf.run"]["run_fleet"] == fleet
+    seq = {k: json.loads(v) for k, v in meta["cpf.sequence"].items()}
+    assert all(a["gaps"] == 0 and a["rejected"] == 0 for a in seq.values()), seq
+
+    # Same payloads as `cpf simulate` on the same topics (lockstep: bit for bit).
+    ref = guard / "sim.mcap"
+    simulate(build_fleet(load_scenario(scn)), ref, progress=None, summary=Summary())
+    got = [m for m in iter_messages(out) if m.topic != f"cpf/{fleet}/net/status"]
+    topics = {m.topic for m in got}
+    for vid in (1, 2, 3):
+        assert {f"cpf/{fleet}/vehicle/{vid}/state", f"cpf/{fleet}/vehicle/{vid}/chi"} <= topics
+    for kind in ("state", "chi"):
+        for vid in (1, 2, 3):
+            mine = [m.data for m in got if m.topic == f"cpf/{fleet}/vehicle/{vid}/{kind}"]
+            theirs = [m.data for m in iter_messages(ref, [f"cpf/paper/vehicle/{vid}/{kind}"])]
+            assert mine == theirs, (kind, vid)
+    events = sorted((m.data["seq"], json.dumps(m.data, sort_keys=True)) for m in got
+                    if m.topic == f"cpf/{fleet}/net/event")
+    ref_events = sorted((m.data["seq"], json.dumps(m.data, sort_keys=True))
+                        for m in iter_messages(ref, ["cpf/paper/net/event"]))
+    assert events == ref_events
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_cpf_up_status_down_leaves_nothing(guard: Path) -> None:
+    scn = short_scenario(guard, 300.0)
+    up = run_cpf(["up", str(scn), "--speed", "1"], guard, 180)
+    assert up.returncode == 0, up.stderr + up.stdout
+    rd = Path(re.search(r"(?m)^run dir: (.+)$", up.stdout).group(1))  # type: ignore[union-attr]
+    assert rd.parent == guard / "runs"
+    info = RunInfo.load(rd)
+    # the fleet outlives `cpf up`; supervisord's pid is in the run directory
+    pid = int((rd / "supervisord.pid").read_text())
+    assert psutil.pid_exists(pid)
+    assert len(run_processes(rd)) == 6  # supervisord + shim + logger + 3 vehicles
+
+    st = run_cpf(["status"], guard, 60)
+    assert st.returncode == 0, st.stderr + st.stdout
+    rows = [ln.split() for ln in st.stdout.splitlines()[2:]]
+    assert sorted(r[0] for r in rows) == ["logger", "shim", "vehicle-1", "vehicle-2",
+                                          "vehicle-3"]
+    assert all(r[1] == "RUNNING" and int(r[2]) > 0 for r in rows)
+
+    dn = run_cpf(["down"], guard, 120)
+    assert dn.returncode == 0, dn.stderr + dn.stdout
+    assert leftovers(guard) == []
+    assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    assert run_cpf(["status", "--run-dir", str(rd)], guard, 60).returncode == 1
+    # SIGTERM made the logger finish the trace
+    lg = read_metadata(info.out)["cpf.logger"]
+    assert lg["end"] == "signal"
+    assert any(m.topic == f"cpf/{info.fleet}/topology" for m in iter_messages(info.out))
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_killed_vehicle_fails_the_run_and_leaves_nothing(guard: Path) -> None:
+    scn = short_scenario(guard, 300.0)
+    rd = guard / "run"
+    run = Launched(["run", str(scn), "--out", str(guard / "t.mcap"), "--mode", "realtime",
+                    "--run-dir", str(rd)], guard)
+    run.wait_line(r"all 5 processes alive", START_S)
+    procs = {p["program"]: p["pid"] for p in json.loads((rd / "processes.json").read_text())}
+    os.kill(procs["vehicle-2"], signal.SIGKILL)
+    rc, out = run.wait(120)
+    assert rc == 1, "".join(run.err) + out
+    assert "vehicle-2 failed" in out
+    result = json.loads((rd / "result.json").read_text())
+    v2 = next(p for p in result["programs"] if p["program"] == "vehicle-2")
+    assert (v2["failed"], v2["exitstatus"]) == (True, -1) and "SIGKILL" in v2["message"]
+    assert result["ok"] is False and v2["log"] in result["failed_logs"]
+    assert leftovers(guard) == []
+    # the logger was stopped with SIGTERM and still finished the trace
+    assert read_metadata(guard / "t.mcap")["cpf.logger"]["end"] == "signal"
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_ctrl_c_stops_the_fleet_and_leaves_nothing(guard: Path) -> None:
+    scn = short_scenario(guard, 300.0)
+    rd = guard / "run"
+    run = Launched(["run", str(scn), "--out", str(guard / "t.mcap"), "--mode", "realtime",
+                    "--run-dir", str(rd)], guard)
+    run.wait_line(r"all 5 processes alive", START_S)
+    os.killpg(run.proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
+    rc, out = run.wait(120)
+    assert rc == 130, "".join(run.err) + out
+    result = json.loads((rd / "result.json").read_text())
+    assert result["interrupted"] is True
+    assert {p["state"] for p in result["programs"]} == {"STOPPED"}
+    assert not any(p["failed"] for p in result["programs"])
+    assert leftovers(guard) == []
+    assert read_metadata(guard / "t.mcap")["cpf.logger"]["end"] == "signal"
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_killed_launcher_takes_the_fleet_down(guard: Path) -> None:
+    """SIGKILL to `cpf run` itself: supervisord gets SIGTERM (PR_SET_PDEATHSIG) and stops all."""
+    scn = short_scenario(guard, 300.0)
+    rd = guard / "run"
+    run = Launched(["run", str(scn), "--out", str(guard / "t.mcap"), "--mode", "realtime",
+                    "--run-dir", str(rd)], guard)
+    run.wait_line(r"all 5 processes alive", START_S)
+    procs = [p for p in run_processes(rd) if p.pid != run.proc.pid]
+    assert len(procs) == 6  # supervisord + shim + logger + 3 vehicles
+    run.proc.kill()
+    run.wait(30)
+    _, alive = psutil.wait_procs(procs, timeout=90)
+    assert alive == []
+    assert read_metadata(guard / "t.mcap")["cpf.logger"]["end"] == "signal"
