@@ -1,0 +1,108 @@
+"""Whole-scenario fleet runs on localhost (issue 3): lockstep equals `cpf simulate`, realtime
+converges like the reference.  Each test starts a real supervisord, Zenoh router, logger and one
+OS process per vehicle."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+from test_launcher import CPF, ENV, ROOT, guard, leftovers, run_cpf  # noqa: F401 (fixture)
+
+from cpf.commands import Summary, simulate
+from cpf.fleet import build_fleet
+from cpf.scenario import load_scenario
+from cpf.trace import iter_messages, read_metadata
+from network.rundir import RunInfo
+
+STATE_FIELDS = ("t", "eta", "nu", "tau", "gamma", "xi", "chi", "phi", "phi_dot", "pf_error",
+                "zeta", "v_d", "z1", "z2", "V", "chi_hat", "update", "seq")
+
+
+def _flat(v: object) -> list[float]:
+    if v is None:
+        return []
+    if isinstance(v, dict):
+        return [float(v[k]) for k in sorted(v)]
+    if isinstance(v, list):
+        return [float(x) for x in v]
+    return [float(v)]  # type: ignore[arg-type]
+
+
+def _states(path: Path, fleet: str) -> dict[int, list[dict]]:  # type: ignore[type-arg]
+    out: dict[int, list[dict]] = defaultdict(list)  # type: ignore[type-arg]
+    for m in iter_messages(path):
+        parts = m.topic.split("/")
+        if parts[1] == fleet and len(parts) == 5 and parts[4] == "state":
+            out[int(parts[3])].append(m.data)
+    for v in out.values():
+        v.sort(key=lambda d: d["seq"])
+    return out
+
+
+def _fleet_run(scenario: Path, tmp: Path, *extra: str) -> tuple[Path, RunInfo]:
+    out = tmp / "fleet.mcap"
+    rd = tmp / "run"
+    res = run_cpf(["run", str(scenario), "--out", str(out), "--run-dir", str(rd), *extra],
+                  tmp, 300)
+    assert res.returncode == 0, res.stderr + res.stdout
+    assert leftovers(tmp) == []
+    return out, RunInfo.load(rd)
+
+
+def _check_processes(info: RunInfo, n_vehicles: int) -> None:
+    procs = json.loads((info.path / "processes.json").read_text())
+    vehicles = [p for p in procs if p["role"] == "vehicle"]
+    assert len(vehicles) == n_vehicles
+    pids = [p["pid"] for p in procs]
+    assert len(set(pids)) == len(pids), "every process has its own pid"
+    assert os.getpid() not in pids
+    launcher_meta = json.loads((info.path / "result.json").read_text())
+    assert launcher_meta["ok"] is True
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("name", ["paper.toml", "leader6.toml"])
+def test_lockstep_fleet_equals_simulate(guard: Path, name: str) -> None:  # noqa: F811
+    scenario = ROOT / "scenarios" / name
+    out, info = _fleet_run(scenario, guard)
+    scn = load_scenario(scenario)
+    _check_processes(info, len(scn.vehicles))
+    ref = guard / "sim.mcap"
+    simulate(build_fleet(scn), ref, progress=None, summary=Summary())
+    got, want = _states(out, info.fleet), _states(ref, scn.fleet)
+    assert sorted(got) == sorted(want) == list(scn.vehicle_ids)
+    for vid in want:
+        assert len(got[vid]) == len(want[vid]), vid
+        for a, b in zip(got[vid], want[vid], strict=True):
+            for f in STATE_FIELDS:
+                xa, xb = _flat(a[f]), _flat(b[f])
+                assert len(xa) == len(xb), (vid, f)
+                # issue 3: every state field within 1e-9 (same code, same event instants:
+                # in practice bit-identical)
+                assert all(abs(p - q) <= 1e-9 for p, q in zip(xa, xb, strict=True)), (vid, f)
+    meta = read_metadata(out)
+    assert meta["cpf.logger"]["rejected_total"] == "0"
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_realtime_speed_30_converges_like_the_reference(guard: Path) -> None:  # noqa: F811
+    scenario = ROOT / "scenarios" / "paper.toml"
+    out, info = _fleet_run(scenario, guard, "--mode", "realtime", "--speed", "30")
+    _check_processes(info, 3)
+    st = _states(out, info.fleet)
+    last = {vid: s[-1] for vid, s in st.items()}
+    assert all(math.isclose(s["t"], 300.0) for s in last.values())
+    # issue 3: xi_1 - xi_2 within 0.1 of 5 and every path error below 0.05 m at the end
+    assert abs(last[1]["xi"] - last[2]["xi"] - 5.0) < 0.1
+    assert abs(last[2]["xi"] - last[3]["xi"] + 5.0) < 0.1
+    for vid, s in last.items():
+        assert s["pf_error"] < 0.05, vid
+    chis = [m.data for m in iter_messages(out) if m.topic.endswith("/chi")]
+    assert len(chis) == 93 and all("wall_ns" in c for c in chis)
