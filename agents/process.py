@@ -39,7 +39,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from cpf.agent import AgentCore, Delivery, Telemetry, Transmission
+from cpf.agent import AgentCore, Delivery, Telemetry, TopologySwitch, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.fleet import Gains, build_fleet
 from cpf.messages import (
@@ -51,6 +51,7 @@ from cpf.messages import (
     key_inbox,
     key_state,
     loads,
+    switch_from_wire,
     telemetry_to_wire,
     transmission_to_wire,
 )
@@ -120,8 +121,10 @@ class Outputs:
         return txs
 
 
-def parse_grant(obj: dict[str, Any]) -> tuple[int, float, bool, list[Delivery]]:
-    """(n, T, final, deliveries) of a lockstep grant; MessageError when malformed."""
+def parse_grant(
+    obj: dict[str, Any],
+) -> tuple[int, float, bool, list[Delivery | TopologySwitch]]:
+    """(n, T, final, events) of a lockstep grant; MessageError when malformed."""
     if obj.get("kind") != "grant":
         raise MessageError("type", f"expected a grant, got kind {obj.get('kind')!r}")
     n = obj.get("n")
@@ -138,12 +141,19 @@ def parse_grant(obj: dict[str, Any]) -> tuple[int, float, bool, list[Delivery]]:
         raise MessageError("type", "grant field 'final' is not a boolean")
     if not isinstance(raw, list):
         raise MessageError("type", "grant field 'deliveries' is not a list")
-    dels = []
+    events: list[Delivery | TopologySwitch] = []
     for d in raw:
         if not isinstance(d, dict):
             raise MessageError("type", "a delivery is not an object")
-        dels.append(delivery_from_wire(d))
-    return n, float(T), final, dels
+        events.append(delivery_from_wire(d))
+    switches = obj.get("switches", [])
+    if not isinstance(switches, list):
+        raise MessageError("type", "grant field 'switches' is not a list")
+    for sw in switches:
+        if not isinstance(sw, dict):
+            raise MessageError("type", "a switch is not an object")
+        events.append(switch_from_wire(sw))
+    return n, float(T), final, events
 
 
 def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Event,
@@ -178,12 +188,16 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
             counters.grants += 1
             counters.deliveries += len(dels)
             txs = outputs.publish(core.advance(T))
+            pos = core.position()
+            p_send = core.position_at_last_send()
             ack = {
                 "v": SCHEMA_VERSION,
                 "kind": "ack",
                 "id": vid,
                 "n": n,
                 "t": core.t,
+                "p": None if pos is None else list(pos),
+                "p_send": None if p_send is None else list(p_send),
                 "next_send": core.next_send_time(),
                 "state_seq": core.last_telemetry_seq,
                 "chi_seq": core.last_transmission_seq,
@@ -242,6 +256,12 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                     continue
                 if kind == "stop":
                     return 0
+                if kind == "switch":
+                    sw = switch_from_wire(obj)
+                    if wall0 is not None:
+                        outputs.publish(core.advance(t0 + (time.time() - wall0) * speed))
+                    core.queue(sw, at=max(sw.t_effective, core.t))
+                    continue
                 d = delivery_from_wire(obj)
                 if wall0 is None:
                     raise MessageError("sequence", "delivery before the start message")

@@ -218,7 +218,7 @@ class AgentCore:
         self._started = False
         self._kc = c.kc
         self._neighbors = c.neighbors
-        self._topology_version = 0
+        self._topology_version = 1
         self._queue: list[_Queued] = []
         self._order = 0
         self._tx_seq = 0
@@ -245,6 +245,7 @@ class AgentCore:
         self._hat_sum0 = 0.0
         self._recompute_hat_sum()
         self.rejected_events = 0
+        self._pos_at_send: tuple[float, float] | None = None
 
     # ------------------------------------------------------------------ queries
     @property
@@ -282,6 +283,16 @@ class AgentCore:
     def next_send_time(self) -> float:
         """The next transmission instant not yet reached (or reached but not yet sent)."""
         return self.send_instant(self._k_send)
+
+    def position(self) -> tuple[float, float] | None:
+        """Current position (x, y), m, inertial frame; None for a virtual vehicle."""
+        if self.config.plant is None:
+            return None
+        return (self._x[0], self._x[1])
+
+    def position_at_last_send(self) -> tuple[float, float] | None:
+        """Position (m) at the instant of the last transmission (None if virtual)."""
+        return self._pos_at_send
 
     def next_wake_time(self) -> float:
         """Next instant at which this agent produces output or applies an event, s.
@@ -487,6 +498,7 @@ class AgentCore:
         if is_sample:
             self._q_sample += 1
         if is_send:
+            self._pos_at_send = self.position()
             out.append(Transmission(src=self.vehicle_id, seq=self._tx_seq, t=t, chi=self._x[-1]))
             self._tx_seq += 1
             self._k_send += 1

@@ -32,7 +32,7 @@ from cpf.messages import (
     transmission_to_wire,
 )
 from cpf.scenario import load_scenario, scenario_to_dict
-from cpf.sim import IdealLink, Record, RecordKind, Router, RunStats, run_lockstep
+from cpf.sim import Record, RecordKind, RunStats, run_lockstep
 from cpf.trace import METADATA_RUN, TraceWriter
 
 
@@ -148,7 +148,7 @@ def simulate(
     """Run ``fleet`` in one process, writing the MCAP trace to ``out`` (if given)."""
     scn = fleet.scenario
     agents = fleet.make_agents()
-    router = Router(topology=fleet.topology, link=IdealLink())
+    core = fleet.make_core()
     writer = TraceWriter(out) if out is not None else None
     try:
         if writer is not None:
@@ -166,7 +166,7 @@ def simulate(
                 topic, obj = record_to_wire(scn.fleet, rec)
                 writer.write_obj(topic, rec.t, obj)
 
-        stats = run_lockstep(agents, router, fleet.t_end, sink, progress=progress)
+        stats = run_lockstep(agents, core, sink, progress=progress)
     finally:
         if writer is not None:
             writer.finish()
@@ -232,7 +232,7 @@ def add_simulate_parser(sub: Any) -> None:
 
 def add_extra_parsers(sub: Any) -> None:
     """Subcommands implemented outside the core (fleet, analysis), if installed."""
-    for modname in ("deploy.cli", "cpf.analysis.cli"):
+    for modname in ("deploy.cli", "deploy.operator", "cpf.analysis.cli"):
         try:
             mod = __import__(modname, fromlist=["add_parsers"])
         except ModuleNotFoundError as exc:

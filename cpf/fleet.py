@@ -19,7 +19,8 @@ from cpf.graphs import Digraph
 from cpf.messages import TopologyAnnouncement
 from cpf.pathfollow import PFGains
 from cpf.paths import Arc, CompositePath, Line, Reparam
-from cpf.scenario import ArcSpec, GainMode, LineSpec, PathSpec, Scenario
+from cpf.scenario import ArcSpec, GainMode, LineSpec, PathSpec, Scenario, TopologySpec
+from cpf.sim import IdealLink, LinkModel, NetworkCore
 from cpf.vehicle import preset
 
 
@@ -56,7 +57,13 @@ class Gains:
 
 @dataclass(frozen=True)
 class Fleet:
-    """Everything needed to run a scenario."""
+    """Everything needed to run a scenario.
+
+    Attributes:
+        topology: the initial topology (version 1, effective at t0).
+        scheduled: the scenario's topology events as announcements (versions 2, 3, ...),
+            each effective from the first update instant at or after the event's t.
+    """
 
     scenario: Scenario
     graph: Digraph
@@ -64,17 +71,61 @@ class Fleet:
     topology: TopologyAnnouncement
     configs: dict[int, AgentConfig]
     formation: FormationSchedule
+    scheduled: tuple[TopologyAnnouncement, ...] = ()
 
     def make_agents(self) -> dict[int, AgentCore]:
         return {vid: AgentCore(cfg) for vid, cfg in self.configs.items()}
+
+    def link_model(self) -> LinkModel:
+        """The scenario's network (the paper's ideal one when there is no [network])."""
+        return IdealLink()
+
+    def make_core(self, link: LinkModel | None = None, t_end: float | None = None) -> NetworkCore:
+        """The network's logic for this fleet, with the scheduled topology changes."""
+        core = NetworkCore(
+            ids=self.graph.ids,
+            t0=self.scenario.time.t0,
+            t_end=self.t_end if t_end is None else t_end,
+            h=self.scenario.time.h,
+            topology=self.topology,
+            link=IdealLink() if link is None else link,
+            first_sends={i: AgentCore(c).next_send_time() for i, c in self.configs.items()},
+        )
+        for ann in self.scheduled:
+            core.schedule(ann)
+        return core
 
     @property
     def t_end(self) -> float:
         return self.scenario.time.t0 + self.scenario.time.duration
 
 
-def scenario_graph(scn: Scenario) -> Digraph:
-    return Digraph(ids=scn.topology.ids, edges=frozenset(scn.topology.edges))
+def scenario_graph(scn: Scenario, topology: TopologySpec | None = None) -> Digraph:
+    top = scn.topology if topology is None else topology
+    return Digraph(ids=top.ids, edges=frozenset(top.edges))
+
+
+def first_update_instant_at_or_after(t0: float, h: float, t: float) -> float:
+    """min { t_k = t0 + k h : t_k >= t } (s), tolerant to rounding of t."""
+    k = math.ceil((t - t0) / h - 1e-9)
+    return t0 + max(k, 0) * h
+
+
+def announcement(
+    scn: Scenario, graph: Digraph, gains: Gains, version: int, t_effective: float
+) -> TopologyAnnouncement:
+    """The announcement of ``graph`` with ``gains`` holding from ``t_effective`` (s)."""
+    return TopologyAnnouncement(
+        version=version,
+        t_effective=t_effective,
+        ids=graph.ids,
+        edges=tuple(sorted(graph.edges)),
+        h=scn.time.h,
+        kc=gains.kc,
+        Kc=gains.Kc,
+        rho=gains.rho,
+        gains_mode=gains.mode.value,
+    )
 
 
 def compute_gains(scn: Scenario, graph: Digraph) -> Gains:
@@ -141,17 +192,17 @@ def build_fleet(scn: Scenario, gains: Gains | None = None) -> Fleet:
         raise ScenarioError("coordination.Kc", f"{len(gains.Kc)} gains for {graph.n} vehicles")
     formation = build_formation(scn)
     ids = graph.ids
-    topology = TopologyAnnouncement(
-        version=1,
-        t_effective=scn.time.t0,
-        ids=ids,
-        edges=tuple(sorted(scn.topology.edges)),
-        h=scn.time.h,
-        kc=gains.kc,
-        Kc=gains.Kc,
-        rho=gains.rho,
-        gains_mode=gains.mode.value,
-    )
+    topology = announcement(scn, graph, gains, 1, scn.time.t0)
+    scheduled: list[TopologyAnnouncement] = []
+    for k, ev in enumerate(scn.events):
+        t_eff = first_update_instant_at_or_after(scn.time.t0, scn.time.h, ev.t)
+        if t_eff <= scn.time.t0 or (scheduled and t_eff <= scheduled[-1].t_effective):
+            raise ScenarioError(
+                f"events[{k}].t", f"takes effect at update instant {t_eff:g} s, which is not "
+                "after t0 and after the previous change"
+            )
+        g = scenario_graph(scn, ev.topology)
+        scheduled.append(announcement(scn, g, compute_gains(scn, g), k + 2, t_eff))
     comp = Compensation(scn.coordination.compensation.value)
     configs: dict[int, AgentConfig] = {}
     for k, vid in enumerate(ids):
@@ -194,4 +245,5 @@ def build_fleet(scn: Scenario, gains: Gains | None = None) -> Fleet:
         topology=topology,
         configs=configs,
         formation=formation,
+        scheduled=tuple(scheduled),
     )

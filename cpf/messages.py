@@ -386,6 +386,34 @@ def delivery_from_wire(obj: Mapping[str, Any]) -> Delivery:
     )
 
 
+def switch_to_wire(sw: TopologySwitch) -> dict[str, Any]:
+    return {
+        "v": SCHEMA_VERSION,
+        "kind": "switch",
+        "t_effective": sw.t_effective,
+        "version": sw.version,
+        "neighbors": list(sw.neighbors),
+        "kc": sw.kc,
+    }
+
+
+def switch_from_wire(obj: Mapping[str, Any]) -> TopologySwitch:
+    nb = _get(obj, "neighbors")
+    if not isinstance(nb, list) or not all(
+        isinstance(j, int) and not isinstance(j, bool) and j >= 1 for j in nb
+    ):
+        raise MessageError(Reason.TYPE.value, "field 'neighbors' is not a list of ids")
+    kc = _num(obj, "kc")
+    if kc < 0:
+        raise MessageError(Reason.TYPE.value, "field 'kc' is negative")
+    return TopologySwitch(
+        t_effective=_num(obj, "t_effective"),
+        version=_int(obj, "version", 1),
+        neighbors=tuple(nb),
+        kc=kc,
+    )
+
+
 # --------------------------------------------------------------------------- sequences
 class SequenceTracker:
     """Per-sender check that sequence numbers increase; counts gaps and rejects."""

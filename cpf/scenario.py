@@ -194,6 +194,20 @@ class TopologySpec:
 
 
 @dataclass(frozen=True)
+class TopologyEvent:
+    """A scheduled topology change (``[[events]]`` with ``kind = "topology"``).
+
+    Attributes:
+        t: requested instant, s; the change holds from the first update instant
+            t_k >= t (the shim announces that instant).
+        topology: the new graph, validated like ``[topology]``.
+    """
+
+    t: float
+    topology: TopologySpec
+
+
+@dataclass(frozen=True)
 class FormationChange:
     """A transition of phi to ``phi`` starting at ``t`` (s) lasting ``duration`` (s, 0 = step)."""
 
@@ -350,7 +364,7 @@ class Scenario:
     paths: tuple[PathSpec, ...]
     vehicles: tuple[VehicleSpec, ...]
     network: dict[str, Any]
-    events: tuple[dict[str, Any], ...]
+    events: tuple[TopologyEvent, ...]
     source_text: str
     source_path: str | None
 
@@ -913,12 +927,16 @@ def _random_edges(
 
 
 def _parse_topology(
-    raw: object, ids: tuple[int, ...], virtual: tuple[int, ...], seed: int
+    raw: object,
+    ids: tuple[int, ...],
+    virtual: tuple[int, ...],
+    seed: int,
+    prefix: str = "topology",
 ) -> TopologySpec:
-    tbl = _table(raw, "topology")
+    tbl = _table(raw, prefix)
     if "family" not in tbl:
-        raise ScenarioError("topology.family", "required key is missing")
-    family = _enum(TopologyFamily, tbl["family"], "topology.family")
+        raise ScenarioError(f"{prefix}.family", "required key is missing")
+    family = _enum(TopologyFamily, tbl["family"], f"{prefix}.family")
     extra = {
         TopologyFamily.EDGES: ("edges",),
         TopologyFamily.STAR: ("leader",),
@@ -926,8 +944,8 @@ def _parse_topology(
     }.get(family, ())
     for key in ("edges", "leader", "p", "seed"):
         if key in tbl and key not in extra:
-            raise ScenarioError(f"topology.{key}", f"not allowed with family = {family.value!r}")
-    _check_keys(tbl, "topology", ("family", *extra))
+            raise ScenarioError(f"{prefix}.{key}", f"not allowed with family = {family.value!r}")
+    _check_keys(tbl, prefix, ("family", *extra))
     n = len(ids)
     leader: int | None = None
     p: float | None = None
@@ -941,10 +959,10 @@ def _parse_topology(
     elif family is TopologyFamily.CHAIN:
         edges = {(ids[k], ids[k + 1]) for k in range(n - 1)}
     elif family is TopologyFamily.STAR:
-        leader = _int(tbl.get("leader", ids[0]), "topology.leader")
+        leader = _int(tbl.get("leader", ids[0]), f"{prefix}.leader")
         if leader not in ids:
             raise ScenarioError(
-                "topology.leader",
+                f"{prefix}.leader",
                 f"unknown vehicle id {leader}; vehicle ids: {', '.join(map(str, ids))}",
             )
         edges = {(leader, i) for i in ids if i != leader}
@@ -952,23 +970,23 @@ def _parse_topology(
         edges = {(j, i) for j in ids for i in ids if i != j}
     elif family is TopologyFamily.EDGES:
         if "edges" not in tbl:
-            raise ScenarioError("topology.edges", 'required when family = "edges"')
-        edges = _parse_edges(_str(tbl["edges"], "topology.edges"), ids, "topology.edges")
+            raise ScenarioError(f"{prefix}.edges", 'required when family = "edges"')
+        edges = _parse_edges(_str(tbl["edges"], f"{prefix}.edges"), ids, f"{prefix}.edges")
     else:  # RANDOM
         if "p" not in tbl:
-            raise ScenarioError("topology.p", 'required when family = "random"')
-        p = _float(tbl["p"], "topology.p")
+            raise ScenarioError(f"{prefix}.p", 'required when family = "random"')
+        p = _float(tbl["p"], f"{prefix}.p")
         if not 0.0 <= p <= 1.0:
-            raise ScenarioError("topology.p", f"expected a probability in [0, 1], found {p!r}")
-        rseed = _int(tbl.get("seed", seed), "topology.seed", minimum=0)
+            raise ScenarioError(f"{prefix}.p", f"expected a probability in [0, 1], found {p!r}")
+        rseed = _int(tbl.get("seed", seed), f"{prefix}.seed", minimum=0)
         if len(virtual) > 1:
             raise ScenarioError(
-                "topology.family",
+                f"{prefix}.family",
                 f"no globally reachable vertex is possible with {len(virtual)} virtual "
                 "vehicles (none of them receives)",
             )
         edges = _random_edges(ids, p, np.random.default_rng(rseed), virtual)
-    where = "topology.edges" if family is TopologyFamily.EDGES else "topology.family"
+    where = f"{prefix}.edges" if family is TopologyFamily.EDGES else f"{prefix}.family"
     for j, i in sorted(edges):
         if i in virtual:
             raise ScenarioError(
@@ -1077,16 +1095,21 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
     raw_events = doc.get("events", [])
     if not isinstance(raw_events, list):
         raise ScenarioError("events", f"expected an array of tables, found {_found(raw_events)}")
-    events: list[dict[str, Any]] = []
+    events: list[TopologyEvent] = []
     for k, re_ in enumerate(raw_events):
         where = f"events[{k}]"
         et = _table(re_, where)
-        if "t" not in et:
-            raise ScenarioError(f"{where}.t", "required key is missing")
+        _check_keys(et, where, ("t", "kind", "topology"), required=("t", "kind", "topology"))
         t = _float(et["t"], f"{where}.t")
         if t < time.t0:
             raise ScenarioError(f"{where}.t", f"expected t >= t0 = {time.t0!r}, found {t!r}")
-        events.append(_raw(et, where))
+        if events and t <= events[-1].t:
+            raise ScenarioError(f"{where}.t", f"events must be in increasing t, found {t!r}")
+        kind = _str(et["kind"], f"{where}.kind")
+        if kind != "topology":
+            raise ScenarioError(f"{where}.kind", f"expected one of: topology; found {kind!r}")
+        top = _parse_topology(et["topology"], ids, virtual, seed, prefix=f"{where}.topology")
+        events.append(TopologyEvent(t=t, topology=top))
 
     return Scenario(
         schema=SCHEMA_VERSION,

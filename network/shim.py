@@ -8,14 +8,27 @@ keys), forwards each transmission of chi_j along the edges j->i of the current
 topology only, publishes one ``cpf/F/net/event`` per transmission per edge, and in
 lockstep mode is the time authority.
 
+All decisions are taken by :class:`cpf.sim.NetworkCore`, the same pure object that
+``cpf simulate`` uses; this module only moves its inputs and outputs over Zenoh.
+
 Lockstep: each grant is a Zenoh query to every vehicle's inbox carrying "advance to
-T" and the deliveries due by T; T is the earliest pending transmission instant of
-any vehicle, so a run costs O(duration / h) rounds.  The routing is
-:class:`cpf.sim.Router`, exactly as in ``cpf simulate``, in the same order (by
-vehicle id, then time), so the trace equals the simulator's.
+T", the deliveries and topology switches due to it; T is the earliest pending
+transmission instant of any vehicle, so a run costs O(duration / h) rounds.  Routing
+happens in the simulator's order (by vehicle id, then time), so the trace equals
+the simulator's.
 
 Realtime: transmissions are routed as they arrive; each delivery is put to the
-receiver's inbox after its sampled delay (a timer heap; zero with the ideal link).
+receiver's inbox when its sampled delay has passed (a timer heap; at once with the
+ideal link).
+
+Control plane: ``cpf/F/control/topology`` (queries from ``cpf topology set``) asks
+for a new topology; the shim validates it (known vehicles, a globally reachable
+vertex), designs its gains (SOCP (15)), answers accept (with the version and the
+update instant from which it holds) or reject (with the reason), and every agent
+switches at that instant.  ``cpf/F/control/status`` answers the shim's status.
+When a vehicle's liveliness token disappears mid-run the shim reports it on
+``cpf/F/net/status`` and says whether the remaining graph still has a globally
+reachable vertex.
 """
 
 from __future__ import annotations
@@ -35,12 +48,13 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from cpf.agent import TIME_TOL, Delivery, Transmission
+from cpf.agent import TIME_TOL, Delivery, TopologySwitch, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.fleet import Fleet, build_fleet
 from cpf.messages import (
     SCHEMA_VERSION,
     SequenceTracker,
+    TopologyAnnouncement,
     delivery_to_wire,
     dumps,
     key_alive,
@@ -49,12 +63,13 @@ from cpf.messages import (
     key_topology,
     loads,
     net_event_to_wire,
+    switch_to_wire,
     topology_to_wire,
     transmission_from_wire,
     vehicle_id_from_key,
 )
 from cpf.scenario import load_scenario
-from cpf.sim import IdealLink, Router, grant_times
+from cpf.sim import NetworkCore, TopologyRejected
 from network.rundir import Mode, Role, RunInfo, user_name
 
 GAINS_FILE = "gains.json"
@@ -130,7 +145,7 @@ class Accounts:
 
 
 class Shim:
-    """Zenoh adapter around :class:`cpf.sim.Router` and the lockstep scheduler."""
+    """Zenoh adapter around :class:`cpf.sim.NetworkCore`."""
 
     def __init__(self, run: RunInfo, fleet: Fleet, session: Any, stop: threading.Event,
                  log: Callable[[str], None]) -> None:
@@ -143,7 +158,13 @@ class Shim:
         self.log = log
         self.F = run.fleet
         self.ids = fleet.graph.ids
-        self.router = Router(topology=fleet.topology, link=IdealLink())
+        self.core: NetworkCore = fleet.make_core(
+            link=fleet.link_model(), t_end=math.inf if run.forever else fleet.t_end
+        )
+        self.router = self.core
+        self._announced = 0
+        self._control: queue.Queue[Any] = queue.Queue()
+        self._lost_reported: set[int] = set()
         self.accounts = Accounts()
         kw = {
             "congestion_control": zenoh.CongestionControl.BLOCK,
@@ -165,6 +186,9 @@ class Shim:
         )
         self._status_q = session.declare_queryable(
             f"cpf/{self.F}/control/status", self._on_status_query
+        )
+        self._topology_q = session.declare_queryable(
+            f"cpf/{self.F}/control/topology", self._control.put
         )
         self.t = fleet.scenario.time.t0
         self.grants = 0
@@ -189,8 +213,11 @@ class Shim:
             "mode": self.run.mode.value,
             "fleet": self.F,
             "grants": self.grants,
-            "delivered": self.router.delivered,
-            "dropped": self.router.dropped,
+            "delivered": self.core.delivered,
+            "dropped": self.core.dropped,
+            "dropped_by_reason": dict(self.core.dropped_by_reason),
+            "topology_version": self.core.active_topology(self.t).version,
+            "versions": [topology_to_wire(v) for v in self.core.versions],
             "alive": sorted(self.liveness.alive),
             "rejected": dict(self.accounts.rejected),
         }
@@ -228,6 +255,10 @@ class Shim:
                 self.accounts.seen(key, seq)
                 if key.endswith("/chi"):
                     txs.append(transmission_from_wire(obj, key_id=vid))
+                elif key.endswith("/state"):
+                    eta = obj.get("eta")
+                    if isinstance(eta, list) and len(eta) == 3:
+                        self.core.positions[vid] = _position(eta[:2])
             except MessageError as exc:
                 self.reject(key, exc.reason, exc.detail)
 
@@ -245,13 +276,66 @@ class Shim:
             raise ShimError(f"not alive after {READY_TIMEOUT_S:g} s: {', '.join(missing)}")
         self.log("shim: every process is alive")
 
-    def publish_route(self, tx: Transmission) -> list[tuple[int, Delivery]]:
-        out: list[tuple[int, Delivery]] = []
-        for dst, dl, ev in self.router.route(tx):
+    def publish_route(self, tx: Transmission, pos: tuple[float, float] | None = None) -> None:
+        """Route one transmission; deliveries wait in the core's per-vehicle queues."""
+        for _dst, _dl, ev in self.core.route(tx, pos):
             self._pub_event.put(dumps(net_event_to_wire(ev)))
-            if dl is not None:
-                out.append((dst, dl))
-        return out
+
+    def announce(self) -> None:
+        """Publish the topology versions not yet announced."""
+        while self._announced < len(self.core.versions):
+            ann = self.core.versions[self._announced]
+            self._pub_topology.put(dumps(topology_to_wire(ann)))
+            edges = ",".join(f"{j}->{i}" for j, i in ann.edges)
+            self.log(f"shim: topology version {ann.version} ({edges}) holds from "
+                     f"t = {ann.t_effective:g} s, rho = {ann.rho:.4f}")
+            self._announced += 1
+
+    def handle_control(self, now: float) -> None:
+        """Answer queued topology requests (main thread only)."""
+        while True:
+            try:
+                query = self._control.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                payload = query.payload
+                req = loads(payload.to_bytes() if payload is not None else b"")
+                ann = topology_request(self.fleet, self.core, req, now)
+                self.core.schedule(ann)
+            except (MessageError, TopologyRejected, CpfError) as exc:
+                why = str(exc)
+                self.log(f"shim: topology request rejected: {why}")
+                query.reply(query.key_expr, dumps({"v": SCHEMA_VERSION, "accepted": False,
+                                                   "reason": why}))
+                continue
+            self.announce()
+            query.reply(query.key_expr, dumps({
+                "v": SCHEMA_VERSION, "accepted": True, "version": ann.version,
+                "t_effective": ann.t_effective, "rho": ann.rho, "Kc": list(ann.Kc),
+                "edges": ",".join(f"{j}->{i}" for j, i in ann.edges),
+            }))
+
+    def check_departures(self) -> None:
+        """Report vehicles whose liveliness token disappeared (once each)."""
+        with self.liveness.cond:
+            departed = list(self.liveness.departed)
+            self.liveness.departed.clear()
+        for key in departed:
+            parts = key.split("/")
+            if len(parts) != 5 or parts[3] != "vehicle":
+                continue
+            vid = int(parts[4])
+            if vid in self._lost_reported or self.core.is_final(self.t):
+                continue
+            self._lost_reported.add(vid)
+            ok, detail = remaining_graph_report(self.core, self._lost_reported, self.t)
+            self.log(f"shim: vehicle {vid} left at t = {self.t:.3f} s; {detail}")
+            self._pub_status.put(dumps({
+                "v": SCHEMA_VERSION, "state": "vehicle-lost", "t": self.t, "vehicle": vid,
+                "lost": sorted(self._lost_reported), "remaining_globally_reachable": ok,
+                "detail": detail,
+            }))
 
     def final_chi_seq(self, vid: int) -> int:
         """Sequence number of vehicle ``vid``'s last transmission at or before t_end."""
@@ -282,7 +366,7 @@ class Shim:
             for tx in self.drain_vehicle_samples(item):
                 self.publish_route(tx)
         expected = dict(self.accounts.last)
-        expected[key_net_event(self.F)] = self.router.event_seq - 1
+        expected[key_net_event(self.F)] = self.core.event_seq - 1
         status = self.status("ended")
         status["expected"] = expected
         self._pub_status.put(dumps(status))
@@ -294,40 +378,46 @@ class Shim:
 
     # ------------------------------------------------------------------ lockstep
     def run_lockstep(self) -> None:
-        t_end = self.fleet.t_end
-        pending: dict[int, list[Delivery]] = {i: [] for i in self.ids}
-        next_send = {i: self.fleet.configs[i].t0 + self.fleet.configs[i].tx_offset
-                     for i in self.ids}
-        self._pub_topology.put(dumps(topology_to_wire(self.router.topology)))
+        core = self.core
         n = 0
         while True:
             if self.stop.is_set():
                 raise StopRequested()
-            T = grant_times(next_send.values(), t_end)
-            final = T >= t_end - TIME_TOL
+            self.handle_control(core.frontier)
+            self.announce()
+            self.check_departures()
+            T = core.next_grant()
+            final = core.is_final(T)
             handlers = {}
             for i in self.ids:
+                events = core.take(i)
                 grant = {
                     "v": SCHEMA_VERSION, "kind": "grant", "n": n, "T": T, "final": final,
-                    "deliveries": [delivery_to_wire(d) for d in pending[i]],
+                    "deliveries": [delivery_to_wire(d) for d in events
+                                   if isinstance(d, Delivery)],
+                    "switches": [switch_to_wire(d) for d in events
+                                 if isinstance(d, TopologySwitch)],
                 }
-                pending[i] = []
                 handlers[i] = self.session.get(
                     key_inbox(self.F, i), payload=dumps(grant), timeout=GRANT_TIMEOUT_S
                 )
-            txs: list[Transmission] = []
+            txs: list[tuple[Transmission, tuple[float, float] | None]] = []
+            reports = {}
             for i in self.ids:
                 ack = self._one_ack(i, handlers[i], n)
-                next_send[i] = float(ack["next_send"])
                 for leaf, field_name in (("state", "state_seq"), ("chi", "chi_seq")):
                     seq = ack.get(field_name)
                     if isinstance(seq, int) and not isinstance(seq, bool) and seq >= 0:
                         self.accounts.seen(f"cpf/{self.F}/vehicle/{i}/{leaf}", seq)
+                p_send = _position(ack.get("p_send"))
                 for raw in ack["transmissions"]:
-                    txs.append(transmission_from_wire(raw, key_id=i))
-            for tx in txs:
-                for dst, dl in self.publish_route(tx):
-                    pending[dst].append(dl)
+                    txs.append((transmission_from_wire(raw, key_id=i), p_send))
+                reports[i] = (float(ack["next_send"]), _position(ack.get("p")))
+            core.granted(T)
+            for i, (ns, p) in reports.items():
+                core.report(i, ns, p)
+            for tx, pos in txs:
+                self.publish_route(tx, pos)
             self.t = T
             self.grants += 1
             self.drain_vehicle_samples()
@@ -358,10 +448,11 @@ class Shim:
 
     # ------------------------------------------------------------------ realtime
     def run_realtime(self) -> None:
+        core = self.core
         t0 = self.fleet.scenario.time.t0
         t_end = None if self.run.forever else self.fleet.t_end
         speed = self.run.speed
-        self._pub_topology.put(dumps(topology_to_wire(self.router.topology)))
+        self.announce()
         wall0 = time.time()
         start = dumps({"v": SCHEMA_VERSION, "kind": "start", "wall0": wall0, "t0": t0,
                        "speed": speed})
@@ -375,18 +466,26 @@ class Shim:
             if self.stop.is_set():
                 raise StopRequested()
             for tx in self.drain_vehicle_samples(first):
-                for dst, dl in self.publish_route(tx):
-                    order += 1
-                    heapq.heappush(timers, (dl.t_deliver, order, dst, dl))
+                self.publish_route(tx, core.positions.get(tx.src))
             now_sim = t0 + (time.time() - wall0) * speed
             self.t = now_sim
+            core.granted(now_sim)
+            self.handle_control(now_sim)
+            self.check_departures()
+            for i in self.ids:
+                for ev in core.take(i):
+                    if isinstance(ev, Delivery):
+                        order += 1
+                        heapq.heappush(timers, (ev.t_deliver, order, i, ev))
+                    else:
+                        self._inbox[i].put(dumps(switch_to_wire(ev)))
             while timers and timers[0][0] <= now_sim + TIME_TOL:
                 _, _, dst, dl = heapq.heappop(timers)
                 self._inbox[dst].put(dumps(delivery_to_wire(dl)))
             if t_end is not None and now_sim >= t_end and not (vehicles & self.liveness.alive):
                 return
             # Block until a vehicle publishes or the next delivery timer is due (or a
-            # short poll, to notice SIGTERM and the vehicles' departure).
+            # short poll, to notice SIGTERM, control requests and departures).
             wait = 0.1 if not timers else max(0.0, (timers[0][0] - now_sim) / speed)
             try:
                 first = self._rx.get(timeout=min(wait, 0.1))
@@ -395,6 +494,88 @@ class Shim:
 
     def close(self) -> None:
         self.token.undeclare()
+
+
+def _position(raw: object) -> tuple[float, float] | None:
+    """(x, y) from a JSON [x, y] (None if absent or malformed)."""
+    if (isinstance(raw, list) and len(raw) == 2
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in raw)
+            and all(math.isfinite(v) for v in raw)):
+        return (float(raw[0]), float(raw[1]))
+    return None
+
+
+def topology_request(
+    fleet: Fleet, core: NetworkCore, req: dict[str, Any], now: float
+) -> TopologyAnnouncement:
+    """Validate a topology request and build its announcement (gains by the scenario's rule).
+
+    ``req``: {"edges": "j->i,..."} or {"family": NAME, "leader": ID, "p": P, "seed": S}.
+    The change holds from the first update instant after now + h/2 (so every agent
+    hears of it before it takes effect).
+
+    Raises:
+        TopologyRejected: unknown vehicle, bad syntax, no globally reachable vertex, ...
+    """
+    import numpy as np
+
+    from cpf.errors import GraphError, NoGloballyReachableVertex
+    from cpf.fleet import announcement, compute_gains
+    from cpf.graphs import Digraph, Family
+
+    ids = fleet.graph.ids
+    try:
+        if "edges" in req:
+            if not isinstance(req["edges"], str):
+                raise TopologyRejected("'edges' must be a string like \"2->1,3->2\"")
+            graph = Digraph.from_text(ids, req["edges"])
+        elif "family" in req:
+            if not isinstance(req["family"], str):
+                raise TopologyRejected("'family' must be a string")
+            seed = req.get("seed", fleet.scenario.seed)
+            if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+                raise TopologyRejected("'seed' must be a non-negative integer")
+            leader = req.get("leader")
+            if leader is not None and (not isinstance(leader, int) or isinstance(leader, bool)):
+                raise TopologyRejected("'leader' must be a vehicle id")
+            p = req.get("p", 0.3)
+            if isinstance(p, bool) or not isinstance(p, int | float) or not 0 <= p <= 1:
+                raise TopologyRejected("'p' must be a probability")
+            graph = Digraph.family(Family.parse(req["family"]), ids, leader=leader,
+                                   rng=np.random.default_rng(seed), p=float(p))
+        else:
+            raise TopologyRejected("give 'edges' or 'family'")
+        for spec in fleet.scenario.vehicles:
+            if spec.is_virtual and graph.neighbors(spec.id):
+                raise TopologyRejected(f"virtual vehicle {spec.id} cannot receive")
+        graph.require_globally_reachable()
+    except NoGloballyReachableVertex as exc:
+        raise TopologyRejected(str(exc)) from None
+    except GraphError as exc:
+        raise TopologyRejected(str(exc)) from None
+    t_eff = core.next_update_instant(now + 0.5 * fleet.scenario.time.h)
+    if t_eff >= core.t_end:
+        raise TopologyRejected(f"the run ends at {core.t_end:g} s, before the next update "
+                               f"instant {t_eff:g} s")
+    gains = compute_gains(fleet.scenario, graph)
+    return announcement(fleet.scenario, graph, gains, core.latest.version + 1, t_eff)
+
+
+def remaining_graph_report(core: NetworkCore, lost: set[int], t: float) -> tuple[bool, str]:
+    """Whether the graph without the ``lost`` vehicles still has a globally reachable vertex."""
+    from cpf.graphs import Digraph
+
+    top = core.active_topology(t)
+    keep = tuple(i for i in top.ids if i not in lost)
+    if not keep:
+        return False, "no vehicle remains"
+    g = Digraph(ids=keep, edges=frozenset((j, i) for j, i in top.edges
+                                          if j in keep and i in keep))
+    roots = g.globally_reachable_vertices()
+    if roots:
+        return True, (f"the remaining graph still has a globally reachable vertex "
+                      f"({', '.join(map(str, roots))})")
+    return False, "the remaining graph has NO globally reachable vertex: coordination is lost"
 
 
 def write_shared_gains(run: RunInfo, fleet: Fleet) -> None:
@@ -451,8 +632,8 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
                 shim.run_lockstep()
             else:
                 shim.run_realtime()
-            say(f"shim: {shim.grants} grants, {shim.router.delivered} delivered, "
-                f"{shim.router.dropped} dropped in {time.perf_counter() - t_wall:.2f} s wall")
+            say(f"shim: {shim.grants} grants, {shim.core.delivered} delivered, "
+                f"{shim.core.dropped} dropped in {time.perf_counter() - t_wall:.2f} s wall")
             shim.finish()
         except StopRequested:
             say(f"shim: stop requested at t = {shim.t:.3f} s")

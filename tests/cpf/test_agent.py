@@ -113,7 +113,7 @@ def test_topology_switch_changes_neighbours_at_its_instant() -> None:
     outs = a.advance(30.0)
     before = next(o for o in outs if isinstance(o, Telemetry) and o.t == 20.0)
     after = next(o for o in outs if isinstance(o, Telemetry) and o.t == 21.0)
-    assert before.topology_version == 0 and [j for j, _ in before.chi_hat] == [1]
+    assert before.topology_version == 1 and [j for j, _ in before.chi_hat] == [1]
     assert after.topology_version == 2 and [j for j, _ in after.chi_hat] == [1, 3]
 
 

@@ -602,9 +602,22 @@ APPENDED: list[tuple[str, str, str, str]] = [
     ("network-not-table", "network = 3\n", "network", "expected a table"),
     ("network-nan", "[network]\nloss = nan\n", "network.loss", "finite"),
     ("network-datetime", "[network]\nwhen = 1979-05-27T07:32:00Z\n", "network.when", "datetime"),
-    ("event-without-t", '[[events]]\nedges = "2->1"\n', "events[0].t", "missing"),
-    ("event-before-t0", "[[events]]\nt = -5.0\n", "events[0].t", ">= t0"),
-    ("event-t-inf", "[[events]]\nt = inf\n", "events[0].t", "finite"),
+    ("event-without-t", '[[events]]\nkind = "topology"\ntopology = { family = "biring" }\n',
+     "events[0].t", "missing"),
+    ("event-before-t0", '[[events]]\nt = -5.0\nkind = "topology"\n'
+     'topology = { family = "biring" }\n', "events[0].t", ">= t0"),
+    ("event-t-inf", '[[events]]\nt = inf\nkind = "topology"\ntopology = { family = "ring" }\n',
+     "events[0].t", "finite"),
+    ("event-bad-kind", '[[events]]\nt = 5.0\nkind = "party"\ntopology = { family = "ring" }\n',
+     "events[0].kind", "topology"),
+    ("event-unknown-key", '[[events]]\nt = 5.0\nkind = "topology"\ncolour = 1\n'
+     'topology = { family = "ring" }\n', "events[0].colour", "unknown key"),
+    ("event-no-grv", '[[events]]\nt = 5.0\nkind = "topology"\n'
+     'topology = { family = "edges", edges = "2->1,3->1" }\n', "events[0].topology.edges",
+     "no globally reachable vertex"),
+    ("event-unknown-id", '[[events]]\nt = 5.0\nkind = "topology"\n'
+     'topology = { family = "edges", edges = "2->1,7->2" }\n', "events[0].topology.edges",
+     "7"),
 ]
 
 
@@ -628,11 +641,12 @@ def test_reserved_tables_stored_raw() -> None:
     text = (
         PAPER
         + '\n[network]\nloss = 0.1\n[network.links]\n"1->2" = 0.5\n'
-        + '[[events]]\nt = 20.0\nedges = "2->1,3->2,1->3"\n'
+        + '[[events]]\nt = 20.0\nkind = "topology"\ntopology = { family = "biring" }\n'
     )
     scn = parse_scenario(text)
     assert scn.network == {"loss": 0.1, "links": {"1->2": 0.5}}
-    assert scn.events == ({"t": 20.0, "edges": "2->1,3->2,1->3"},)
+    (ev,) = scn.events
+    assert ev.t == 20.0 and len(ev.topology.edges) == 6
     json.dumps(scenario_to_dict(scn), allow_nan=False)
 
 

@@ -12,7 +12,7 @@ from numpy.testing import assert_allclose
 from cpf.agent import Telemetry
 from cpf.fleet import build_fleet
 from cpf.scenario import load_scenario
-from cpf.sim import IdealLink, Record, RecordKind, Router, run_lockstep
+from cpf.sim import Record, RecordKind, run_lockstep
 from cpf.theory import chi_update_map, e11, theta
 from cpf.trace import iter_messages
 
@@ -20,8 +20,7 @@ from cpf.trace import iter_messages
 def _run(fleet, grant_hook=None):  # type: ignore[no-untyped-def]
     records: list[Record] = []
     agents = fleet.make_agents()
-    router = Router(topology=fleet.topology, link=IdealLink())
-    run_lockstep(agents, router, fleet.t_end, records.append)
+    run_lockstep(agents, fleet.make_core(), records.append)
     return records
 
 
@@ -133,7 +132,7 @@ def test_grant_slicing_does_not_change_the_trajectory(paper_fleet) -> None:  # t
     shim with TDMA might) gives bit-identical telemetry."""
     ref = _states(_run(paper_fleet))
     agents = paper_fleet.make_agents()
-    router = Router(topology=paper_fleet.topology, link=IdealLink())
+    core = paper_fleet.make_core()
     rng = np.random.default_rng(7)
     got: dict[int, list[Telemetry]] = defaultdict(list)
     T = 0.0
@@ -148,10 +147,13 @@ def test_grant_slicing_does_not_change_the_trajectory(paper_fleet) -> None:  # t
                     got[vid].append(out)
                 else:
                     txs.append(out)
+        core.granted(T)
         for tx in txs:
-            for dst, dl, _ in router.route(tx):
+            for _dst, dl, _ in core.route(tx):
                 assert dl is not None
-                agents[dst].queue(dl)
+        for vid in sorted(agents):
+            for ev in core.take(vid):
+                agents[vid].queue(ev)
     for vid in got:
         n = len(got[vid])
         assert got[vid] == ref[vid][:n]
@@ -168,3 +170,28 @@ def test_virtual_leader_fleet_converges() -> None:
     for vid, s in last.items():
         # chi consensus with the leader at rate rho per period (atol: rho^K x initial spread)
         assert abs(s.chi - last[leader].chi) < 0.05, vid
+
+
+def test_scheduled_topology_change_applies_at_the_same_instant_everywhere() -> None:
+    """paper-switch.toml: directed ring -> bidirectional ring at the update instant 200 s.
+    Every agent samples version 1 at t = 200 (left limit) and version 2 from the next sample on;
+    transmissions from t = 200 on travel along the new edges (6 per update)."""
+    scn = load_scenario(Path(__file__).resolve().parents[2] / "scenarios" / "paper-switch.toml")
+    fleet = build_fleet(scn)
+    assert [a.t_effective for a in fleet.scheduled] == [200.0]
+    records = _run(fleet)
+    tops = [r.payload for r in records if r.kind is RecordKind.TOPOLOGY]
+    assert [t.version for t in tops] == [1, 2]  # type: ignore[union-attr]
+    states = _states(records)
+    for vid in (1, 2, 3):
+        by_t = {s.t: s for s in states[vid]}
+        assert by_t[200.0].topology_version == 1 and len(by_t[200.0].chi_hat) == 1
+        assert by_t[201.0].topology_version == 2 and len(by_t[201.0].chi_hat) == 2
+    events = [r.payload for r in records if r.kind is RecordKind.NET_EVENT]
+    per_t: dict[float, int] = defaultdict(int)
+    for ev in events:
+        per_t[ev.t_send] += 1  # type: ignore[union-attr]
+    assert per_t[190.0] == 3 and per_t[200.0] == 6
+    # the complete graph on 3 vertices: SOCP gives k_c = ln 3 (y* = 2/3), rho = 0 (to 1e-9)
+    assert tops[1].kc == pytest.approx(np.log(3.0), abs=1e-6)  # type: ignore[union-attr]
+    assert tops[1].rho < 1e-8  # type: ignore[union-attr]

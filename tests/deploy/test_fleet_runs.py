@@ -11,7 +11,14 @@ from collections import defaultdict
 from pathlib import Path
 
 import pytest
-from test_launcher import CPF, ENV, ROOT, guard, leftovers, run_cpf  # noqa: F401 (fixture)
+from test_launcher import (  # noqa: F401 (guard is a fixture)
+    ROOT,
+    Launched,
+    guard,
+    leftovers,
+    run_cpf,
+    short_scenario,
+)
 
 from cpf.commands import Summary, simulate
 from cpf.fleet import build_fleet
@@ -67,7 +74,7 @@ def _check_processes(info: RunInfo, n_vehicles: int) -> None:
 
 @pytest.mark.integration
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("name", ["paper.toml", "leader6.toml"])
+@pytest.mark.parametrize("name", ["paper.toml", "leader6.toml", "paper-switch.toml"])
 def test_lockstep_fleet_equals_simulate(guard: Path, name: str) -> None:  # noqa: F811
     scenario = ROOT / "scenarios" / name
     out, info = _fleet_run(scenario, guard)
@@ -106,3 +113,43 @@ def test_realtime_speed_30_converges_like_the_reference(guard: Path) -> None:  #
         assert s["pf_error"] < 0.05, vid
     chis = [m.data for m in iter_messages(out) if m.topic.endswith("/chi")]
     assert len(chis) == 93 and all("wall_ns" in c for c in chis)
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_live_topology_change_and_refusal(guard: Path) -> None:  # noqa: F811
+    """`cpf topology set` on a running realtime fleet: an invalid request is refused (exit 1,
+    reason printed, nothing changes); a valid one is accepted with an update instant at which
+    every agent switches (all their samples after it carry the new version, none before).
+    The run is finite (60 s at speed 5), so its end is what the test waits for."""
+    scenario = short_scenario(guard, 60.0)
+    rd = guard / "run"
+    out = guard / "live.mcap"
+    run = Launched(["run", str(scenario), "--out", str(out), "--run-dir", str(rd), "--mode",
+                    "realtime", "--speed", "5"], guard)
+    run.wait_line(r"running \(realtime\)", 120)
+    bad = run_cpf(["topology", "set", "--run-dir", str(rd), "--edges", "2->1,3->1"], guard, 90)
+    assert bad.returncode == 1
+    assert "rejected" in bad.stderr and "no globally reachable vertex" in bad.stderr
+    unknown = run_cpf(["topology", "set", "--run-dir", str(rd), "--edges", "2->1,9->2"],
+                      guard, 90)
+    assert unknown.returncode == 1 and "9" in unknown.stderr
+    ok = run_cpf(["topology", "set", "--run-dir", str(rd), "--family", "biring", "--json"],
+                 guard, 90)
+    assert ok.returncode == 0, ok.stderr
+    ans = json.loads(ok.stdout.splitlines()[-1])
+    assert ans["accepted"] is True and ans["version"] == 2
+    t_eff = float(ans["t_effective"])
+    assert t_eff % 10.0 == 0.0 and t_eff < 60.0  # an update instant t_k = k h
+    rc, _ = run.wait(200)
+    assert rc == 0, run.err
+    assert leftovers(guard) == []
+    info = RunInfo.load(rd)
+    tops = [m.data["version"] for m in iter_messages(out, [f"cpf/{info.fleet}/topology"])]
+    assert tops == [1, 2]  # the refused requests changed nothing
+    st = _states(out, info.fleet)
+    for vid, samples in st.items():
+        for s in samples:
+            expect = 2 if s["t"] > t_eff + 1e-9 else 1
+            assert s["topology_version"] == expect, (vid, s["t"], t_eff)
+        assert any(s["topology_version"] == 2 for s in samples), vid

@@ -1,0 +1,158 @@
+"""Operator commands: short-lived Zenoh clients talking to a running shim's control plane.
+
+``cpf topology set --fleet F (--edges "2->1,..." | --family ring [--leader I])``
+asks the shim of fleet F for a new topology.  The shim validates it (known
+vehicles, a globally reachable vertex), designs the gains (SOCP (15)) and answers
+accept -- with the version and the update instant from which it holds, at which
+every agent switches -- or reject with the reason; the command then exits 1 and
+prints the reason.  ``cpf topology show --fleet F`` prints the shim's status.
+
+The fleet is found through its run directory (``runs/*/run.json`` whose ``fleet`` is
+F, or ``--run-dir``), which holds the router port and the operator's password.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import IO, Any
+
+from cpf.errors import CpfError
+from network.rundir import RUN_FILE, Role, RunDirError, RunInfo, read_secret, user_name
+
+RUNS_DIR = "runs"
+#: Wall seconds to wait for the shim's answer.
+REPLY_TIMEOUT_S = 60.0
+EXIT_OK, EXIT_REJECTED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class OperatorError(CpfError):
+    """The fleet cannot be reached or answered nonsense."""
+
+
+def find_run(fleet: str | None, run_dir: str | None, root: Path) -> RunInfo:
+    """The run of ``fleet`` under ``root`` (newest first), or the given run directory."""
+    if run_dir is not None:
+        return RunInfo.load(run_dir)
+    if fleet is None:
+        raise OperatorError("give --fleet F (or --run-dir DIR)")
+    try:
+        candidates = sorted(root.glob(f"*/{RUN_FILE}"), key=lambda p: p.stat().st_mtime,
+                            reverse=True)
+    except OSError as exc:
+        raise OperatorError(f"cannot list {root}: {exc.strerror}") from None
+    for p in candidates:
+        try:
+            info = RunInfo.load(p.parent)
+        except RunDirError:
+            continue
+        if info.fleet == fleet:
+            return info
+    raise OperatorError(f"no run of fleet {fleet!r} under {root}")
+
+
+def request(info: RunInfo, leaf: str, payload: dict[str, Any]) -> dict[str, Any]:
+    """One query to ``cpf/F/control/<leaf>``; the shim's JSON answer."""
+    import zenoh
+
+    from network.zenoh_config import client_config
+
+    user = user_name(Role.OPERATOR)
+    cfg = client_config(info.router_port, user=user, password=read_secret(info, user))
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        raise OperatorError(f"cannot reach the shim of {info.fleet} at "
+                            f"{info.router_endpoint}: {exc}") from None
+    try:
+        replies = list(session.get(f"cpf/{info.fleet}/control/{leaf}",
+                                   payload=json.dumps({"v": 1, **payload}).encode(),
+                                   timeout=REPLY_TIMEOUT_S))
+    finally:
+        session.close()
+    for r in replies:
+        if r.ok is not None:
+            try:
+                obj = json.loads(r.ok.payload.to_bytes())
+            except ValueError:
+                raise OperatorError("the shim's answer is not JSON") from None
+            if isinstance(obj, dict):
+                return obj
+    raise OperatorError(f"no answer from the shim of {info.fleet} within "
+                        f"{REPLY_TIMEOUT_S:g} s (is the fleet running?)")
+
+
+def topology_set(args: argparse.Namespace, out: IO[str], err: IO[str]) -> int:
+    if (args.edges is None) == (args.family is None):
+        print("cpf topology set: error: give exactly one of --edges or --family", file=err)
+        return EXIT_BAD_INPUT
+    payload: dict[str, Any] = {}
+    if args.edges is not None:
+        payload["edges"] = args.edges
+    else:
+        payload["family"] = args.family
+        if args.leader is not None:
+            payload["leader"] = args.leader
+        if args.p is not None:
+            payload["p"] = args.p
+        if args.seed is not None:
+            payload["seed"] = args.seed
+    try:
+        info = find_run(args.fleet, args.run_dir, Path(args.root))
+        ans = request(info, "topology", payload)
+    except (OperatorError, RunDirError) as exc:
+        print(f"cpf topology set: error: {exc}", file=err)
+        return EXIT_BAD_INPUT
+    if ans.get("accepted") is True:
+        print(f"accepted: topology version {ans.get('version')} ({ans.get('edges')}) holds from "
+              f"t = {ans.get('t_effective')} s; rho(E11) = {ans.get('rho')}", file=out)
+        if args.json:
+            print(json.dumps(ans, sort_keys=True), file=out)
+        return EXIT_OK
+    print(f"cpf topology set: rejected: {ans.get('reason', 'no reason given')}", file=err)
+    return EXIT_REJECTED
+
+
+def topology_show(args: argparse.Namespace, out: IO[str], err: IO[str]) -> int:
+    try:
+        info = find_run(args.fleet, args.run_dir, Path(args.root))
+        ans = request(info, "status", {})
+    except (OperatorError, RunDirError) as exc:
+        print(f"cpf topology show: error: {exc}", file=err)
+        return EXIT_BAD_INPUT
+    print(json.dumps(ans, indent=2, sort_keys=True), file=out)
+    return EXIT_OK
+
+
+def _run(args: argparse.Namespace) -> int:
+    fn = topology_set if args.action == "set" else topology_show
+    return fn(args, sys.stdout, sys.stderr)
+
+
+def add_parsers(sub: Any) -> None:
+    p = sub.add_parser(
+        "topology",
+        help="change or show the topology of a running fleet",
+        description=__doc__.split("\n\n")[1] if __doc__ else None,
+    )
+    acts = p.add_subparsers(dest="action", metavar="ACTION")
+    acts.required = True
+    for name, helptext in (("set", "request a new topology (exit 1 when the shim rejects it)"),
+                           ("show", "print the shim's status and topology versions")):
+        q = acts.add_parser(name, help=helptext)
+        q.add_argument("--fleet", metavar="F", help="fleet name of the run (see cpf status)")
+        q.add_argument("--run-dir", metavar="DIR", help="the run directory instead of --fleet")
+        q.add_argument("--root", default=RUNS_DIR, metavar="DIR",
+                       help="where run directories live (default: runs)")
+        if name == "set":
+            q.add_argument("--edges", metavar="EDGES",
+                           help='edges "j->i,..." (vehicle i receives from j)')
+            q.add_argument("--family", metavar="FAMILY",
+                           help="ring, biring, chain, star, complete or random")
+            q.add_argument("--leader", type=int, metavar="ID", help="leader for --family star")
+            q.add_argument("--p", type=float, help="edge probability for --family random")
+            q.add_argument("--seed", type=int, help="seed for --family random")
+            q.add_argument("--json", action="store_true", help="also print the answer as JSON")
+        q.set_defaults(func=_run)
