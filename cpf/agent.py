@@ -91,6 +91,11 @@ class AgentConfig:
         xi0: initial xi of a virtual vehicle (ignored with a plant), m.
         compensation: predictor reset rule on delayed deliveries.
         tx_offset: transmission offset within the period (TDMA), s, 0 <= offset < h.
+        clock_offset: this vehicle's clock reads t + clock_offset + clock_drift (t - t0), s.
+        clock_drift: rate error of this vehicle's clock, s/s (> -1).  The vehicle sends
+            when its own clock reads t0 + k h + tx_offset, so transmissions of vehicles
+            with different clocks are not simultaneous.  (Message time stamps and delay
+            compensation use the true time.)
     """
 
     vehicle_id: int
@@ -106,9 +111,12 @@ class AgentConfig:
     xi0: float = 0.0
     compensation: Compensation = Compensation.NONE
     tx_offset: float = 0.0
+    clock_offset: float = 0.0
+    clock_drift: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("t0", "dt", "h", "v_L", "kc", "telemetry_period", "xi0", "tx_offset"):
+        for name in ("t0", "dt", "h", "v_L", "kc", "telemetry_period", "xi0", "tx_offset",
+                     "clock_offset", "clock_drift"):
             if not math.isfinite(getattr(self, name)):
                 raise CpfError(f"agent {self.vehicle_id}: {name} is not finite")
         if self.dt <= 0 or self.h <= 0 or self.telemetry_period <= 0:
@@ -117,6 +125,8 @@ class AgentConfig:
             raise CpfError(f"agent {self.vehicle_id}: kc must be >= 0")
         if not 0.0 <= self.tx_offset < self.h:
             raise CpfError(f"agent {self.vehicle_id}: tx_offset must lie in [0, h)")
+        if not -0.5 < self.clock_drift < 0.5:
+            raise CpfError(f"agent {self.vehicle_id}: clock_drift must lie in (-0.5, 0.5)")
         if self.vehicle_id in self.neighbors:
             raise CpfError(f"agent {self.vehicle_id}: a vehicle cannot be its own neighbour")
 
@@ -224,6 +234,11 @@ class AgentCore:
         self._tx_seq = 0
         self._tm_seq = 0
         self._k_send = 0  # index of the next transmission instant
+        self._k_first = 0
+        if config.clock_offset > 0.0:
+            # the vehicle's clock is ahead: skip instants it reached before t0
+            while self.send_instant(0) < config.t0 - TIME_TOL:
+                self._k_first += 1
         self._q_sample = 0  # index of the next periodic sample
         phi0 = c.formation.at(c.t0)[0]
         plant = c.plant
@@ -245,6 +260,8 @@ class AgentCore:
         self._hat_sum0 = 0.0
         self._recompute_hat_sum()
         self.rejected_events = 0
+        self.stale_deliveries = 0
+        self._last_seq: dict[int, int] = {}
         self._pos_at_send: tuple[float, float] | None = None
 
     # ------------------------------------------------------------------ queries
@@ -276,9 +293,15 @@ class AgentCore:
         return self._tx_seq - 1
 
     def send_instant(self, k: int) -> float:
-        """The k-th transmission instant t_k + offset_i, s."""
+        """The k-th transmission instant, s: when the vehicle's clock reads t0 + k h + offset_i.
+
+        Counted from the first such instant at or after t0 (``_k_first``).
+        """
         c = self.config
-        return c.t0 + k * c.h + c.tx_offset
+        kk = k + self._k_first
+        if c.clock_offset == 0.0 and c.clock_drift == 0.0:
+            return c.t0 + kk * c.h + c.tx_offset
+        return c.t0 + (kk * c.h + c.tx_offset - c.clock_offset) / (1.0 + c.clock_drift)
 
     def next_send_time(self) -> float:
         """The next transmission instant not yet reached (or reached but not yet sent)."""
@@ -341,6 +364,12 @@ class AgentCore:
                     # not (or no longer) a neighbour: the network should not have sent it
                     self.rejected_events += 1
                     continue
+                if ev.seq <= self._last_seq.get(ev.src, -1):
+                    # a duplicate, or overtaken by a newer transmission (reordering):
+                    # applying it would move the predictor back in time
+                    self.stale_deliveries += 1
+                    continue
+                self._last_seq[ev.src] = ev.seq
                 # reset at t_deliver: (8), or (7) over the modelled delay with compensation
                 value = ev.chi
                 if self.config.compensation is Compensation.DELAY:

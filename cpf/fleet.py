@@ -237,6 +237,8 @@ def build_fleet(scn: Scenario, gains: Gains | None = None) -> Fleet:
             plant=plant,
             xi0=xi0,
             compensation=comp,
+            clock_offset=v.clock_offset,
+            clock_drift=v.clock_drift,
         )
     return Fleet(
         scenario=scn,

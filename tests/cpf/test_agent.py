@@ -137,3 +137,34 @@ def test_bad_config_refused() -> None:
         AgentCore(AgentConfig(vehicle_id=1, t0=0.0, dt=0.05, h=10.0, v_L=1.0, kc=0.0,
                               neighbors=(), formation=FLAT, telemetry_period=1.0, plant=None,
                               tx_offset=10.0))
+
+
+def _clocked(offset: float, drift: float, tx_offset: float = 0.0) -> AgentCore:
+    return AgentCore(AgentConfig(
+        vehicle_id=1, t0=0.0, dt=0.05, h=10.0, v_L=1.0, kc=0.0, neighbors=(), formation=FLAT,
+        telemetry_period=1.0, plant=None, tx_offset=tx_offset, clock_offset=offset,
+        clock_drift=drift,
+    ))
+
+
+def test_clock_offset_and_drift_shift_transmissions() -> None:
+    """The vehicle sends when its clock t + offset + drift t reads k h + tx_offset:
+    t_k = (k h + tx_offset - offset) / (1 + drift)  (closed form)."""
+    for offset, drift, txo in ((0.3, 0.0, 0.0), (-0.2, 1e-3, 2.0), (0.0, -2e-3, 0.5)):
+        a = _clocked(offset, drift, txo)
+        sends = [o.t for o in a.advance(35.0) if isinstance(o, Transmission)]
+        k0 = 1 if (txo - offset) < 0 else 0
+        want = [(k * 10.0 + txo - offset) / (1 + drift) for k in range(k0, k0 + len(sends))]
+        assert_allclose(sends, want, atol=1e-9)  # TIME_TOL snapping
+        assert sends[0] >= 0.0 and len(sends) >= 3
+
+
+def test_stale_and_duplicate_deliveries_are_ignored() -> None:
+    a = _virtual(vid=2, neighbors=(1,), kc=0.05)
+    a.advance(0.0)
+    a.queue(Delivery(t_deliver=1.0, src=1, chi=5.0, t_send=0.5, seq=3))
+    a.queue(Delivery(t_deliver=2.0, src=1, chi=4.0, t_send=0.2, seq=2))  # overtaken
+    a.queue(Delivery(t_deliver=2.5, src=1, chi=5.0, t_send=0.5, seq=3))  # duplicate
+    a.advance(3.0)
+    assert a.stale_deliveries == 2
+    assert_allclose(a.chi_hat(3.0)[1], 5.0 + 2.0, atol=1e-12)  # reset at t=1, model since
