@@ -17,10 +17,11 @@ from cpf.errors import ScenarioError
 from cpf.formation import FormationSchedule, Transition
 from cpf.graphs import Digraph
 from cpf.messages import TopologyAnnouncement
+from cpf.netspec import tdma_offsets
 from cpf.pathfollow import PFGains
 from cpf.paths import Arc, CompositePath, Line, Reparam
 from cpf.scenario import ArcSpec, GainMode, LineSpec, PathSpec, Scenario, TopologySpec
-from cpf.sim import IdealLink, LinkModel, NetworkCore
+from cpf.sim import LinkModel, NetworkCore
 from cpf.vehicle import preset
 
 
@@ -78,17 +79,23 @@ class Fleet:
 
     def link_model(self) -> LinkModel:
         """The scenario's network (the paper's ideal one when there is no [network])."""
-        return IdealLink()
+        from cpf.links import build_link_model
+
+        scn = self.scenario
+        return build_link_model(scn.network, scn.seed, v_L=scn.coordination.v_L)
 
     def make_core(self, link: LinkModel | None = None, t_end: float | None = None) -> NetworkCore:
-        """The network's logic for this fleet, with the scheduled topology changes."""
+        """The network's logic for this fleet, with the scheduled topology changes.
+
+        ``link`` defaults to the scenario's network (:meth:`link_model`).
+        """
         core = NetworkCore(
             ids=self.graph.ids,
             t0=self.scenario.time.t0,
             t_end=self.t_end if t_end is None else t_end,
             h=self.scenario.time.h,
             topology=self.topology,
-            link=IdealLink() if link is None else link,
+            link=self.link_model() if link is None else link,
             first_sends={i: AgentCore(c).next_send_time() for i, c in self.configs.items()},
         )
         for ann in self.scheduled:
@@ -204,6 +211,7 @@ def build_fleet(scn: Scenario, gains: Gains | None = None) -> Fleet:
         g = scenario_graph(scn, ev.topology)
         scheduled.append(announcement(scn, g, compute_gains(scn, g), k + 2, t_eff))
     comp = Compensation(scn.coordination.compensation.value)
+    offsets = tdma_offsets(scn.network, ids, scn.time.h)
     configs: dict[int, AgentConfig] = {}
     for k, vid in enumerate(ids):
         v = scn.vehicle(vid)
@@ -237,6 +245,7 @@ def build_fleet(scn: Scenario, gains: Gains | None = None) -> Fleet:
             plant=plant,
             xi0=xi0,
             compensation=comp,
+            tx_offset=offsets.get(vid, 0.0),
             clock_offset=v.clock_offset,
             clock_drift=v.clock_drift,
         )

@@ -49,6 +49,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from cpf.errors import ScenarioError
+from cpf.netspec import NetworkSpec, parse_network
 
 SCHEMA_VERSION = 1
 """The only scenario schema version this loader accepts."""
@@ -363,7 +364,7 @@ class Scenario:
     formation: FormationSpec
     paths: tuple[PathSpec, ...]
     vehicles: tuple[VehicleSpec, ...]
-    network: dict[str, Any]
+    network: NetworkSpec
     events: tuple[TopologyEvent, ...]
     source_text: str
     source_path: str | None
@@ -1091,7 +1092,10 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
     topology = _parse_topology(doc["topology"], ids, virtual, seed)
     formation = _parse_formation(doc["formation"], n, time.t0)
 
-    network = _raw(_table(doc.get("network", {}), "network"), "network")
+    network = parse_network(
+        _raw(_table(doc.get("network", {}), "network"), "network"),
+        ids=ids, h=time.h, t0=time.t0,
+    )
     raw_events = doc.get("events", [])
     if not isinstance(raw_events, list):
         raise ScenarioError("events", f"expected an array of tables, found {_found(raw_events)}")

@@ -24,39 +24,10 @@ from typing import Protocol
 
 from cpf.agent import TIME_TOL, AgentCore, Delivery, Telemetry, TopologySwitch, Transmission
 from cpf.errors import CpfError
+from cpf.links import LinkContext, LinkDecision
 from cpf.messages import NetEvent, Outcome, TopologyAnnouncement
 
 Position = tuple[float, float] | None
-
-
-@dataclass(frozen=True)
-class LinkContext:
-    """What a link model may know of one transmission besides the message.
-
-    Attributes:
-        src_pos: sender's position (x, y) at the send instant, m, inertial frame.
-        dst_pos: receiver's latest known position (x, y), m (None if unknown/virtual).
-    """
-
-    src_pos: Position = None
-    dst_pos: Position = None
-
-
-@dataclass(frozen=True)
-class LinkDecision:
-    """What the network does with one transmission on one edge.
-
-    Attributes:
-        delivered: False when the message is dropped.
-        delay: delivery delay after the send instant, s (>= 0).
-        reason: why it was dropped (None when delivered).
-        chi: the value delivered when the network alters it (quantisation), else None.
-    """
-
-    delivered: bool
-    delay: float = 0.0
-    reason: str | None = None
-    chi: float | None = None
 
 
 class LinkModel(Protocol):
@@ -69,7 +40,7 @@ class LinkModel(Protocol):
     """
 
     def decide(
-        self, src: int, dst: int, tx: Transmission, ctx: LinkContext
+        self, src: int, dst: int, tx: Transmission, ctx: LinkContext | None = None
     ) -> Sequence[LinkDecision]: ...
 
 
@@ -77,9 +48,9 @@ class IdealLink:
     """The paper's network: instantaneous and lossless (delay 0)."""
 
     def decide(
-        self, src: int, dst: int, tx: Transmission, ctx: LinkContext
+        self, src: int, dst: int, tx: Transmission, ctx: LinkContext | None = None
     ) -> Sequence[LinkDecision]:
-        return (LinkDecision(delivered=True, delay=0.0),)
+        return (LinkDecision(delivered=True, delay=0.0, chi=tx.chi),)
 
 
 class TopologyRejected(CpfError):
@@ -225,7 +196,7 @@ class NetworkCore:
             self.positions[tx.src] = src_pos
         out: list[tuple[int, Delivery | None, NetEvent]] = []
         for dst in self.receivers(tx.src, tx.t):
-            ctx = LinkContext(src_pos=self.positions.get(tx.src), dst_pos=self.positions.get(dst))
+            ctx = LinkContext(src_xy=self.positions.get(tx.src), dst_xy=self.positions.get(dst))
             decisions = self.link.decide(tx.src, dst, tx, ctx)
             if not decisions:
                 raise CpfError(f"link model returned no decision for {tx.src}->{dst}")

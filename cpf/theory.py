@@ -438,3 +438,37 @@ def chi_update_map(
     M: FloatArray = E[:n, :n] + E[:n, n : 2 * n]
     c: FloatArray = E[:n, 2 * n].copy()
     return M, c
+
+
+def delayed_reset_speed(a: float, h: float, tau: float, v_L: float, compensated: bool) -> float:
+    """Common speed of the information states in steady state with a constant delay.
+
+    Every reset (8) of period k happens at t_k + tau (0 <= tau < h) instead of t_k, and
+    every vehicle has the same a = k_ci d_i (1/s), as with the restricted gains
+    K_c = k_c h^-1 D^+ (then a = k_c / h).  In the consensus mode all chi_i equal c(t),
+    all predictors equal chi_hat(t), and e = c - chi_hat obeys e' = -a e between resets
+    with, at t_k + tau, chi_hat := c(t_k) + delta, delta = v_L tau with delay
+    compensation (the predictor model (7)) and 0 with the plain reset.  The periodic
+    solution has e(t_k + tau^+) = E with
+
+        E (1 + exp(-a (h - tau)) - exp(-a h)) = v_L tau - delta,
+
+    and c advances per period by v_L h - E (1 - exp(-a h)), so the common speed is
+
+        s = v_L - E (1 - exp(-a h)) / h.
+
+    Compensated: E = 0 and s = v_L exactly (the paper's behaviour).  Plain reset:
+    s = v_L [1 - tau (1 - e^{-ah}) / (h (1 + e^{-a(h-tau)} - e^{-ah}))] < v_L: the
+    formation pattern is unchanged (a uniform input does not affect the disagreement)
+    but the whole fleet falls behind the schedule xi = v_L t, so the path followers see
+    zeta = R (s - v_L) != 0 and their errors settle at a non-zero value.
+
+    Args:
+        a: k_ci d_i, 1/s (> 0).  h: period, s.  tau: delay, s, in [0, h).
+        v_L: leader speed, 1/s.  compensated: delay-compensated resets.
+    """
+    if not (a > 0 and h > 0 and 0 <= tau < h):
+        raise CoordinationParameterError("tau", "need a > 0, h > 0 and 0 <= tau < h")
+    delta = v_L * tau if compensated else 0.0
+    E = (v_L * tau - delta) / (1.0 + np.exp(-a * (h - tau)) - np.exp(-a * h))
+    return float(v_L - E * (1.0 - np.exp(-a * h)) / h)

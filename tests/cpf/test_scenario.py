@@ -600,7 +600,8 @@ def test_refused(old: str, new: str, field: str, fragment: str) -> None:
 
 APPENDED: list[tuple[str, str, str, str]] = [
     ("network-not-table", "network = 3\n", "network", "expected a table"),
-    ("network-nan", "[network]\nloss = nan\n", "network.loss", "finite"),
+    ("network-nan", "[network]\nloss = { model = \"bernoulli\", p = nan }\n", "network.loss.p",
+     "finite"),
     ("network-datetime", "[network]\nwhen = 1979-05-27T07:32:00Z\n", "network.when", "datetime"),
     ("event-without-t", '[[events]]\nkind = "topology"\ntopology = { family = "biring" }\n',
      "events[0].t", "missing"),
@@ -637,14 +638,14 @@ def test_refused_reserved_tables(tail: str, field: str, fragment: str) -> None:
     assert fragment in err.message, err.message
 
 
-def test_reserved_tables_stored_raw() -> None:
+def test_network_and_events_are_parsed() -> None:
     text = (
         PAPER
-        + '\n[network]\nloss = 0.1\n[network.links]\n"1->2" = 0.5\n'
+        + '\n[network]\nloss = { model = "bernoulli", p = 0.1 }\n'
         + '[[events]]\nt = 20.0\nkind = "topology"\ntopology = { family = "biring" }\n'
     )
     scn = parse_scenario(text)
-    assert scn.network == {"loss": 0.1, "links": {"1->2": 0.5}}
+    assert scn.network.link(2, 1).loss.p == 0.1
     (ev,) = scn.events
     assert ev.t == 20.0 and len(ev.topology.edges) == 6
     json.dumps(scenario_to_dict(scn), allow_nan=False)

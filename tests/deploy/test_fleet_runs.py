@@ -74,7 +74,9 @@ def _check_processes(info: RunInfo, n_vehicles: int) -> None:
 
 @pytest.mark.integration
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("name", ["paper.toml", "leader6.toml", "paper-switch.toml"])
+@pytest.mark.parametrize(
+    "name", ["paper.toml", "leader6.toml", "paper-switch.toml", "paper-acoustic.toml"]
+)
 def test_lockstep_fleet_equals_simulate(guard: Path, name: str) -> None:  # noqa: F811
     scenario = ROOT / "scenarios" / name
     out, info = _fleet_run(scenario, guard)
