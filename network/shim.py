@@ -105,6 +105,7 @@ class Liveness:
     alive: set[str] = field(default_factory=set)
     cond: threading.Condition = field(default_factory=threading.Condition)
     departed: list[str] = field(default_factory=list)
+    ever: set[str] = field(default_factory=set)
 
     def on_sample(self, sample: Any) -> None:
         import zenoh
@@ -113,6 +114,7 @@ class Liveness:
         with self.cond:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(key)
+                self.ever.add(key)
             else:
                 self.alive.discard(key)
                 self.departed.append(key)
@@ -220,7 +222,18 @@ class Shim:
             "versions": [topology_to_wire(v) for v in self.core.versions],
             "alive": sorted(self.liveness.alive),
             "rejected": dict(self.accounts.rejected),
+            **self.lost_report(),
         }
+
+    def lost_report(self) -> dict[str, Any]:
+        """Vehicles that held a token and lost it, and what that leaves of the graph."""
+        with self.liveness.cond:
+            gone = set(self.liveness.ever) - set(self.liveness.alive)
+        lost = sorted(int(k.rsplit("/", 1)[1]) for k in gone if "/alive/vehicle/" in k)
+        if not lost:
+            return {"lost": [], "remaining_globally_reachable": True}
+        ok, detail = remaining_graph_report(self.core, set(lost), self.t)
+        return {"lost": lost, "remaining_globally_reachable": ok, "remaining_detail": detail}
 
     # ------------------------------------------------------------------ validation
     def reject(self, key: str, reason: str, detail: str) -> None:

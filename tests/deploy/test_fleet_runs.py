@@ -155,3 +155,58 @@ def test_live_topology_change_and_refusal(guard: Path) -> None:  # noqa: F811
             expect = 2 if s["t"] > t_eff + 1e-9 else 1
             assert s["topology_version"] == expect, (vid, s["t"], t_eff)
         assert any(s["topology_version"] == 2 for s in samples), vid
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_lost_vehicle_is_reported_with_reachability(guard: Path) -> None:  # noqa: F811
+    """leader6 (a virtual leader informing 5 vessels, star): when the leader's process dies
+    the shim reports it (status and cpf/F/net/status) and says that the remaining graph has
+    no globally reachable vertex."""
+    import signal
+    import threading
+
+    import zenoh
+
+    from network.rundir import read_secret
+    from network.zenoh_config import client_config
+
+    rd = guard / "run"
+    up = run_cpf(["up", str(ROOT / "scenarios" / "leader6.toml"), "--speed", "2",
+                  "--run-dir", str(rd)], guard, 120)
+    assert up.returncode == 0, up.stderr
+    info = RunInfo.load(rd)
+    try:
+        gone = threading.Event()
+
+        lost_key = f"cpf/{info.fleet}/alive/vehicle/1"
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE and str(sample.key_expr) == lost_key:
+                gone.set()
+
+        cfg = client_config(info.router_port, user="operator",
+                            password=read_secret(info, "operator"))
+        with zenoh.open(cfg) as session:
+            # (a subscriber on the wildcard: one on the exact key saw no DELETE in 1.10.2)
+            sub = session.liveliness().declare_subscriber(
+                f"cpf/{info.fleet}/alive/**", on_token, history=True)
+            procs = json.loads((rd / "processes.json").read_text())
+            leader = next(p["pid"] for p in procs if p["role"] == "vehicle" and p["id"] == 1)
+            os.kill(leader, signal.SIGKILL)
+            assert gone.wait(30), "the router never noticed the lost vehicle"
+            sub.undeclare()
+        show = run_cpf(["topology", "show", "--run-dir", str(rd)], guard, 90)
+        status = json.loads(show.stdout)
+        assert status["lost"] == [1]
+        assert status["remaining_globally_reachable"] is False
+        assert "NO globally reachable vertex" in status["remaining_detail"]
+    finally:
+        run_cpf(["down", "--run-dir", str(rd)], guard, 120)
+    assert leftovers(guard) == []
+    lost = [m.data for m in iter_messages(Path(info.out), [f"cpf/{info.fleet}/net/status"])
+            if m.data.get("state") == "vehicle-lost"]
+    # the first report is the killed leader (cpf down then stops the others, which the shim
+    # reports too, in whatever order they leave)
+    assert (lost[0]["vehicle"], lost[0]["remaining_globally_reachable"]) == (1, False)
+    assert lost[0]["lost"] == [1]
