@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from cpf.agent import AgentConfig, AgentCore, Compensation, PlantConfig
+from cpf.agent import AgentConfig, AgentCore, PlantConfig
 from cpf.errors import ScenarioError
 from cpf.formation import FormationSchedule, Transition
 from cpf.graphs import Digraph
@@ -210,7 +210,7 @@ def build_fleet(scn: Scenario, gains: Gains | None = None) -> Fleet:
             )
         g = scenario_graph(scn, ev.topology)
         scheduled.append(announcement(scn, g, compute_gains(scn, g), k + 2, t_eff))
-    comp = Compensation(scn.coordination.compensation.value)
+    comp = scn.coordination.compensation
     offsets = tdma_offsets(scn.network, ids, scn.time.h)
     configs: dict[int, AgentConfig] = {}
     for k, vid in enumerate(ids):

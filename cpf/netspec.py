@@ -98,13 +98,18 @@ t_k), no acoustic channel, no windows.
 from __future__ import annotations
 
 import enum
-import math
 import re
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from cpf.errors import ScenarioError
+from cpf.tomlcheck import found as _found
+from cpf.tomlcheck import integer as _int
+from cpf.tomlcheck import nonneg as _nonneg
+from cpf.tomlcheck import number as _float
+from cpf.tomlcheck import positive as _positive
+from cpf.tomlcheck import table as _table
 
 #: Two instants (s) closer than this are equal when checking that TDMA slots fit in h
 #: (``offset + n slot`` is computed in floating point: 3 * 0.1 > 0.3).  Same value as
@@ -490,33 +495,10 @@ def _check_tdma(tdma: TdmaSpec, ids: tuple[int, ...], h: float) -> None:
 # --------------------------------------------------------------------------- primitives
 
 
-def _type_name(value: object) -> str:
-    if isinstance(value, bool):
-        return "boolean"
-    if isinstance(value, int):
-        return "integer"
-    if isinstance(value, float):
-        return "float"
-    if isinstance(value, str):
-        return "string"
-    if isinstance(value, list):
-        return "array"
-    if isinstance(value, dict):
-        return "table"
-    return type(value).__name__
 
 
-def _found(value: object) -> str:
-    text = repr(value)
-    if len(text) > 60:
-        text = text[:57] + "..."
-    return f"{_type_name(value)} {text}"
 
 
-def _table(value: object, where: str) -> Mapping[str, Any]:
-    if not isinstance(value, dict):
-        raise ScenarioError(where, f"expected a table, found {_found(value)}")
-    return value
 
 
 def _keys(tbl: Mapping[str, Any], where: str, allowed: Iterable[str], why: str = "") -> None:
@@ -535,27 +517,10 @@ def _require(tbl: Mapping[str, Any], where: str, key: str, why: str = "") -> Any
     return tbl[key]
 
 
-def _float(value: object, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ScenarioError(where, f"expected a number, found {_found(value)}")
-    x = float(value)
-    if not math.isfinite(x):
-        raise ScenarioError(where, f"expected a finite number, found {x!r}")
-    return x
 
 
-def _nonneg(value: object, where: str) -> float:
-    x = _float(value, where)
-    if x < 0.0:
-        raise ScenarioError(where, f"expected a number >= 0, found {x!r}")
-    return x
 
 
-def _positive(value: object, where: str) -> float:
-    x = _float(value, where)
-    if x <= 0.0:
-        raise ScenarioError(where, f"expected a number > 0, found {x!r}")
-    return x
 
 
 def _prob(value: object, where: str) -> float:
@@ -565,13 +530,6 @@ def _prob(value: object, where: str) -> float:
     return x
 
 
-def _int(value: object, where: str, minimum: int, maximum: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ScenarioError(where, f"expected an integer, found {_found(value)}")
-    if value < minimum or (maximum is not None and value > maximum):
-        bounds = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
-        raise ScenarioError(where, f"expected an integer {bounds}, found {value}")
-    return value
 
 
 def _opt(

@@ -48,8 +48,15 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from cpf.agent import Compensation
 from cpf.errors import ScenarioError
 from cpf.netspec import NetworkSpec, parse_network
+from cpf.tomlcheck import found as _found
+from cpf.tomlcheck import integer as _int
+from cpf.tomlcheck import nonneg as _nonneg
+from cpf.tomlcheck import number as _float
+from cpf.tomlcheck import positive as _positive
+from cpf.tomlcheck import table as _table
 
 SCHEMA_VERSION = 1
 """The only scenario schema version this loader accepts."""
@@ -80,13 +87,6 @@ class GainMode(enum.Enum):
     AUTO = "auto"  # SOCP (15): K_c = k_c* h^-1 D^+ with the optimal k_c*
     RESTRICTED = "restricted"  # K_c = kc h^-1 D^+ with the given kc
     EXPLICIT = "explicit"  # K_c = diag(Kc), given per vehicle
-
-
-class Compensation(enum.Enum):
-    """Predictor reset on delivery: plain reset (8) or delay compensated."""
-
-    NONE = "none"
-    DELAY = "delay"
 
 
 class SegmentType(enum.Enum):
@@ -408,29 +408,8 @@ def _join(prefix: str, key: str) -> str:
     return f"{prefix}.{key}" if prefix else key
 
 
-def _type_name(value: object) -> str:
-    if isinstance(value, bool):
-        return "boolean"
-    if isinstance(value, int):
-        return "integer"
-    if isinstance(value, float):
-        return "float"
-    if isinstance(value, str):
-        return "string"
-    if isinstance(value, list):
-        return "array"
-    if isinstance(value, dict):
-        return "table"
-    if isinstance(value, datetime.datetime | datetime.date | datetime.time):
-        return "datetime"
-    return type(value).__name__
 
 
-def _found(value: object) -> str:
-    text = repr(value)
-    if len(text) > 60:
-        text = text[:57] + "..."
-    return f"{_type_name(value)} {text}"
 
 
 def _check_keys(
@@ -451,42 +430,14 @@ def _check_keys(
             raise ScenarioError(_join(where, key), "required key is missing")
 
 
-def _table(value: object, where: str) -> dict[str, Any]:
-    if not isinstance(value, dict):
-        raise ScenarioError(where, f"expected a table, found {_found(value)}")
-    return value
 
 
-def _float(value: object, where: str) -> float:
-    """A finite number (int or float, not bool)."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ScenarioError(where, f"expected a number, found {_found(value)}")
-    x = float(value)
-    if not math.isfinite(x):
-        raise ScenarioError(where, f"expected a finite number, found {x!r}")
-    return x
 
 
-def _positive(value: object, where: str) -> float:
-    x = _float(value, where)
-    if x <= 0.0:
-        raise ScenarioError(where, f"expected a number > 0, found {x!r}")
-    return x
 
 
-def _nonneg(value: object, where: str) -> float:
-    x = _float(value, where)
-    if x < 0.0:
-        raise ScenarioError(where, f"expected a number >= 0, found {x!r}")
-    return x
 
 
-def _int(value: object, where: str, minimum: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ScenarioError(where, f"expected an integer, found {_found(value)}")
-    if minimum is not None and value < minimum:
-        raise ScenarioError(where, f"expected an integer >= {minimum}, found {value}")
-    return value
 
 
 def _str(value: object, where: str) -> str:
