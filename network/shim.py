@@ -64,6 +64,7 @@ from cpf.messages import (
     loads,
     net_event_to_wire,
     switch_to_wire,
+    telemetry_from_wire,
     topology_to_wire,
     transmission_from_wire,
     vehicle_id_from_key,
@@ -259,19 +260,21 @@ class Shim:
             try:
                 obj = loads(raw)
                 vid = vehicle_id_from_key(key)
-                if obj.get("id") != vid:
-                    raise MessageError("sender", f"id {obj.get('id')!r} on the key of {vid}")
-                seq = obj.get("seq")
-                if not isinstance(seq, int) or isinstance(seq, bool):
-                    raise MessageError("type", "field 'seq' is not an integer")
-                self.accounts.tracker.check(key, seq)
-                self.accounts.seen(key, seq)
+                # Validate the whole message before its sequence number is believed, so a
+                # malformed message cannot poison the sender's sequence account.
                 if key.endswith("/chi"):
-                    txs.append(transmission_from_wire(obj, key_id=vid))
+                    tx = transmission_from_wire(obj, key_id=vid)
+                    self.accounts.tracker.check(key, tx.seq)
+                    self.accounts.seen(key, tx.seq)
+                    txs.append(tx)
                 elif key.endswith("/state"):
-                    eta = obj.get("eta")
-                    if isinstance(eta, list) and len(eta) == 3:
-                        self.core.positions[vid] = _position(eta[:2])
+                    tm = telemetry_from_wire(obj, key_id=vid)
+                    self.accounts.tracker.check(key, tm.seq)
+                    self.accounts.seen(key, tm.seq)
+                    if tm.eta is not None:
+                        self.core.positions[vid] = (tm.eta[0], tm.eta[1])
+                else:
+                    raise MessageError("type", f"unexpected key {key}")
             except MessageError as exc:
                 self.reject(key, exc.reason, exc.detail)
 

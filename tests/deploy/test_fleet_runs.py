@@ -210,3 +210,61 @@ def test_lost_vehicle_is_reported_with_reachability(guard: Path) -> None:  # noq
     # reports too, in whatever order they leave)
     assert (lost[0]["vehicle"], lost[0]["remaining_globally_reachable"]) == (1, False)
     assert lost[0]["lost"] == [1]
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_shim_rejects_and_counts_bad_vehicle_messages(guard: Path) -> None:  # noqa: F811
+    """A process holding vehicle 1's credentials publishes malformed transmissions on its own
+    chi key (the only key the ACL lets it use): the shim rejects each one with its reason,
+    counts it, records it on cpf/F/net/reject, and the fleet runs on."""
+    import zenoh
+
+    from network.rundir import read_secret
+    from network.zenoh_config import client_config
+
+    rd = guard / "run"
+    up = run_cpf(["up", str(ROOT / "scenarios" / "paper.toml"), "--speed", "10",
+                  "--run-dir", str(rd)], guard, 120)
+    assert up.returncode == 0, up.stderr
+    info = RunInfo.load(rd)
+    key = f"cpf/{info.fleet}/vehicle/1/chi"
+    bad = [
+        b"{not json",
+        b'{"v": 2, "id": 1, "seq": 999, "t": 0.0, "chi": 0.0}',  # schema version
+        b'{"v": 1, "id": 2, "seq": 999, "t": 0.0, "chi": 0.0}',  # id of another vehicle
+        b'{"v": 1, "id": 1, "seq": 0, "t": 0.0, "chi": 0.0}',  # sequence not increasing
+        b'{"v": 1, "id": 1, "seq": 100000, "t": 0.0, "chi": NaN}',  # not finite
+    ]
+    want = {"json": 1, "schema": 1, "sender": 1, "sequence": 1, "nonfinite": 1}
+    try:
+        cfg = client_config(info.router_port, user="vehicle-1",
+                            password=read_secret(info, "vehicle-1"))
+        with zenoh.open(cfg) as session:
+            for payload in bad:
+                session.put(key, payload)
+        # The rejections are counted by the shim's main loop; its status answer is the
+        # acknowledgement we wait for (bounded number of queries, no sleeping).
+        status: dict = {}  # type: ignore[type-arg]
+        for _ in range(200):
+            show = run_cpf(["topology", "show", "--run-dir", str(rd)], guard, 90)
+            status = json.loads(show.stdout)
+            if sum(status["rejected"].values()) >= len(bad):
+                break
+        assert status["rejected"] == want
+        assert status["state"] == "running" and status["lost"] == []
+        # two more periods of genuine traffic: the bad sequence numbers poisoned nothing
+        t_bad = float(status["t"])
+        for _ in range(400):
+            show = run_cpf(["topology", "show", "--run-dir", str(rd)], guard, 90)
+            status = json.loads(show.stdout)
+            if float(status["t"]) > t_bad + 25.0:
+                break
+        assert float(status["t"]) > t_bad + 25.0
+        assert status["rejected"] == want
+    finally:
+        run_cpf(["down", "--run-dir", str(rd)], guard, 120)
+    assert leftovers(guard) == []
+    rejects = [m.data for m in iter_messages(Path(info.out), [f"cpf/{info.fleet}/net/reject"])]
+    assert sorted(r["reason"] for r in rejects) == sorted(want)
+    assert all(r["key"] == key for r in rejects)
