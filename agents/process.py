@@ -27,7 +27,6 @@ never fatal.
 from __future__ import annotations
 
 import argparse
-import json
 import queue
 import signal
 import sys
@@ -41,7 +40,6 @@ from typing import Any
 
 from cpf.agent import AgentCore, Delivery, Telemetry, TopologySwitch, Transmission
 from cpf.errors import CpfError, MessageError
-from cpf.fleet import Gains, build_fleet
 from cpf.messages import (
     SCHEMA_VERSION,
     delivery_from_wire,
@@ -56,11 +54,10 @@ from cpf.messages import (
     transmission_to_wire,
 )
 from cpf.scenario import load_scenario
-from network.rundir import Mode, Role, RunInfo, read_secret, user_name
+from network.rundir import Mode, Role, RunInfo, load_run_fleet, read_secret, user_name
 
 #: How often a blocked main loop wakes to check for SIGTERM, s (wall).
 POLL_S = 0.2
-GAINS_FILE = "gains.json"
 
 
 class StopRequested(Exception):
@@ -81,10 +78,7 @@ class Counters:
 
 def load_core(run: RunInfo, vehicle: int) -> AgentCore:
     """The agent core of ``vehicle`` from the run's scenario and shared gains."""
-    scn = load_scenario(run.scenario_path)
-    gains_path = run.path / GAINS_FILE
-    gains = Gains.from_json(json.loads(gains_path.read_text())) if gains_path.exists() else None
-    fleet = build_fleet(scn, gains=gains)
+    fleet = load_run_fleet(run)
     if vehicle not in fleet.configs:
         raise CpfError(f"vehicle {vehicle} is not in scenario {run.scenario_path}")
     return AgentCore(fleet.configs[vehicle])
@@ -326,11 +320,16 @@ def _cli(argv: list[str] | None = None) -> int:
     p.add_argument("--run-dir", required=True, type=Path, help="the run directory")
     p.add_argument("--vehicle", required=True, type=int, help="vehicle id")
     args = p.parse_args(argv)
+    import zenoh
+
     try:
         return main(args.run_dir, args.vehicle)
     except CpfError as exc:
         print(f"agent {args.vehicle}: error: {exc}", file=sys.stderr)
         return 2
+    except zenoh.ZError as exc:
+        print(f"agent {args.vehicle}: error: Zenoh: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from cpf.errors import CausalityError, CpfError
+from cpf.errors import CausalityError, CpfError, DivergenceError
 from cpf.formation import FormationComponent
 from cpf.pathfollow import PFGains, lyapunov, pf_control
 from cpf.paths import CompositePath, Reparam, closest_gamma
@@ -207,6 +207,7 @@ Output = Transmission | Telemetry
 @dataclass(order=True)
 class _Queued:
     t: float
+    rank: int  # 0: topology switch, 1: delivery -- switches first at one instant
     order: int
     event: Delivery | TopologySwitch = field(compare=False)
 
@@ -351,7 +352,8 @@ class AgentCore:
                 f"agent {self.vehicle_id}: event at t={te} is before the agent's time {self._t}"
             )
         self._order += 1
-        heapq.heappush(self._queue, _Queued(te, self._order, event))
+        rank = 1 if isinstance(event, Delivery) else 0
+        heapq.heappush(self._queue, _Queued(te, rank, self._order, event))
 
     def _apply_due_events(self) -> None:
         """Apply queued events stamped at the current instant (leaving it)."""
@@ -568,7 +570,14 @@ class AgentCore:
                 nxt = grid
                 self._m += 1
             if nxt - self._t > TIME_TOL:
-                self._x = self._rk4(self._t, self._x, nxt - self._t)
+                x = self._rk4(self._t, self._x, nxt - self._t)
+                if not all(math.isfinite(v) for v in x):
+                    raise DivergenceError(
+                        f"vehicle {self.vehicle_id}: the state diverged to a non-finite value "
+                        f"at t = {nxt:g} s (integration step {c.dt:g} s too large for the "
+                        f"gains, or an unstable configuration)"
+                    )
+                self._x = x
             self._t = nxt
             self._arrive(out)
         return out

@@ -6,6 +6,7 @@ import argparse
 import importlib.metadata
 import itertools
 import json
+import math
 import os
 import platform
 import socket
@@ -184,6 +185,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(f"cpf simulate: error: {args.scenario}: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else None
+    if out is not None and (out.is_dir() or not out.parent.is_dir()):
+        print(f"cpf simulate: error: --out {out}: not a file in an existing directory",
+              file=sys.stderr)
+        return 2
+    if not math.isfinite(args.settle) or args.settle < 0:
+        print(f"cpf simulate: error: --settle {args.settle}: expected a time >= 0 s",
+              file=sys.stderr)
+        return 2
     summary = Summary(settle_t=args.settle)
     prog = (
         None if args.quiet else progress_printer(scn.time.t0, fleet.t_end, "simulate", sys.stderr)
@@ -191,7 +200,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     wall = time.perf_counter()
     try:
         stats = simulate(fleet, out, progress=prog, summary=summary)
-    except CpfError as exc:
+    except (CpfError, OSError) as exc:
         print(f"cpf simulate: error: {exc}", file=sys.stderr)
         return 1
     wall = time.perf_counter() - wall

@@ -86,3 +86,7 @@ class CoordinationParameterError(ControlParameterError):
         self.name = name
         self.message = message
         super().__init__(f"{name}: {message}")
+
+
+class DivergenceError(CpfError):
+    """A simulated state became non-finite (unstable integration or configuration)."""

@@ -77,6 +77,13 @@ class Fleet:
     def make_agents(self) -> dict[int, AgentCore]:
         return {vid: AgentCore(cfg) for vid, cfg in self.configs.items()}
 
+    def design_json(self) -> dict[str, Any]:
+        """The run's design (gains and scheduled topology versions) as JSON."""
+        from cpf.messages import topology_to_wire
+
+        return {"gains": self.gains.to_json(),
+                "scheduled": [topology_to_wire(a) for a in self.scheduled]}
+
     def link_model(self) -> LinkModel:
         """The scenario's network (the paper's ideal one when there is no [network])."""
         from cpf.links import build_link_model
@@ -159,7 +166,29 @@ def compute_gains(scn: Scenario, graph: Digraph) -> Gains:
     if coord.Kc is None:
         raise ScenarioError("coordination.Kc", "required when gains = 'explicit'")
     Kc = tuple(coord.Kc)
-    return Gains(GainMode.EXPLICIT, None, Kc, coordination_rho(graph, Kc, h), {})
+    rho = coordination_rho(graph, Kc, h)
+    if not rho < 1.0 - 1e-12:
+        raise ScenarioError(
+            "coordination.Kc", f"rho(E11) = {rho:.6g} >= 1: the coordination does not converge "
+            "(Theorem 2 needs k_ci > 0 for every vehicle that has neighbours)"
+        )
+    return Gains(GainMode.EXPLICIT, None, Kc, rho, {})
+
+
+#: RK4 is stable on the real axis for |lambda dt| < 2.785; keep a margin.
+RK4_STABLE = 2.5
+
+
+def check_integration_step(scn: Scenario, graph: Digraph, Kc: tuple[float, ...]) -> None:
+    """Refuse gains whose coordination mode -k_ci d_i is too fast for the RK4 step dt."""
+    dt = scn.time.dt
+    for k, vid in enumerate(graph.ids):
+        lam = Kc[k] * len(graph.neighbors(vid))
+        if lam * dt > RK4_STABLE:
+            raise ScenarioError(
+                "time.dt", f"k_c{vid} d_{vid} dt = {lam * dt:.3g} exceeds {RK4_STABLE} (RK4 "
+                f"would be unstable): reduce dt below {RK4_STABLE / lam:.3g} s or the gains"
+            )
 
 
 def build_path(spec: PathSpec) -> tuple[CompositePath, Reparam]:
@@ -189,27 +218,44 @@ def build_formation(scn: Scenario) -> FormationSchedule:
     )
 
 
-def build_fleet(scn: Scenario, gains: Gains | None = None) -> Fleet:
-    """Design gains (unless given) and build every agent's configuration for ``scn``."""
+def build_fleet(
+    scn: Scenario,
+    gains: Gains | None = None,
+    scheduled: tuple[TopologyAnnouncement, ...] | None = None,
+) -> Fleet:
+    """Design gains (unless given) and build every agent's configuration for ``scn``.
+
+    ``gains`` and ``scheduled`` (the announcements of the scenario's topology events)
+    let processes of one run share the design made once by the shim (see
+    :meth:`Fleet.design_json`), so they start without cvxpy.
+    """
     graph = scenario_graph(scn)
     graph.require_globally_reachable()
     if gains is None:
         gains = compute_gains(scn, graph)
     elif len(gains.Kc) != graph.n:
         raise ScenarioError("coordination.Kc", f"{len(gains.Kc)} gains for {graph.n} vehicles")
+    check_integration_step(scn, graph, gains.Kc)
     formation = build_formation(scn)
     ids = graph.ids
     topology = announcement(scn, graph, gains, 1, scn.time.t0)
-    scheduled: list[TopologyAnnouncement] = []
-    for k, ev in enumerate(scn.events):
+    planned: list[TopologyAnnouncement] = []
+    for k, ev in enumerate(scn.events if scheduled is None else ()):
         t_eff = first_update_instant_at_or_after(scn.time.t0, scn.time.h, ev.t)
-        if t_eff <= scn.time.t0 or (scheduled and t_eff <= scheduled[-1].t_effective):
+        if t_eff <= scn.time.t0 or (planned and t_eff <= planned[-1].t_effective):
             raise ScenarioError(
                 f"events[{k}].t", f"takes effect at update instant {t_eff:g} s, which is not "
                 "after t0 and after the previous change"
             )
         g = scenario_graph(scn, ev.topology)
-        scheduled.append(announcement(scn, g, compute_gains(scn, g), k + 2, t_eff))
+        g_gains = compute_gains(scn, g)
+        check_integration_step(scn, g, g_gains.Kc)
+        planned.append(announcement(scn, g, g_gains, k + 2, t_eff))
+    if scheduled is not None:
+        if len(scheduled) != len(scn.events):
+            raise ScenarioError("events", f"{len(scheduled)} shared announcements for "
+                                f"{len(scn.events)} events")
+        planned = list(scheduled)
     comp = scn.coordination.compensation
     offsets = tdma_offsets(scn.network, ids, scn.time.h)
     configs: dict[int, AgentConfig] = {}
@@ -256,5 +302,18 @@ def build_fleet(scn: Scenario, gains: Gains | None = None) -> Fleet:
         topology=topology,
         configs=configs,
         formation=formation,
-        scheduled=tuple(scheduled),
+        scheduled=tuple(planned),
     )
+
+
+def build_fleet_from_design(scn: Scenario, design: dict[str, Any]) -> Fleet:
+    """:func:`build_fleet` with the gains and scheduled versions of :meth:`Fleet.design_json`."""
+    from cpf.errors import MessageError
+    from cpf.messages import topology_from_wire
+
+    try:
+        gains = Gains.from_json(design["gains"])
+        scheduled = tuple(topology_from_wire(a) for a in design["scheduled"])
+    except (KeyError, TypeError, ValueError, MessageError) as exc:
+        raise ScenarioError("gains.json", f"malformed shared design: {exc}") from None
+    return build_fleet(scn, gains=gains, scheduled=scheduled)

@@ -502,7 +502,7 @@ def _parse_time(raw: object) -> TimeSpec:
     tbl = _table(raw, "time")
     keys = ("t0", "duration", "dt", "h", "telemetry_period", "mode")
     _check_keys(tbl, "time", keys, required=("duration", "dt", "h", "telemetry_period"))
-    t0 = _float(tbl.get("t0", 0.0), "time.t0")
+    t0 = _nonneg(tbl.get("t0", 0.0), "time.t0")  # MCAP log times are sim time in ns >= 0
     duration = _positive(tbl["duration"], "time.duration")
     dt = _positive(tbl["dt"], "time.dt")
     h = _positive(tbl["h"], "time.h")

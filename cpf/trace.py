@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import enum
 import json
+import math
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
@@ -144,8 +146,10 @@ def _schema_bytes(kind: Kind) -> bytes:
 
 
 def seconds_to_ns(t: float) -> int:
-    """Simulated time (s) to an MCAP timestamp (ns, >= 0)."""
-    return max(0, round(t * 1e9))
+    """Simulated time (s, >= 0) to an MCAP timestamp (ns); TraceError otherwise."""
+    if not (math.isfinite(t) and 0.0 <= t < 1.8e10):
+        raise TraceError(f"time {t!r} s cannot be an MCAP timestamp (need 0 <= t < 1.8e10)")
+    return round(t * 1e9)
 
 
 class TraceWriter:
@@ -221,7 +225,11 @@ class TraceWriter:
 
     def write_obj(self, topic: str, t: float, obj: Mapping[str, Any]) -> None:
         """Encode ``obj`` as compact JSON and write it at simulated time ``t`` (s)."""
-        self.write(topic, seconds_to_ns(t), json.dumps(obj, separators=(",", ":")).encode())
+        try:
+            data = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+        except ValueError:
+            raise TraceError(f"{topic} at t = {t}: message holds a non-finite number") from None
+        self.write(topic, seconds_to_ns(t), data)
 
     def maybe_flush(self) -> None:
         now = self._clock()
@@ -283,18 +291,25 @@ def iter_messages(path: str | Path, topics: list[str] | None = None) -> Iterator
                     publish_time_ns=message.publish_time,
                     data=json.loads(message.data),
                 )
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, McapError) as exc:
         raise TraceError(f"{path}: {exc}") from exc
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     """All metadata records of an MCAP file, by name."""
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    except (OSError, ValueError, McapError) as exc:
+        raise TraceError(f"{path}: {exc}") from exc
 
 
 def read_attachments(path: str | Path) -> dict[str, bytes]:
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        return {a.name: bytes(a.data) for a in reader.iter_attachments()}
+    """All attachments of an MCAP file, by name."""
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            return {a.name: bytes(a.data) for a in reader.iter_attachments()}
+    except (OSError, ValueError, McapError) as exc:
+        raise TraceError(f"{path}: {exc}") from exc

@@ -250,10 +250,15 @@ def prepare_run(
     if rd.exists() and (not rd.is_dir() or any(rd.iterdir())):
         raise LaunchError(f"run directory {rd} already exists and is not empty")
     out_path = (rd / DEFAULT_TRACE) if out is None else Path(out).resolve()
+    # Every process of the run (and `cpf down`) reads this frozen copy, so editing the
+    # original while the run starts or runs cannot make them disagree.
+    rd.mkdir(parents=True, exist_ok=True)
+    frozen = rd / "scenario.toml"
+    frozen.write_text(scn.source_text)
     info = RunInfo(
         run_id=rd.name,
         fleet=fleet,
-        scenario_path=str(scn_path),
+        scenario_path=str(frozen),
         mode=Mode(scn.time.mode.value) if mode is None else mode,
         speed=float(speed),
         forever=forever,

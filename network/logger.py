@@ -50,7 +50,7 @@ from types import FrameType
 from typing import Any
 
 from cpf.errors import CpfError, MessageError
-from cpf.fleet import Fleet, Gains, build_fleet
+from cpf.fleet import Fleet
 from cpf.messages import (
     SCHEMA_VERSION,
     Reason,
@@ -63,9 +63,8 @@ from cpf.messages import (
     transmission_from_wire,
     vehicle_id_from_key,
 )
-from cpf.scenario import load_scenario
 from cpf.trace import METADATA_RUN, Kind, TraceWriter, kind_of_topic, seconds_to_ns
-from network.rundir import Role, RunInfo, read_processes, read_secret, user_name
+from network.rundir import Role, RunInfo, load_run_fleet, read_processes, read_secret, user_name
 
 #: Wall seconds to wait, after the shim's "ended", for the expected sequence numbers.
 END_WAIT_S = 10.0
@@ -82,7 +81,6 @@ _MCAP_TIME_LIMIT_NS = 2**64  # MCAP log_time is a uint64 of ns
 
 METADATA_SEQUENCE = "cpf.sequence"
 METADATA_LOGGER = "cpf.logger"
-GAINS_FILE = "gains.json"  # written by the shim (network/shim.py), read by every process
 
 
 def key_status(fleet: str) -> str:
@@ -222,6 +220,8 @@ def validate(fleet: str, key: str, payload: bytes) -> Accepted:
     t = None if isinstance(t_raw, bool) or not isinstance(t_raw, int | float) else float(t_raw)
     if t is not None and t * 1e9 >= _MCAP_TIME_LIMIT_NS:
         raise MessageError(Reason.TYPE.value, f"field 't' = {t:g} s is beyond an MCAP timestamp")
+    if t is not None and t < 0.0:
+        raise MessageError(Reason.TYPE.value, f"field 't' = {t:g} s is negative (t0 >= 0)")
     return Accepted(obj=obj, seq=seq, t=t, expected=expected)
 
 
@@ -411,16 +411,9 @@ def pump(
 
 # --------------------------------------------------------------------------- the process
 def _load_fleet(run: RunInfo) -> Fleet:
-    """The run's Fleet, with the gains the shim shared (so no second SOCP)."""
-    scn = load_scenario(run.scenario_path)
-    gains_path = run.path / GAINS_FILE
-    gains = None
-    if gains_path.exists():
-        try:
-            gains = Gains.from_json(json.loads(gains_path.read_text()))
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise CpfError(f"{gains_path}: cannot read the shared gains: {exc}") from None
-    return build_fleet(scn, gains=gains)
+    """The run's Fleet, with the design the shim shared (so no second SOCP)."""
+    fleet: Fleet = load_run_fleet(run)
+    return fleet
 
 
 def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
@@ -476,7 +469,8 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
                 f"{END_WAIT_S:g} s: " + ", ".join(
                     f"{k} (last seq {v['last_seq']}, expected {v['expected_last_seq']})"
                     for k, v in missing.items()))
-        rc = 0
+        # an incomplete trace is a failed run: the launcher reports this exit status
+        rc = 3 if end is EndReason.INCOMPLETE else 0
     finally:
         try:
             meta: dict[str, str] | None = None

@@ -186,3 +186,33 @@ def read_processes(info: RunInfo) -> list[dict[str, Any]]:
     except (OSError, ValueError):
         return []
     return data if isinstance(data, list) else []
+
+
+DESIGN_FILE = "gains.json"
+
+
+def write_run_design(info: RunInfo, design: Mapping[str, Any]) -> None:
+    """The shim's gain design (gains + scheduled topology versions), shared with the run."""
+    p = info.path / DESIGN_FILE
+    tmp = p.with_suffix(".tmp")
+    tmp.write_text(json.dumps(design, sort_keys=True))
+    tmp.replace(p)
+
+
+def load_run_fleet(info: RunInfo) -> Any:
+    """The run's :class:`cpf.fleet.Fleet`, from its frozen scenario and, when the shim has
+    written it, its shared design (so no process but the shim runs the SOCP)."""
+    from cpf.fleet import build_fleet, build_fleet_from_design
+    from cpf.scenario import load_scenario
+
+    scn = load_scenario(info.scenario_path)
+    p = info.path / DESIGN_FILE
+    if not p.exists():
+        return build_fleet(scn)
+    try:
+        design = json.loads(p.read_text())
+    except (OSError, ValueError) as exc:
+        raise RunDirError(f"{p}: cannot read the shared design: {exc}") from None
+    if not isinstance(design, dict):
+        raise RunDirError(f"{p}: the shared design is not a JSON object")
+    return build_fleet_from_design(scn, design)

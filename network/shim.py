@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import heapq
-import json
 import math
 import queue
 import signal
@@ -48,7 +47,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from cpf.agent import TIME_TOL, Delivery, TopologySwitch, Transmission
+from cpf.agent import TIME_TOL, AgentCore, Delivery, TopologySwitch, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.fleet import Fleet, build_fleet
 from cpf.messages import (
@@ -71,9 +70,8 @@ from cpf.messages import (
 )
 from cpf.scenario import load_scenario
 from cpf.sim import NetworkCore, TopologyRejected
-from network.rundir import Mode, Role, RunInfo, user_name
+from network.rundir import Mode, Role, RunInfo, user_name, write_run_design
 
-GAINS_FILE = "gains.json"
 #: Wall seconds a vehicle may take to answer one grant before the run is failed.
 GRANT_TIMEOUT_S = 30.0
 #: Wall seconds to wait for every process to come alive.
@@ -168,6 +166,7 @@ class Shim:
         self._announced = 0
         self._control: queue.Queue[Any] = queue.Queue()
         self._lost_reported: set[int] = set()
+        self.ending = False
         self.accounts = Accounts()
         kw = {
             "congestion_control": zenoh.CongestionControl.BLOCK,
@@ -227,10 +226,12 @@ class Shim:
         }
 
     def lost_report(self) -> dict[str, Any]:
-        """Vehicles that held a token and lost it, and what that leaves of the graph."""
+        """Vehicles that left before the end of the run, and what that leaves of the graph."""
         with self.liveness.cond:
             gone = set(self.liveness.ever) - set(self.liveness.alive)
         lost = sorted(int(k.rsplit("/", 1)[1]) for k in gone if "/alive/vehicle/" in k)
+        if self.ending:
+            lost = sorted(self._lost_reported)  # vehicles leave at the end: not lost
         if not lost:
             return {"lost": [], "remaining_globally_reachable": True}
         ok, detail = remaining_graph_report(self.core, set(lost), self.t)
@@ -354,33 +355,48 @@ class Shim:
             }))
 
     def final_chi_seq(self, vid: int) -> int:
-        """Sequence number of vehicle ``vid``'s last transmission at or before t_end."""
-        c = self.fleet.configs[vid]
-        return math.floor((self.fleet.t_end - c.t0 - c.tx_offset) / c.h + 1e-9)
+        """Sequence number of vehicle ``vid``'s last transmission at or before t_end
+        (its own schedule: TDMA offset, clock offset and drift included)."""
+        probe = AgentCore(self.fleet.configs[vid])
+        k = 0
+        while probe.send_instant(k) <= self.fleet.t_end + TIME_TOL:
+            k += 1
+        return k - 1
 
     def finish(self) -> None:
-        """Wait for the vehicles to leave, announce the end, wait for the logger."""
+        """Wait for the vehicles to leave, announce the end, wait for the logger.
+
+        Raises ShimError when a bounded wait runs out (the trace would be incomplete).
+        """
+        self.ending = True
         vehicles = {key_alive(self.F, "vehicle", i) for i in self.ids}
-        self.liveness.wait(lambda alive: not (vehicles & alive), GRANT_TIMEOUT_S, self.stop)
+        if not self.liveness.wait(lambda alive: not (vehicles & alive), GRANT_TIMEOUT_S,
+                                  self.stop):
+            still = sorted(vehicles & self.liveness.alive)
+            raise ShimError(f"vehicles still alive {GRANT_TIMEOUT_S:g} s after the end: "
+                            + ", ".join(still))
         # Tokens and samples reach us through different callback threads: make sure the
-        # last transmissions are in before closing the books (bounded).
-        want = {f"cpf/{self.F}/vehicle/{i}/chi": self.final_chi_seq(i) for i in self.ids}
+        # last transmissions are in before closing the books (bounded).  In lockstep they
+        # were routed from the acknowledgements already; only account them here.
+        realtime = self.run.mode is Mode.REALTIME
+        want = {f"cpf/{self.F}/vehicle/{i}/chi": self.final_chi_seq(i) for i in self.ids
+                if i not in self._lost_reported}
         deadline = time.monotonic() + 5.0
+        item: tuple[str, bytes] | None = None
         while True:
-            for tx in self.drain_vehicle_samples():
-                self.publish_route(tx)
+            for tx in self.drain_vehicle_samples(item):
+                if realtime:
+                    self.publish_route(tx, self.core.positions.get(tx.src))
+            item = None
             if all(self.accounts.last.get(k, -1) >= v for k, v in want.items()):
                 break
             if time.monotonic() > deadline:
                 short = [k for k, v in want.items() if self.accounts.last.get(k, -1) < v]
-                self.log(f"shim: final transmissions missing from {', '.join(short)}")
-                break
+                raise ShimError(f"final transmissions missing from {', '.join(short)}")
             try:
                 item = self._rx.get(timeout=0.1)
             except queue.Empty:
                 continue
-            for tx in self.drain_vehicle_samples(item):
-                self.publish_route(tx)
         expected = dict(self.accounts.last)
         expected[key_net_event(self.F)] = self.core.event_seq - 1
         status = self.status("ended")
@@ -594,13 +610,6 @@ def remaining_graph_report(core: NetworkCore, lost: set[int], t: float) -> tuple
     return False, "the remaining graph has NO globally reachable vertex: coordination is lost"
 
 
-def write_shared_gains(run: RunInfo, fleet: Fleet) -> None:
-    p = run.path / GAINS_FILE
-    tmp = p.with_suffix(".tmp")
-    tmp.write_text(json.dumps(fleet.gains.to_json(), sort_keys=True))
-    tmp.replace(p)
-
-
 def router_config_for_run(run: RunInfo, vehicle_ids: tuple[int, ...]) -> Any:
     """The router of a run: loopback port, the run's credentials, the fleet ACL.
 
@@ -628,7 +637,7 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
     run = RunInfo.load(run_dir)
     fleet = build_fleet(load_scenario(run.scenario_path))
-    write_shared_gains(run, fleet)
+    write_run_design(run, fleet.design_json())
     stop = threading.Event()
 
     def handler(signum: int, frame: FrameType | None) -> None:
@@ -668,11 +677,16 @@ def _cli(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--run-dir", required=True, type=Path, help="the run directory")
     args = p.parse_args(argv)
+    import zenoh
+
     try:
         return main(args.run_dir)
     except CpfError as exc:
         print(f"shim: error: {exc}", file=sys.stderr)
         return 2
+    except zenoh.ZError as exc:
+        print(f"shim: error: Zenoh: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -153,10 +153,10 @@ def test_clock_offset_and_drift_shift_transmissions() -> None:
     for offset, drift, txo in ((0.3, 0.0, 0.0), (-0.2, 1e-3, 2.0), (0.0, -2e-3, 0.5)):
         a = _clocked(offset, drift, txo)
         sends = [o.t for o in a.advance(35.0) if isinstance(o, Transmission)]
-        k0 = 1 if (txo - offset) < 0 else 0
-        want = [(k * 10.0 + txo - offset) / (1 + drift) for k in range(k0, k0 + len(sends))]
+        all_k = [(k * 10.0 + txo - offset) / (1 + drift) for k in range(-1, 10)]
+        want = [t for t in all_k if 0.0 <= t <= 35.0]
+        assert len(sends) == len(want)
         assert_allclose(sends, want, atol=1e-9)  # TIME_TOL snapping
-        assert sends[0] >= 0.0 and len(sends) >= 3
 
 
 def test_stale_and_duplicate_deliveries_are_ignored() -> None:
@@ -168,3 +168,21 @@ def test_stale_and_duplicate_deliveries_are_ignored() -> None:
     a.advance(3.0)
     assert a.stale_deliveries == 2
     assert_allclose(a.chi_hat(3.0)[1], 5.0 + 2.0, atol=1e-12)  # reset at t=1, model since
+
+
+def test_switch_and_delivery_at_one_instant_in_any_order() -> None:
+    """A delivery from a neighbour that a switch adds at the same instant is applied
+    whatever the order in which the two were queued (switches go first)."""
+    def run(switch_first: bool) -> dict[int, float]:
+        a = _virtual(vid=2, neighbors=(1,), kc=0.05)
+        a.advance(10.0)
+        sw = TopologySwitch(t_effective=10.0, version=2, neighbors=(1, 3), kc=0.025)
+        dl = Delivery(t_deliver=10.0, src=3, chi=4.0, t_send=10.0, seq=1)
+        for ev in ((sw, dl) if switch_first else (dl, sw)):
+            a.queue(ev)
+        a.advance(11.0)
+        assert a.rejected_events == 0
+        return a.chi_hat(11.0)
+
+    assert run(True) == run(False)
+    assert_allclose(run(False)[3], 5.0, atol=1e-12)  # reset to 4 at t = 10, + v_L * 1 s

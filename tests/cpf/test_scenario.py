@@ -127,7 +127,7 @@ def test_paper_paths_are_the_u_preset(i: int) -> None:
 def test_u_preset_matches_paths_module_and_gives_paper_gamma0() -> None:
     """The preset expansion agrees with cpf.paths.u_path, and the paper's initial
     positions project to gamma(t0) = (-5, -5, 5) (Sec. VII)."""
-    paths = pytest.importorskip("cpf.paths")
+    import cpf.paths as paths
     scn = load_scenario(PAPER_PATH)
     for i in (1, 2, 3):
         ref_path, _ = paths.u_path(i)
@@ -252,7 +252,7 @@ def test_random_family_deterministic_reachable(seed: int, p: float) -> None:
     a = _family("random", extra)
     assert a == _family("random", extra)
     # Agrees with cpf.graphs' definition of the family when that module is present.
-    graphs = pytest.importorskip("cpf.graphs")
+    import cpf.graphs as graphs
     g = graphs.Digraph.family(graphs.Family.RANDOM, (1, 2, 3), rng=np.random.default_rng(seed), p=p)
     assert set(a) == set(g.edges)
     if p == 1.0:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -95,6 +96,20 @@ def test_lockstep_fleet_equals_simulate(guard: Path, name: str) -> None:  # noqa
                 # issue 3: every state field within 1e-9 (same code, same event instants:
                 # in practice bit-identical)
                 assert all(abs(p - q) <= 1e-9 for p, q in zip(xa, xb, strict=True)), (vid, f)
+    # every other topic of the simulator too: transmissions, net events, topology versions
+    def by_topic(path: Path, fleet: str) -> dict[str, list[dict]]:  # type: ignore[type-arg]
+        out_: dict[str, list[dict]] = defaultdict(list)  # type: ignore[type-arg]
+        for m in iter_messages(path):
+            rel = m.topic.split("/", 2)[2]
+            if m.topic.split("/")[1] == fleet and not rel.endswith("state"):
+                out_[rel].append(m.data)
+        return {k: sorted(v, key=lambda d: (d.get("seq", 0), d.get("version", 0)))
+                for k, v in out_.items()}
+
+    mine, theirs = by_topic(out, info.fleet), by_topic(ref, scn.fleet)
+    assert set(theirs) <= set(mine)
+    for rel, msgs in theirs.items():
+        assert mine[rel] == msgs, rel
     meta = read_metadata(out)
     assert meta["cpf.logger"]["rejected_total"] == "0"
 
@@ -123,8 +138,8 @@ def test_live_topology_change_and_refusal(guard: Path) -> None:  # noqa: F811
     """`cpf topology set` on a running realtime fleet: an invalid request is refused (exit 1,
     reason printed, nothing changes); a valid one is accepted with an update instant at which
     every agent switches (all their samples after it carry the new version, none before).
-    The run is finite (60 s at speed 5), so its end is what the test waits for."""
-    scenario = short_scenario(guard, 60.0)
+    The run is finite (120 s at speed 5), so its end is what the test waits for."""
+    scenario = short_scenario(guard, 120.0)
     rd = guard / "run"
     out = guard / "live.mcap"
     run = Launched(["run", str(scenario), "--out", str(out), "--run-dir", str(rd), "--mode",
@@ -142,7 +157,7 @@ def test_live_topology_change_and_refusal(guard: Path) -> None:  # noqa: F811
     ans = json.loads(ok.stdout.splitlines()[-1])
     assert ans["accepted"] is True and ans["version"] == 2
     t_eff = float(ans["t_effective"])
-    assert t_eff % 10.0 == 0.0 and t_eff < 60.0  # an update instant t_k = k h
+    assert t_eff % 10.0 == 0.0 and t_eff < 120.0  # an update instant t_k = k h
     rc, _ = run.wait(200)
     assert rc == 0, run.err
     assert leftovers(guard) == []
@@ -240,28 +255,30 @@ def test_shim_rejects_and_counts_bad_vehicle_messages(guard: Path) -> None:  # n
     try:
         cfg = client_config(info.router_port, user="vehicle-1",
                             password=read_secret(info, "vehicle-1"))
-        with zenoh.open(cfg) as session:
+        op = client_config(info.router_port, user="operator",
+                           password=read_secret(info, "operator"))
+        with zenoh.open(cfg) as vsession:
             for payload in bad:
-                session.put(key, payload)
-        # The rejections are counted by the shim's main loop; its status answer is the
-        # acknowledgement we wait for (bounded number of queries, no sleeping).
-        status: dict = {}  # type: ignore[type-arg]
-        for _ in range(200):
-            show = run_cpf(["topology", "show", "--run-dir", str(rd)], guard, 90)
-            status = json.loads(show.stdout)
-            if sum(status["rejected"].values()) >= len(bad):
-                break
-        assert status["rejected"] == want
-        assert status["state"] == "running" and status["lost"] == []
-        # two more periods of genuine traffic: the bad sequence numbers poisoned nothing
-        t_bad = float(status["t"])
-        for _ in range(400):
-            show = run_cpf(["topology", "show", "--run-dir", str(rd)], guard, 90)
-            status = json.loads(show.stdout)
-            if float(status["t"]) > t_bad + 25.0:
-                break
-        assert float(status["t"]) > t_bad + 25.0
-        assert status["rejected"] == want
+                vsession.put(key, payload)
+        with zenoh.open(op) as session:
+            # The rejections are counted by the shim's main loop; its status answer is the
+            # acknowledgement we wait for (status queries within a deadline, no sleeping).
+            def status_now() -> dict:  # type: ignore[type-arg]
+                replies = list(session.get(f"cpf/{info.fleet}/control/status", timeout=10.0))
+                return json.loads(next(r.ok for r in replies if r.ok).payload.to_bytes())
+
+            deadline = time.monotonic() + 60.0
+            status = status_now()
+            while sum(status["rejected"].values()) < len(bad) and time.monotonic() < deadline:
+                status = status_now()
+            assert status["rejected"] == want
+            assert status["state"] == "running" and status["lost"] == []
+            # 2.5 more periods of genuine traffic: the bad sequence numbers poisoned nothing
+            t_bad = float(status["t"])
+            while float(status["t"]) <= t_bad + 25.0 and time.monotonic() < deadline:
+                status = status_now()
+            assert float(status["t"]) > t_bad + 25.0
+            assert status["rejected"] == want
     finally:
         run_cpf(["down", "--run-dir", str(rd)], guard, 120)
     assert leftovers(guard) == []

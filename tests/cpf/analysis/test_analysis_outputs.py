@@ -30,7 +30,7 @@ FIGURES = {
 
 
 def test_plots_are_written_and_read_back(golden: Path, tmp_path: Path) -> None:
-    pytest.importorskip("matplotlib")
+    import matplotlib  # noqa: F401  (a test dependency: fail, do not skip, when missing)
     from PIL import Image
 
     from cpf.analysis.plots import make_plots
@@ -59,7 +59,8 @@ def test_plots_are_written_and_read_back(golden: Path, tmp_path: Path) -> None:
 
 
 def test_rerun_recording_is_read_back(golden: Path, tmp_path: Path) -> None:
-    pytest.importorskip("rerun")
+    import rerun  # noqa: F401  (a test dependency: fail, do not skip, when missing)
+
     from cpf.analysis.rerun_export import export_rrd, read_rrd
 
     run = load_run(golden / "lossy4.mcap")
@@ -91,7 +92,7 @@ def test_rerun_recording_is_read_back(golden: Path, tmp_path: Path) -> None:
 
 def test_rerun_cli_verifies_the_recording(golden: Path, tmp_path: Path) -> None:
     """Rerun's own command-line tool accepts the file (no viewer)."""
-    pytest.importorskip("rerun")
+    import rerun  # noqa: F401  (a test dependency: fail, do not skip, when missing)
     exe = shutil.which("rerun")
     if exe is None:
         pytest.skip("rerun executable not on PATH")
