@@ -31,9 +31,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import cvxpy as cp
 import numpy as np
-import scipy.optimize
 from numpy.typing import NDArray
 
 from cpf.errors import (
@@ -105,6 +103,8 @@ def socp_objective(mu: Sequence[complex] | NDArray[np.complex128], y: float) -> 
 
 def _solve_socp(mu: NDArray[np.complex128]) -> tuple[float, float]:
     """Solve (15) for ``(y*, t*)``."""
+    import cvxpy as cp  # imported here: ~1 s, only where the SOCP is solved
+
     y = cp.Variable()
     t = cp.Variable()
     constraints = [y >= 0.0, y <= 1.0]
@@ -327,6 +327,8 @@ def per_vehicle_search(
     starts = [u_restricted] + [rng.uniform(log_lo, log_hi, free.size) for _ in range(restarts)]
     dim = free.size
     for u0 in starts:
+        import scipy.optimize
+
         result = scipy.optimize.minimize(
             lambda u: rho(gains(u)),
             u0,
