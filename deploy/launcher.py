@@ -756,6 +756,7 @@ class Launcher:
         """
         stopping = False
         interrupted = False
+        progress = _Progress(self)
         while True:
             infos = self.rpc.all_info()
             if all(i["statename"] in _FINAL_STATES for i in infos):
@@ -774,9 +775,28 @@ class Launcher:
                                        for i in bad) + ": stopping the fleet")
                     self.stop_programs()
                     continue
+                progress.report()
                 self.stop.wait(POLL_S)
             else:
                 self._idle.wait(POLL_S)
+
+    def shim_status(self, timeout: float = 2.0) -> dict[str, Any] | None:
+        """The shim's status answer (None when it does not answer in time)."""
+        if self.session is None:
+            return None
+        try:
+            replies = list(self.session.get(f"cpf/{self.info.fleet}/control/status",
+                                            timeout=timeout))
+        except Exception:
+            return None
+        for r in replies:
+            if r.ok is not None:
+                try:
+                    obj = json.loads(r.ok.payload.to_bytes())
+                except ValueError:
+                    return None
+                return obj if isinstance(obj, dict) else None
+        return None
 
     # ------------------------------------------------------------------ teardown
     def close_session(self) -> None:
@@ -892,6 +912,38 @@ def launch(info: RunInfo, *, detach: bool, progress: IO[str] | None = None,
         launcher = Launcher(info, stop=stop, detach=detach, progress=progress, report=report,
                             start_timeout=start_timeout)
         return launcher.execute()
+
+
+class _Progress:
+    """Prints the run's simulated time every 10 % of it (asks the shim every 2 s of wall)."""
+
+    def __init__(self, launcher: Launcher) -> None:
+        from cpf.scenario import load_scenario
+
+        self.launcher = launcher
+        scn = load_scenario(launcher.info.scenario_path)
+        self.t0 = scn.time.t0
+        self.span = None if launcher.info.forever else scn.time.duration
+        self.next_frac = 0.1
+        self.next_ask = time.monotonic() + 2.0
+        self.wall0 = time.monotonic()
+
+    def report(self) -> None:
+        if self.span is None or time.monotonic() < self.next_ask:
+            return
+        self.next_ask = time.monotonic() + 2.0
+        st = self.launcher.shim_status()
+        if st is None or not isinstance(st.get("t"), int | float):
+            return
+        frac = (float(st["t"]) - self.t0) / self.span
+        if frac + 1e-9 >= self.next_frac:
+            self.launcher.say(
+                f"  t = {float(st['t']):.1f} s ({100 * min(frac, 1.0):.0f} %), "
+                f"{st.get('delivered', 0)} delivered, {st.get('dropped', 0)} dropped, "
+                f"wall {time.monotonic() - self.wall0:.1f} s"
+            )
+            while self.next_frac <= frac:
+                self.next_frac += 0.1
 
 
 # --------------------------------------------------------------------------- status / down
