@@ -1,9 +1,10 @@
 """The ``cpf`` command line.
 
 Subcommands are registered by the module that implements them; this file only
-assembles the parser.  Every subcommand returns an exit code: 0 success, 2 bad
-input (one line on stderr naming the bad field or value), 3 a graph without a
-globally reachable vertex, 1 a failed run.
+assembles the parser.  Every subcommand returns an exit code: 0 success, 1 a failed
+run (or a rejected request), 2 bad input (one line on stderr naming the bad field or
+value; a scenario whose graph has no globally reachable vertex is bad input), and
+``cpf gains`` uses 3 for a graph without a globally reachable vertex.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from cpf.agent import Telemetry, Transmission
-from cpf.errors import CpfError, NoGloballyReachableVertex, ScenarioError
+from cpf.errors import CpfError, ScenarioError
 from cpf.fleet import Fleet, build_fleet
 from cpf.messages import (
     NetEvent,
@@ -178,9 +178,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     try:
         scn = load_scenario(args.scenario)
         fleet = build_fleet(scn)
-    except NoGloballyReachableVertex as exc:
-        print(f"cpf simulate: error: {exc}", file=sys.stderr)
-        return 3
     except (ScenarioError, CpfError, OSError) as exc:
         print(f"cpf simulate: error: {args.scenario}: {exc}", file=sys.stderr)
         return 2

@@ -26,13 +26,15 @@ def _fail(cmd: str, msg: str) -> int:
 
 
 def _speed(cmd: str, text: str) -> float | None:
+    from network.rundir import MAX_SPEED
+
     try:
         s = float(text)
     except ValueError:
         s = math.nan
-    if not (math.isfinite(s) and s > 0):
-        _fail(cmd, f"--speed must be a finite number > 0 (sim seconds per wall second), "
-                   f"got {text!r}")
+    if not (math.isfinite(s) and 0 < s < MAX_SPEED):
+        _fail(cmd, f"--speed must be a number in (0, {MAX_SPEED:g}) (sim seconds per wall "
+                   f"second), got {text!r}")
         return None
     return s
 

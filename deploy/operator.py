@@ -25,7 +25,11 @@ from network.rundir import RUN_FILE, Role, RunDirError, RunInfo, read_secret, us
 RUNS_DIR = "runs"
 #: Wall seconds to wait for the shim's answer.
 REPLY_TIMEOUT_S = 60.0
-EXIT_OK, EXIT_REJECTED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_REJECTED, EXIT_BAD_INPUT, EXIT_UNREACHABLE = 0, 1, 2, 3
+
+
+EXIT_CODES = (" Exit codes: 0 accepted/answered, 1 rejected by the shim (the reason is "
+              "printed), 2 bad arguments or unknown fleet, 3 the shim does not answer.")
 
 
 class OperatorError(CpfError):
@@ -80,8 +84,8 @@ def request(info: RunInfo, leaf: str, payload: dict[str, Any]) -> dict[str, Any]
                 raise OperatorError("the shim's answer is not JSON") from None
             if isinstance(obj, dict):
                 return obj
-    raise OperatorError(f"no answer from the shim of {info.fleet} within "
-                        f"{REPLY_TIMEOUT_S:g} s (is the fleet running?)")
+    raise OperatorError(f"no answer from the shim of {info.fleet} "
+                        f"({len(replies)} replies, none usable; is the fleet running?)")
 
 
 def topology_set(args: argparse.Namespace, out: IO[str], err: IO[str]) -> int:
@@ -101,10 +105,14 @@ def topology_set(args: argparse.Namespace, out: IO[str], err: IO[str]) -> int:
             payload["seed"] = args.seed
     try:
         info = find_run(args.fleet, args.run_dir, Path(args.root))
-        ans = request(info, "topology", payload)
     except (OperatorError, RunDirError) as exc:
         print(f"cpf topology set: error: {exc}", file=err)
         return EXIT_BAD_INPUT
+    try:
+        ans = request(info, "topology", payload)
+    except (OperatorError, RunDirError) as exc:
+        print(f"cpf topology set: error: {exc}", file=err)
+        return EXIT_UNREACHABLE
     if ans.get("accepted") is True:
         print(f"accepted: topology version {ans.get('version')} ({ans.get('edges')}) holds from "
               f"t = {ans.get('t_effective')} s; rho(E11) = {ans.get('rho')}", file=out)
@@ -118,10 +126,14 @@ def topology_set(args: argparse.Namespace, out: IO[str], err: IO[str]) -> int:
 def topology_show(args: argparse.Namespace, out: IO[str], err: IO[str]) -> int:
     try:
         info = find_run(args.fleet, args.run_dir, Path(args.root))
-        ans = request(info, "status", {})
     except (OperatorError, RunDirError) as exc:
         print(f"cpf topology show: error: {exc}", file=err)
         return EXIT_BAD_INPUT
+    try:
+        ans = request(info, "status", {})
+    except (OperatorError, RunDirError) as exc:
+        print(f"cpf topology show: error: {exc}", file=err)
+        return EXIT_UNREACHABLE
     print(json.dumps(ans, indent=2, sort_keys=True), file=out)
     return EXIT_OK
 
@@ -135,13 +147,13 @@ def add_parsers(sub: Any) -> None:
     p = sub.add_parser(
         "topology",
         help="change or show the topology of a running fleet",
-        description=__doc__.split("\n\n")[1] if __doc__ else None,
+        description=(__doc__.split("\n\n")[1] if __doc__ else "") + EXIT_CODES,
     )
     acts = p.add_subparsers(dest="action", metavar="ACTION")
     acts.required = True
     for name, helptext in (("set", "request a new topology (exit 1 when the shim rejects it)"),
                            ("show", "print the shim's status and topology versions")):
-        q = acts.add_parser(name, help=helptext)
+        q = acts.add_parser(name, help=helptext, description=helptext + "." + EXIT_CODES)
         q.add_argument("--fleet", metavar="F", help="fleet name of the run (see cpf status)")
         q.add_argument("--run-dir", metavar="DIR", help="the run directory instead of --fleet")
         q.add_argument("--root", default=RUNS_DIR, metavar="DIR",

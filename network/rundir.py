@@ -26,6 +26,8 @@ from cpf.errors import CpfError
 RUN_FILE = "run.json"
 PROCESSES_FILE = "processes.json"
 RESULT_FILE = "result.json"
+#: Upper bound of the realtime pacing factor (sim seconds per wall second).
+MAX_SPEED = 1e6
 
 
 class RunDirError(CpfError):
@@ -82,8 +84,8 @@ class RunInfo:
     def __post_init__(self) -> None:
         if not _FLEET_RE.match(self.fleet):
             raise RunDirError(f"run.json: fleet {self.fleet!r} must match [a-z0-9_-]+")
-        if not (self.speed > 0 and self.speed < 1e6):
-            raise RunDirError(f"run.json: speed {self.speed!r} must be > 0")
+        if not (0 < self.speed < MAX_SPEED):
+            raise RunDirError(f"run.json: speed {self.speed!r} must lie in (0, {MAX_SPEED:g})")
         if not 0 < self.router_port < 65536:
             raise RunDirError(f"run.json: router_port {self.router_port!r} out of range")
 
