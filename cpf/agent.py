@@ -520,6 +520,14 @@ class AgentCore:
         """Outputs due on arriving at the current instant."""
         c = self.config
         t = self._t
+        if not all(math.isfinite(v) for v in self._x):
+            # checked where the state leaves the agent: a non-finite value persists, so
+            # it cannot reach a sample or a transmission unseen
+            raise DivergenceError(
+                f"vehicle {self.vehicle_id}: the state diverged to a non-finite value by "
+                f"t = {t:g} s (integration step {c.dt:g} s too large for the gains, or an "
+                "unstable configuration)"
+            )
         is_send = abs(t - self.send_instant(self._k_send)) <= TIME_TOL
         while c.t0 + self._q_sample * c.telemetry_period < t - TIME_TOL:
             self._q_sample += 1
@@ -570,14 +578,7 @@ class AgentCore:
                 nxt = grid
                 self._m += 1
             if nxt - self._t > TIME_TOL:
-                x = self._rk4(self._t, self._x, nxt - self._t)
-                if not all(math.isfinite(v) for v in x):
-                    raise DivergenceError(
-                        f"vehicle {self.vehicle_id}: the state diverged to a non-finite value "
-                        f"at t = {nxt:g} s (integration step {c.dt:g} s too large for the "
-                        f"gains, or an unstable configuration)"
-                    )
-                self._x = x
+                self._x = self._rk4(self._t, self._x, nxt - self._t)
             self._t = nxt
             self._arrive(out)
         return out

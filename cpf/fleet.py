@@ -170,7 +170,8 @@ def compute_gains(scn: Scenario, graph: Digraph) -> Gains:
     if not rho < 1.0 - 1e-12:
         raise ScenarioError(
             "coordination.Kc", f"rho(E11) = {rho:.6g} >= 1: the coordination does not converge "
-            "(Theorem 2 needs k_ci > 0 for every vehicle that has neighbours)"
+            "(a zero gain on a vehicle with neighbours, or gains so large that "
+            "exp(-k_ci d_i h) vanishes, leave eigenvalues on the unit circle)"
         )
     return Gains(GainMode.EXPLICIT, None, Kc, rho, {})
 

@@ -186,3 +186,34 @@ def test_switch_and_delivery_at_one_instant_in_any_order() -> None:
 
     assert run(True) == run(False)
     assert_allclose(run(False)[3], 5.0, atol=1e-12)  # reset to 4 at t = 10, + v_L * 1 s
+
+
+def test_divergence_is_an_error_not_a_nan_in_the_trace() -> None:
+    """k d dt = 50 is far outside RK4's stability region (|lambda dt| < 2.785): the agent
+    raises instead of emitting non-finite samples."""
+    from cpf.errors import DivergenceError
+
+    a = _virtual(vid=2, neighbors=(1,), kc=1000.0, xi0=1.0)
+    a.advance(0.0)
+    a.queue(Delivery(0.0, 1, 0.0, 0.0, 0))
+    with pytest.raises(DivergenceError, match="diverged"):
+        a.advance(30.0)
+
+
+def test_fleet_refuses_gains_too_fast_for_the_step() -> None:
+    from cpf.errors import ScenarioError
+    from cpf.fleet import build_fleet
+    from cpf.scenario import parse_scenario
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[2]
+    text = (root / "scenarios" / "paper.toml").read_text()
+    # a chain: with large gains E11 -> I - D^+ L restricted, eigenvalues 0, so rho < 1 and only
+    # the step is at fault (k d dt = 3 > 2.5)
+    fast = text.replace('gains = "auto"', 'gains = "explicit"\nKc = [60.0, 60.0, 60.0]').replace(
+        'family = "ring"', 'family = "chain"')
+    with pytest.raises(ScenarioError, match="RK4") as ei:
+        build_fleet(parse_scenario(fast))
+    assert ei.value.field == "time.dt"
+    huge = text.replace('gains = "auto"', 'gains = "explicit"\nKc = [1000.0, 1000.0, 1000.0]')
+    with pytest.raises(ScenarioError, match="does not converge"):
+        build_fleet(parse_scenario(huge))
