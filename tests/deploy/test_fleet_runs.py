@@ -285,3 +285,30 @@ def test_shim_rejects_and_counts_bad_vehicle_messages(guard: Path) -> None:  # n
     rejects = [m.data for m in iter_messages(Path(info.out), [f"cpf/{info.fleet}/net/reject"])]
     assert sorted(r["reason"] for r in rejects) == sorted(want)
     assert all(r["key"] == key for r in rejects)
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_two_runs_at_once_do_not_see_each_other(guard: Path) -> None:  # noqa: F811
+    """Two fleets of the same scenario started together: each has its own fleet name, port
+    and credentials; both succeed, and each trace holds only its own run's keys, exactly
+    the messages of one run."""
+    scenario = short_scenario(guard, 60.0)
+    runs = []
+    for k in (1, 2):
+        rd = guard / f"run{k}"
+        runs.append((rd, guard / f"t{k}.mcap", Launched(
+            ["run", str(scenario), "--out", str(guard / f"t{k}.mcap"), "--run-dir", str(rd)],
+            guard)))
+    for _rd, _out, launched in runs:
+        rc, _ = launched.wait(240)
+        assert rc == 0, launched.err
+    assert leftovers(guard) == []
+    infos = [RunInfo.load(rd) for rd, _, _ in runs]
+    assert infos[0].fleet != infos[1].fleet and infos[0].router_port != infos[1].router_port
+    counts = []
+    for info, (_rd, out, _l) in zip(infos, runs, strict=True):
+        topics = [m.topic for m in iter_messages(out)]
+        assert all(t.split("/")[1] == info.fleet for t in topics), "a key of the other run"
+        counts.append(sum(t.endswith("/state") for t in topics))
+    assert counts[0] == counts[1] == 3 * 61  # 61 samples (0..60 s) per vehicle, nothing more
