@@ -194,6 +194,8 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 "p_send": None if p_send is None else list(p_send),
                 "next_send": core.next_send_time(),
                 "state_seq": core.last_telemetry_seq,
+                "ignored": {"non_neighbour": core.rejected_events,
+                            "stale": core.stale_deliveries},
                 "chi_seq": core.last_transmission_seq,
                 "transmissions": [transmission_to_wire(tx) for tx in txs],
             }
@@ -307,7 +309,9 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
     say(
         f"vehicle {vehicle}: done at t = {core.t:.3f} s; grants {counters.grants}, "
         f"deliveries {counters.deliveries}, published {counters.published}, "
-        f"rejected {sum(counters.rejected.values())} {counters.rejected or ''}"
+        f"rejected {sum(counters.rejected.values())} {counters.rejected or ''}, "
+        f"deliveries ignored: {core.rejected_events} from non-neighbours, "
+        f"{core.stale_deliveries} stale or duplicate"
     )
     return rc
 
