@@ -1,0 +1,712 @@
+"""Realtime benchmarks: latency the shim adds, and jitter of the transmission instants.
+
+Usage::
+
+    python benchmarks/bench_realtime.py [--vehicles 10] [--duration 60] [--speed 1]
+                                        [--micro 2000] [--skip-fleet] [--skip-micro]
+
+A. **Fleet run** (real processes): ``line_fleet_toml(n, h = 1 s, topology "complete",
+   mode "realtime")`` run with ``cpf run --mode realtime --speed S``.  Every chi_j
+   transmission carries ``wall_ns`` (the sender's wall clock when it published); the
+   shim forwards it to each receiver's inbox as a delivery (src, seq).  For each
+   delivery of (src, seq) to receiver r:
+
+   * direct = receive time of the chi message - wall_ns (vehicle -> router -> client);
+   * via shim = receive time of the inbox delivery at r - wall_ns (vehicle -> router ->
+     shim session -> shim main loop -> put -> router -> client);
+   * added = via - direct (per delivery; p50/p99; target p50 <= 0.3 ms, p99 <= 1.5 ms).
+
+   The receive times come from two clients measured side by side in the same run:
+   the logger (``publish_time`` of its MCAP records, the method of the issue) and an
+   *observer* session opened by this script (Zenoh user ``logger`` with the run's own
+   per-run password from ``RUN/secrets``; its callbacks only take the time and append,
+   so its stamps do not wait for the logger's main thread to release the GIL).
+
+   Jitter of a transmission = wall_ns - (wall0 + (t_k - t0) / speed), with wall0 and
+   speed from the shim's "start" message (recorded on every inbox); target p99 <= 1 ms.
+   It is also split by the rank of the sender among the n vehicles transmitting at the
+   same instant t_k (all vehicles share the grid t0 + k h), which shows the queueing of
+   n vehicles on the machine's cores.
+
+B. **Micro-benchmark** (one process, no fleet): a router session and two client
+   sessions on loopback (the shim's configuration without ACL).  Client A puts a chi
+   message; client B receives it either directly (A -> router -> B) or after the
+   router-side session forwarded it (A -> router session subscriber -> put on another
+   key -> router -> B), in three variants: forwarded inline in the Zenoh callback (Zenoh's
+   own cost), through a queue and a forwarding thread (the shim's structure), and the
+   same with the shim's per-message work (decode and validate the transmission, route it
+   (:class:`EdgeRouter`: one Delivery and one NetEvent per edge, as the shim's router
+   builds), encode and put the net event and the delivery).  And C: a burst like one
+   realtime instant (n chi at once over the complete graph) through the shim's loop
+   structure, in four orders of the puts.  Pings are
+   sequential (the next put waits for the previous receipt) and the variants are
+   interleaved; latencies are ``perf_counter_ns`` differences in one process.
+
+Figures printed: p50/p99 (ms) and the ratios against the targets.  The machine is
+shared and noisy: quote the medians/percentiles of one invocation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.bench_fleet import BenchError, Observer, Record, run_fleet  # noqa: E402
+from benchmarks.scenarios import line_fleet_toml  # noqa: E402
+
+TARGET_ADDED_P50_MS = 0.3
+TARGET_ADDED_P99_MS = 1.5
+TARGET_JITTER_P99_MS = 1.0
+
+
+def pct(xs: Sequence[float] | np.ndarray, q: float) -> float:
+    return float(np.percentile(np.asarray(xs, dtype=float), q))
+
+
+def fmt_dist(xs: Sequence[float] | np.ndarray) -> str:
+    a = np.asarray(xs, dtype=float)
+    if a.size == 0:
+        return "(no samples)"
+    return (f"p50 {pct(a, 50):7.3f}  p90 {pct(a, 90):7.3f}  p99 {pct(a, 99):7.3f}  "
+            f"max {a.max():7.3f} ms  (n = {a.size})")
+
+
+# --------------------------------------------------------------------------- analysis
+@dataclass(frozen=True)
+class Received:
+    """What one client received: chi (src, seq) -> (t, wall_ns, recv ns), deliveries, starts."""
+
+    chi: dict[tuple[int, int], tuple[float, int, int]]
+    deliveries: list[tuple[int, int, int, int]]  # (receiver, src, seq, recv ns)
+    starts: list[dict[str, Any]]
+
+
+def _vid(key: str) -> int:
+    return int(key.split("/")[3])
+
+
+def collect(records: Sequence[Record]) -> Received:
+    chi: dict[tuple[int, int], tuple[float, int, int]] = {}
+    dels: list[tuple[int, int, int, int]] = []
+    starts: list[dict[str, Any]] = []
+    for key, obj, recv in records:
+        leaf = key.rsplit("/", 1)[-1]
+        if leaf == "chi" and "wall_ns" in obj:
+            chi[(int(obj["id"]), int(obj["seq"]))] = (float(obj["t"]), int(obj["wall_ns"]), recv)
+        elif leaf == "inbox" and obj.get("kind") == "delivery":
+            dels.append((_vid(key), int(obj["src"]), int(obj["seq"]), recv))
+        elif leaf == "inbox" and obj.get("kind") == "start":
+            starts.append(obj)
+    return Received(chi=chi, deliveries=dels, starts=starts)
+
+
+def from_mcap(path: Path) -> Received:
+    from cpf.trace import iter_messages
+
+    recs = [(m.topic, m.data, m.publish_time_ns) for m in iter_messages(path)
+            if m.topic.endswith(("/chi", "/inbox"))]
+    return collect(recs)
+
+
+def from_observer(obs: Observer) -> Received:
+    return collect(obs.records())
+
+
+@dataclass(frozen=True)
+class Latency:
+    direct_ms: np.ndarray
+    via_ms: np.ndarray
+    added_ms: np.ndarray
+    unmatched: int
+    added_by_rank_p50_ms: list[float]  # by the rank of the chi's send among those of its t_k
+
+
+def send_ranks(rx: Received) -> dict[tuple[int, int], int]:
+    """(src, seq) -> rank (0 = first) of its wall_ns among the chi of the same instant t_k."""
+    by_t: dict[float, list[tuple[int, tuple[int, int]]]] = {}
+    for key, (t, wall, _recv) in rx.chi.items():
+        by_t.setdefault(round(t, 9), []).append((wall, key))
+    return {key: k for group in by_t.values() for k, (_w, key) in enumerate(sorted(group))}
+
+
+def latencies(rx: Received) -> Latency:
+    direct, via, added = [], [], []
+    ranks = send_ranks(rx)
+    by_rank: dict[int, list[float]] = {}
+    unmatched = 0
+    for _r, src, seq, recv in rx.deliveries:
+        c = rx.chi.get((src, seq))
+        if c is None:
+            unmatched += 1
+            continue
+        _t, wall, recv_chi = c
+        d = (recv_chi - wall) / 1e6
+        v = (recv - wall) / 1e6
+        direct.append(d)
+        via.append(v)
+        added.append(v - d)
+        by_rank.setdefault(ranks[(src, seq)], []).append(v - d)
+    return Latency(np.array(direct), np.array(via), np.array(added), unmatched,
+                   [pct(by_rank[k], 50) for k in sorted(by_rank)])
+
+
+@dataclass(frozen=True)
+class Jitter:
+    all_ms: np.ndarray
+    by_rank_p50_ms: list[float]  # p50 of the k-th sender to transmit at the same t_k
+    by_rank_p99_ms: list[float]
+
+
+def jitter(rx: Received) -> Jitter:
+    if not rx.starts:
+        raise BenchError("no start message in the trace")
+    st = rx.starts[0]
+    wall0, t0, speed = float(st["wall0"]), float(st["t0"]), float(st["speed"])
+    by_t: dict[float, list[float]] = {}
+    out = []
+    for (_src, _seq), (t, wall, _recv) in rx.chi.items():
+        j = (wall / 1e9 - (wall0 + (t - t0) / speed)) * 1e3
+        out.append(j)
+        by_t.setdefault(round(t, 9), []).append(j)
+    n = max(len(v) for v in by_t.values())
+    ranks: list[list[float]] = [[] for _ in range(n)]
+    for js in by_t.values():
+        for k, j in enumerate(sorted(js)):
+            ranks[k].append(j)
+    return Jitter(np.array(out), [pct(r, 50) for r in ranks if r],
+                  [pct(r, 99) for r in ranks if r])
+
+
+def renice_shim(run_dir: Path, nice: int) -> str:
+    """Give every thread of the run's shim process the nice value ``nice`` (experiment)."""
+    import psutil
+
+    for p in psutil.process_iter(["cmdline"]):
+        cmd = p.info["cmdline"] or []
+        if "network.shim" in cmd and str(run_dir) in cmd:
+            tids = [t.id for t in p.threads()]
+            for tid in tids:
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+            return f"shim pid {p.pid}: {len(tids)} threads at nice {nice}"
+    return "shim process not found"
+
+
+def bench_fleet_realtime(work: Path, n: int, duration: float, speed: float,
+                         topology: str = "complete", shim_nice: int | None = None,
+                         tdma_slot: float | None = None) -> None:
+    print(f"== A. realtime fleet: line_fleet_toml({n}), {topology} topology, h = 1 s, "
+          f"{duration:g} s at speed {speed:g}, {os.cpu_count()} cores")
+    scn = work / f"rt{n}.toml"
+    text = line_fleet_toml(n, duration=duration, h=1.0, topology=topology, mode="realtime",
+                           fleet=f"rt{n}")
+    if tdma_slot is not None:
+        text += f"[network.tdma]\nslot = {tdma_slot!r}\nguard = 0.0\n"
+        print(f"   with a TDMA frame: vehicle k sends at t_k + (k - 1) {tdma_slot:g} s")
+    scn.write_text(text)
+    run_dir = work / "rt-run"
+    obs = Observer(run_dir, ("vehicle/*/chi", "vehicle/*/inbox"))
+    reniced: list[str] = []
+
+    def on_line(line: str) -> None:
+        obs.on_line(line)
+        if shim_nice is not None and not reniced and line.startswith("all "):
+            reniced.append(renice_shim(run_dir, shim_nice))
+
+    try:
+        f = run_fleet(scn, run_dir, work / "rt.mcap", mode="realtime", speed=speed,
+                      label=f"realtime {n}", sample=False, on_line=on_line)
+    finally:
+        obs.close()
+    if reniced:
+        print(f"experiment: {reniced[0]} once all processes were alive")
+    print(f"run: {f.wall_total:.1f} s wall, start-up {f.launcher_alive:.2f} s, shim: "
+          f"{f.delivered} delivered in {f.run_phase:.1f} s; cores busy: the run "
+          f"{f.cpu_total / f.wall_total:.2f}, other processes of the machine "
+          f"{(f.machine_busy - f.cpu_total) / f.wall_total:.2f}")
+    if obs.error is not None:
+        print(f"observer: could not connect ({obs.error}); logger figures only")
+    sources = [("logger (MCAP publish_time)", from_mcap(f.out))]
+    if obs.error is None:
+        sources.append(("observer client", from_observer(obs)))
+    for label, rx in sources:
+        lat = latencies(rx)
+        print(f"-- receive times from the {label}: {len(rx.chi)} chi, "
+              f"{len(rx.deliveries)} deliveries ({lat.unmatched} without their chi)")
+        print(f"   direct (vehicle -> router -> client):      {fmt_dist(lat.direct_ms)}")
+        print(f"   via shim (-> shim -> inbox -> client):     {fmt_dist(lat.via_ms)}")
+        print(f"   added by the shim (via - direct):          {fmt_dist(lat.added_ms)}")
+        print("   added p50 by the rank of the chi's send among those of its instant t_k: "
+              + ", ".join(f"#{k + 1} {v:.2f}" for k, v in enumerate(lat.added_by_rank_p50_ms))
+              + " ms")
+        a50, a99 = pct(lat.added_ms, 50), pct(lat.added_ms, 99)
+        print(f"   added p50 {a50:.3f} ms: {'meets' if a50 <= TARGET_ADDED_P50_MS else 'MISSES'}"
+              f" <= {TARGET_ADDED_P50_MS} (ratio {a50 / TARGET_ADDED_P50_MS:.2f}); added p99 "
+              f"{a99:.3f} ms: {'meets' if a99 <= TARGET_ADDED_P99_MS else 'MISSES'} <= "
+              f"{TARGET_ADDED_P99_MS} (ratio {a99 / TARGET_ADDED_P99_MS:.2f})")
+    jit = jitter(sources[0][1])
+    j99 = pct(jit.all_ms, 99)
+    print(f"-- jitter wall_ns - (wall0 + (t_k - t0)/speed): {fmt_dist(jit.all_ms)}")
+    print(f"   p99 {j99:.3f} ms: {'meets' if j99 <= TARGET_JITTER_P99_MS else 'MISSES'} <= "
+          f"{TARGET_JITTER_P99_MS} (ratio {j99 / TARGET_JITTER_P99_MS:.2f})")
+    print("   by rank of the sender among the vehicles transmitting at the same t_k "
+          "(p50 / p99, ms): " + ", ".join(
+              f"#{k + 1} {a:.2f}/{b:.2f}"
+              for k, (a, b) in enumerate(zip(jit.by_rank_p50_ms, jit.by_rank_p99_ms,
+                                             strict=True))))
+
+
+# --------------------------------------------------------------------------- micro-benchmarks
+def _publisher(session: Any, key: str) -> Any:
+    """A publisher with the fleet's QoS (reliable, congestion control BLOCK)."""
+    import zenoh
+
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     reliability=zenoh.Reliability.RELIABLE)
+
+
+class Variant:
+    DIRECT = "direct: A -> router -> B"
+    INLINE = "forwarded inline in the router-side callback"
+    THREAD = "forwarded via queue + thread (the shim's structure)"
+    SHIM = "queue + thread + decode/route/net event/delivery (the shim's work)"
+
+
+VARIANTS = (Variant.DIRECT, Variant.INLINE, Variant.THREAD, Variant.SHIM)
+
+
+class Order:
+    SHIM = "shim's order: drain all, route each (net events), then all deliveries"
+    DELIVERIES_FIRST = "per tx: its deliveries, then its net events"
+    EVENTS_LAST = "all deliveries of the batch, then all net events"
+    ENCODE_ONCE = "as above, each tx's delivery JSON encoded once for all receivers"
+
+
+ORDERS = (Order.SHIM, Order.DELIVERIES_FIRST, Order.EVENTS_LAST, Order.ENCODE_ONCE)
+
+
+def _variant_keys(k: int) -> tuple[str, str]:
+    """(key A puts on, key B receives on) of variant number k."""
+    return (f"bench/v{k}", f"bench/v{k}") if k == 0 else (f"bench/src/v{k}", f"bench/dst/v{k}")
+
+
+def _burst_fleet(order_index: int) -> str:
+    return f"burst{order_index}"
+
+
+@dataclass
+class EdgeRouter:
+    """The shim's routing work over an ideal link: one delivery and one net event per edge.
+
+    (The same dataclasses as the shim's router builds, without depending on its class.)
+    """
+
+    receivers: dict[int, tuple[int, ...]]
+    event_seq: int = 0
+
+    @classmethod
+    def of(cls, family: str, n: int) -> EdgeRouter:
+        from cpf.graphs import Digraph, Family
+
+        g = Digraph.family(Family.parse(family), range(1, n + 1))
+        return cls({j: tuple(sorted(i for jj, i in g.edges if jj == j)) for j in g.ids})
+
+    def route(self, tx: Any) -> list[tuple[int, Any, Any]]:
+        from cpf.agent import Delivery
+        from cpf.messages import NetEvent, Outcome
+
+        out = []
+        for dst in self.receivers[tx.src]:
+            dl = Delivery(t_deliver=tx.t, src=tx.src, chi=tx.chi, t_send=tx.t, seq=tx.seq)
+            ev = NetEvent(seq=self.event_seq, src=tx.src, dst=dst, tx_seq=tx.seq,
+                          t_send=tx.t, outcome=Outcome.DELIVERED, t_deliver=tx.t, delay=0.0)
+            self.event_seq += 1
+            out.append((dst, dl, ev))
+        return out
+
+
+class RouterSide:
+    """The router session and the forwarding of both micro-benchmarks (the shim's side).
+
+    Variant pings (benchmark B): ``bench/src/v<k>`` is forwarded to ``bench/dst/v<k>``
+    inline in the callback (INLINE) or through a queue and a forwarding thread (THREAD,
+    SHIM).  Bursts (benchmark C): ``cpf/burst<o>/vehicle/<i>/chi`` is routed over the
+    complete graph of ``n`` vehicles to ``cpf/burst<o>/vehicle/<dst>/inbox`` plus one
+    ``cpf/burst<o>/net/event`` per edge, in the order ``ORDERS[o]``, batch by batch as
+    ``Shim.run_realtime`` drains its queue.
+    """
+
+    def __init__(self, port: int, n: int) -> None:
+        import zenoh
+
+        from network.zenoh_config import router_config
+
+        self.session = zenoh.open(router_config(port, credentials_file=None, acl=None))
+        rs = self.session
+        self.fwd = {k: _publisher(rs, _variant_keys(k)[1]) for k in range(1, len(VARIANTS))}
+        self.pub_ev = _publisher(rs, "bench/event")
+        self.inbox = {(o, i): _publisher(rs, f"cpf/{_burst_fleet(o)}/vehicle/{i}/inbox")
+                      for o in range(len(ORDERS)) for i in range(1, n + 1)}
+        self.burst_ev = {o: _publisher(rs, f"cpf/{_burst_fleet(o)}/net/event")
+                         for o in range(len(ORDERS))}
+        self.edges = EdgeRouter.of("ring", 2)
+        self.complete = EdgeRouter.of("complete", n)
+        self.n = n
+        self.q: queue.Queue[tuple[str, bytes] | None] = queue.Queue()
+        self.busy: list[tuple[int, int, float, float]] = []  # (order, txs, ms to last dl, ms)
+        inline = self.fwd[1]
+        self.subs = [
+            rs.declare_subscriber(_variant_keys(1)[0],
+                                  lambda s: inline.put(s.payload.to_bytes())),
+            rs.declare_subscriber("bench/src/**", self._enqueue),
+            rs.declare_subscriber("cpf/*/vehicle/*/chi", self._enqueue),
+        ]
+        self.thread = threading.Thread(target=self._forwarder, daemon=True)
+        self.thread.start()
+
+    def _enqueue(self, sample: Any) -> None:
+        key = str(sample.key_expr)
+        if key != _variant_keys(1)[0]:
+            self.q.put((key, sample.payload.to_bytes()))
+
+    def _forwarder(self) -> None:
+        from cpf.messages import (
+            delivery_to_wire,
+            dumps,
+            loads,
+            net_event_to_wire,
+            transmission_from_wire,
+            vehicle_id_from_key,
+        )
+
+        while True:
+            item = self.q.get()
+            if item is None:
+                return
+            t_start = time.perf_counter_ns()
+            items = [item]
+            while True:
+                try:
+                    nxt = self.q.get_nowait()
+                except queue.Empty:
+                    break
+                if nxt is None:
+                    return
+                items.append(nxt)
+            by_order: dict[int, list[tuple[str, bytes]]] = {}
+            for key, raw in items:
+                if key.startswith("bench/src/v"):
+                    k = int(key.rsplit("v", 1)[1])
+                    if k == 2:
+                        self.fwd[2].put(raw)
+                        continue
+                    tx = transmission_from_wire(loads(raw), key_id=1)
+                    for _dst, dl, ev in self.edges.route(tx):
+                        self.pub_ev.put(dumps(net_event_to_wire(ev)))
+                        self.fwd[k].put(dumps(delivery_to_wire(dl)))
+                else:
+                    o = int(key.split("/")[1].removeprefix("burst"))
+                    by_order.setdefault(o, []).append((key, raw))
+            for o, batch in by_order.items():
+                pending: list[tuple[int, Any]] = []
+                events: list[Any] = []
+                pub_ev = self.burst_ev[o]
+                for key, raw in batch:
+                    tx = transmission_from_wire(loads(raw), key_id=vehicle_id_from_key(key))
+                    routed = self.complete.route(tx)
+                    if ORDERS[o] == Order.SHIM:
+                        for _dst, _dl, ev in routed:
+                            pub_ev.put(dumps(net_event_to_wire(ev)))
+                        pending += [(dst, dl) for dst, dl, _ev in routed]
+                    elif ORDERS[o] == Order.DELIVERIES_FIRST:
+                        for dst, dl, _ev in routed:
+                            self.inbox[(o, dst)].put(dumps(delivery_to_wire(dl)))
+                        for _dst, _dl, ev in routed:
+                            pub_ev.put(dumps(net_event_to_wire(ev)))
+                    else:
+                        once = dumps(delivery_to_wire(routed[0][1])) if routed else b""
+                        for dst, dl, _ev in routed:
+                            self.inbox[(o, dst)].put(once if ORDERS[o] == Order.ENCODE_ONCE
+                                                     else dumps(delivery_to_wire(dl)))
+                        events += [ev for _dst, _dl, ev in routed]
+                for dst, dl in pending:
+                    self.inbox[(o, dst)].put(dumps(delivery_to_wire(dl)))
+                t_dl = time.perf_counter_ns()
+                for ev in events:
+                    pub_ev.put(dumps(net_event_to_wire(ev)))
+                self.busy.append((o, len(batch), (t_dl - t_start) / 1e6,
+                                  (time.perf_counter_ns() - t_start) / 1e6))
+
+    def close(self) -> list[tuple[int, int, float, float]]:
+        self.q.put(None)
+        self.thread.join()
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+        return self.busy
+
+
+def router_side_child(port: int, n: int) -> int:
+    """``--router-side PORT``: run RouterSide until stdin closes, then print its batch times."""
+    side = RouterSide(port, n)
+    print("ready", flush=True)
+    sys.stdin.read()
+    print(json.dumps(side.close()), flush=True)
+    return 0
+
+
+class RouterHandle:
+    """The router side of the micro-benchmarks, in this process or in a child process."""
+
+    def __init__(self, n: int, *, in_process: bool) -> None:
+        import subprocess
+
+        from network.zenoh_config import free_tcp_port
+
+        self.port = free_tcp_port()
+        self.side: RouterSide | None = None
+        self.proc: subprocess.Popen[str] | None = None
+        if in_process:
+            self.side = RouterSide(self.port, n)
+        else:
+            self.proc = subprocess.Popen(
+                [sys.executable, str(Path(__file__).resolve()), "--router-side",
+                 str(self.port), "--vehicles", str(n)],
+                cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            assert self.proc.stdout is not None
+            if self.proc.stdout.readline().strip() != "ready":
+                raise BenchError("the router-side process did not start")
+
+    def close(self) -> list[tuple[int, int, float, float]]:
+        if self.side is not None:
+            return self.side.close()
+        assert self.proc is not None and self.proc.stdin is not None
+        out, _ = self.proc.communicate("")
+        rows = json.loads(out.strip().splitlines()[-1])
+        return [(int(o), int(m), float(d), float(t)) for o, m, d, t in rows]
+
+
+def _ping(got: threading.Event, t_recv: list[int], pub: Any, payload: bytes,
+          timeout: float) -> float | None:
+    got.clear()
+    t_send = time.perf_counter_ns()
+    pub.put(payload)
+    if not got.wait(timeout):
+        return None
+    return (t_recv[0] - t_send) / 1e6
+
+
+def bench_micro(count: int, paced: int, gap: float, *, in_process: bool) -> None:
+    """Benchmark B: sequential pings through the four variants, back to back and paced."""
+    import zenoh
+
+    from cpf.agent import Transmission
+    from cpf.messages import dumps, transmission_to_wire
+    from network.zenoh_config import client_config
+
+    where = "one process" if in_process else "router side in its own process (as the shim)"
+    print(f"== B. micro-benchmark ({where}): router session + clients A and B on loopback; "
+          f"{count} pings per variant back to back, then {paced} paced {1e3 * gap:g} ms apart; "
+          f"variants interleaved")
+    side = RouterHandle(2, in_process=in_process)
+    a = zenoh.open(client_config(side.port, user=None, password=None))
+    b = zenoh.open(client_config(side.port, user=None, password=None))
+    pubs = [_publisher(a, _variant_keys(k)[0]) for k in range(len(VARIANTS))]
+    got = threading.Event()
+    t_recv = [0]
+
+    def on_b(sample: Any) -> None:
+        t_recv[0] = time.perf_counter_ns()
+        got.set()
+
+    subs = [b.declare_subscriber(_variant_keys(k)[1], on_b) for k in range(len(VARIANTS))]
+    sink = b.declare_subscriber("bench/event", lambda s: None)
+
+    def payload(seq: int) -> bytes:
+        obj = transmission_to_wire(Transmission(src=1, seq=seq, t=float(seq), chi=0.1 * seq))
+        obj["wall_ns"] = time.time_ns()
+        return dumps(obj)
+
+    # Declarations propagate asynchronously: ping each path until it answers.
+    seq = 0
+    for k, pub in enumerate(pubs):
+        for _ in range(200):
+            seq += 1
+            if _ping(got, t_recv, pub, payload(seq), 0.05) is not None:
+                break
+        else:
+            raise BenchError(f"micro-benchmark: variant {VARIANTS[k]!r} never answered")
+    results: dict[str, dict[str, list[float]]] = {}
+    for label, reps, pause in (("back to back", count, 0.0), (f"paced {1e3 * gap:g} ms", paced,
+                                                              gap)):
+        lat: dict[str, list[float]] = {v: [] for v in VARIANTS}
+        for _ in range(reps):
+            for k, pub in enumerate(pubs):
+                seq += 1
+                x = _ping(got, t_recv, pub, payload(seq), 2.0)
+                if x is None:
+                    raise BenchError(f"micro-benchmark: no receipt for {VARIANTS[k]!r}")
+                lat[VARIANTS[k]].append(x)
+                if pause:
+                    time.sleep(pause)  # pacing of the load, not synchronisation
+        results[label] = lat
+    for s in (*subs, sink):
+        s.undeclare()
+    a.close()
+    b.close()
+    side.close()
+    for label, lat in results.items():
+        base = np.array(lat[Variant.DIRECT])
+        print(f"   -- {label}")
+        for v in VARIANTS:
+            xs = np.array(lat[v])
+            extra = "" if v == Variant.DIRECT else (
+                f"   added p50 {pct(xs, 50) - pct(base, 50):+.3f} p99 "
+                f"{pct(xs, 99) - pct(base, 99):+.3f} ms")
+            print(f"   {v:68s} p50 {pct(xs, 50):6.3f}  p99 {pct(xs, 99):6.3f} ms{extra}")
+
+
+def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:
+    """Benchmark C: bursts like one realtime instant t_k through the shim's loop structure.
+
+    Client A puts n transmissions (src 1..n) back to back; the router side's forwarding
+    thread does what ``Shim.run_realtime`` does per loop (drain the queue, decode, route
+    over the complete graph, one net event per edge, one delivery per edge on
+    ``.../vehicle/<dst>/inbox``) in each of four orders of the puts; client B stamps every
+    delivery.  Latency of a delivery = its receipt - the put of its chi.
+    """
+    import zenoh
+
+    from cpf.agent import Transmission
+    from cpf.messages import dumps, transmission_to_wire
+    from network.zenoh_config import client_config
+
+    where = "one process" if in_process else "router side in its own process"
+    print(f"== C. burst micro-benchmark ({where}): {n} chi at once over the complete graph "
+          f"({n * (n - 1)} deliveries), {bursts} bursts per order, {1e3 * gap:g} ms apart")
+    side = RouterHandle(n, in_process=in_process)
+    a = zenoh.open(client_config(side.port, user=None, password=None))
+    b = zenoh.open(client_config(side.port, user=None, password=None))
+    ids = tuple(range(1, n + 1))
+    pubs = {(o, i): _publisher(a, f"cpf/{_burst_fleet(o)}/vehicle/{i}/chi")
+            for o in range(len(ORDERS)) for i in ids}
+    expect = n * (n - 1)
+    done = threading.Event()
+    recv: list[tuple[bytes, int]] = []  # (payload, receive ns); decoded after the burst
+
+    def on_b(sample: Any) -> None:
+        now = time.perf_counter_ns()
+        recv.append((sample.payload.to_bytes(), now))
+        if len(recv) >= expect:
+            done.set()
+
+    subs = [b.declare_subscriber("cpf/*/vehicle/*/inbox", on_b),
+            b.declare_subscriber("cpf/*/net/event", lambda s: None)]
+    res: dict[int, tuple[list[float], list[float]]] = {o: ([], []) for o in range(len(ORDERS))}
+    warm = 5
+    for k in range(bursts + warm):
+        for o in range(len(ORDERS)):
+            recv.clear()
+            done.clear()
+            sent: dict[int, int] = {}
+            for i in ids:
+                payload = dumps(transmission_to_wire(
+                    Transmission(src=i, seq=k, t=float(k), chi=0.5 * i + k)))
+                sent[i] = time.perf_counter_ns()
+                pubs[(o, i)].put(payload)
+            if not done.wait(5.0):
+                if k < warm:  # declarations still propagating
+                    continue
+                raise BenchError(f"burst {k}: {len(recv)} of {expect} deliveries arrived")
+            if k >= warm:
+                lat = [(t - sent[int(json.loads(p)["src"])]) / 1e6 for p, t in recv]
+                res[o][0].extend(lat)
+                res[o][1].append(max(t for _, t in recv) / 1e6 - min(sent.values()) / 1e6)
+            if gap:
+                time.sleep(gap)  # pacing of the load, not synchronisation
+    for s in subs:
+        s.undeclare()
+    a.close()
+    b.close()
+    busy = side.close()
+    for o, (lat, span) in res.items():
+        full = [x for x in busy if x[0] == o and x[1] == n]
+        print(f"   {ORDERS[o]}")
+        print(f"     per delivery: {fmt_dist(lat)}")
+        line = (f"     first chi put -> last delivery of the burst: p50 {pct(span, 50):.2f} ms, "
+                f"p99 {pct(span, 99):.2f} ms")
+        if full:
+            line += (f"; forwarding thread on a whole burst: to its last delivery put p50 "
+                     f"{pct([x[2] for x in full], 50):.2f} ms, all puts p50 "
+                     f"{pct([x[3] for x in full], 50):.2f} ms ({len(full)} bursts in one batch)")
+        print(line)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    ap.add_argument("--vehicles", type=int, default=10)
+    ap.add_argument("--topology", default="complete", help="topology family (default complete)")
+    ap.add_argument("--duration", type=float, default=60.0, help="simulated s (default 60)")
+    ap.add_argument("--speed", type=float, default=1.0, help="realtime pacing (default 1)")
+    ap.add_argument("--micro", type=int, default=2000, help="back-to-back pings per variant (B)")
+    ap.add_argument("--paced", type=int, default=150, help="paced pings per variant (B)")
+    ap.add_argument("--gap", type=float, default=0.05,
+                    help="wall s between paced pings and between bursts (default 0.05)")
+    ap.add_argument("--shim-nice", type=int, default=None, metavar="N",
+                    help="experiment: renice the shim's threads to N once the fleet is alive")
+    ap.add_argument("--tdma-slot", type=float, default=None, metavar="S",
+                    help="experiment: spread the transmissions with a TDMA frame of slot S")
+    ap.add_argument("--bursts", type=int, default=100, help="bursts per order (C)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="B and C with the router side in this process (default: own process)")
+    ap.add_argument("--router-side", type=int, default=None, metavar="PORT",
+                    help=argparse.SUPPRESS)
+    ap.add_argument("--skip-fleet", action="store_true")
+    ap.add_argument("--skip-micro", action="store_true")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the run under this directory")
+    args = ap.parse_args(argv)
+    if args.router_side is not None:
+        return router_side_child(args.router_side, args.vehicles)
+    print(f"bench_realtime: {time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} cores, "
+          f"python {sys.version.split()[0]}, load average {os.getloadavg()[0]:.2f}")
+    t0 = time.perf_counter()
+    if not args.skip_micro:
+        bench_micro(args.micro, args.paced, args.gap, in_process=args.in_process)
+        bench_burst(args.vehicles, args.bursts, args.gap, in_process=args.in_process)
+    if not args.skip_fleet:
+        if args.keep is not None:
+            args.keep.mkdir(parents=True, exist_ok=True)
+            bench_fleet_realtime(args.keep.resolve(), args.vehicles, args.duration, args.speed,
+                                 args.topology, args.shim_nice, args.tdma_slot)
+        else:
+            work = Path(tempfile.mkdtemp(prefix="cpf-bench-rt-"))
+            try:
+                bench_fleet_realtime(work, args.vehicles, args.duration, args.speed,
+                                     args.topology, args.shim_nice, args.tdma_slot)
+            finally:
+                shutil.rmtree(work, ignore_errors=True)
+    print(f"bench_realtime: done in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except BenchError as exc:
+        print(f"bench_realtime: error: {exc}", file=sys.stderr)
+        sys.exit(1)
