@@ -101,7 +101,10 @@ class Outputs:
         self._wall = wall_stamp
 
     def publish(self, outs: list[Telemetry | Transmission]) -> list[Transmission]:
+        """Publish outputs; at one instant the transmission goes before the telemetry
+        (it is what the other vehicles wait for)."""
         txs: list[Transmission] = []
+        outs = sorted(outs, key=lambda o: (o.t, isinstance(o, Telemetry)))
         for out in outs:
             if isinstance(out, Telemetry):
                 self._state.put(dumps(telemetry_to_wire(out)))

@@ -167,6 +167,14 @@ class Shim:
         self._control: queue.Queue[Any] = queue.Queue()
         self._lost_reported: set[int] = set()
         self.ending = False
+        # realtime: the chi fast path (Zenoh callback thread) and the main loop share the
+        # core, the timers and the accounts under this lock
+        self._lock = threading.Lock()
+        self._fast = False
+        self._timers: list[tuple[float, int, int, Delivery]] = []
+        self._order = 0
+        self._t0 = fleet.scenario.time.t0
+        self._wall0 = time.time()
         self.accounts = Accounts()
         kw = {
             "congestion_control": zenoh.CongestionControl.BLOCK,
@@ -201,7 +209,44 @@ class Shim:
         key = str(sample.key_expr)
         if key.endswith("/inbox"):
             return
-        self._rx.put((key, sample.payload.to_bytes()))
+        raw = sample.payload.to_bytes()
+        if self._fast and key.endswith("/chi"):
+            # realtime fast path: route in Zenoh's callback thread, so a zero-delay
+            # delivery leaves without a hop through the main loop
+            with self._lock:
+                for tx in self.drain_vehicle_samples((key, raw), only_this=True):
+                    self._route_and_dispatch(tx)
+            return
+        self._rx.put((key, raw))
+
+    def _now_sim(self) -> float:
+        return self._t0 + (time.time() - self._wall0) * self.run.speed
+
+    def _route_and_dispatch(self, tx: Transmission) -> None:
+        """Route one transmission and send what is due at once (lock held)."""
+        events = self.core.route(tx, self.core.positions.get(tx.src))
+        self._dispatch(self._now_sim())
+        for _dst, _dl, ev in events:
+            self._pub_event.put(dumps(net_event_to_wire(ev)))
+
+    def _dispatch(self, now_sim: float) -> None:
+        """Deliveries due by now and topology switches out; later ones to the timers
+        (lock held).  Identical deliveries are encoded once for all their receivers."""
+        cache: dict[tuple[int, int, float, float], bytes] = {}
+        for i in self.ids:
+            for ev in self.core.take(i):
+                if isinstance(ev, Delivery):
+                    self._order += 1
+                    heapq.heappush(self._timers, (ev.t_deliver, self._order, i, ev))
+                else:
+                    self._inbox[i].put(dumps(switch_to_wire(ev)))
+        while self._timers and self._timers[0][0] <= now_sim + TIME_TOL:
+            _, _, dst, dl = heapq.heappop(self._timers)
+            k = (dl.src, dl.seq, dl.t_deliver, dl.chi)
+            payload = cache.get(k)
+            if payload is None:
+                payload = cache[k] = dumps(delivery_to_wire(dl))
+            self._inbox[dst].put(payload)
 
     def _on_status_query(self, query: Any) -> None:
         status = self.status("running")
@@ -245,7 +290,7 @@ class Shim:
                                     "reason": reason, "detail": detail}))
 
     def drain_vehicle_samples(
-        self, first: tuple[str, bytes] | None = None
+        self, first: tuple[str, bytes] | None = None, only_this: bool = False
     ) -> list[Transmission]:
         """Validate what vehicles published; return the chi transmissions in arrival order."""
         txs: list[Transmission] = []
@@ -253,6 +298,8 @@ class Shim:
             if first is not None:
                 key, raw = first
                 first = None
+            elif only_this:
+                return txs
             else:
                 try:
                     key, raw = self._rx.get_nowait()
@@ -384,9 +431,10 @@ class Shim:
         deadline = time.monotonic() + 5.0
         item: tuple[str, bytes] | None = None
         while True:
-            for tx in self.drain_vehicle_samples(item):
-                if realtime:
-                    self.publish_route(tx, self.core.positions.get(tx.src))
+            with self._lock:
+                for tx in self.drain_vehicle_samples(item):
+                    if realtime:
+                        self._route_and_dispatch(tx)
             item = None
             if all(self.accounts.last.get(k, -1) >= v for k, v in want.items()):
                 break
@@ -433,6 +481,8 @@ class Shim:
                 handlers[i] = self.session.get(
                     key_inbox(self.F, i), payload=dumps(grant), timeout=GRANT_TIMEOUT_S
                 )
+            # account the telemetry of the previous grant while the vehicles integrate
+            self.drain_vehicle_samples()
             txs: list[tuple[Transmission, tuple[float, float] | None]] = []
             reports = {}
             for i in self.ids:
@@ -452,7 +502,6 @@ class Shim:
                 self.publish_route(tx, pos)
             self.t = T
             self.grants += 1
-            self.drain_vehicle_samples()
             n += 1
             if final:
                 return
@@ -485,40 +534,34 @@ class Shim:
         t_end = None if self.run.forever else self.fleet.t_end
         speed = self.run.speed
         self.announce()
-        wall0 = time.time()
-        start = dumps({"v": SCHEMA_VERSION, "kind": "start", "wall0": wall0, "t0": t0,
+        self._t0 = t0
+        self._wall0 = time.time()
+        start = dumps({"v": SCHEMA_VERSION, "kind": "start", "wall0": self._wall0, "t0": t0,
                        "speed": speed})
         for i in self.ids:
             self._inbox[i].put(start)
-        timers: list[tuple[float, int, int, Delivery]] = []
-        order = 0
+        self._fast = True
         vehicles = {key_alive(self.F, "vehicle", i) for i in self.ids}
         first: tuple[str, bytes] | None = None
         while True:
             if self.stop.is_set():
                 raise StopRequested()
-            for tx in self.drain_vehicle_samples(first):
-                self.publish_route(tx, core.positions.get(tx.src))
-            now_sim = t0 + (time.time() - wall0) * speed
-            self.t = now_sim
-            core.granted(now_sim)
-            self.handle_control(now_sim)
-            self.check_departures()
-            for i in self.ids:
-                for ev in core.take(i):
-                    if isinstance(ev, Delivery):
-                        order += 1
-                        heapq.heappush(timers, (ev.t_deliver, order, i, ev))
-                    else:
-                        self._inbox[i].put(dumps(switch_to_wire(ev)))
-            while timers and timers[0][0] <= now_sim + TIME_TOL:
-                _, _, dst, dl = heapq.heappop(timers)
-                self._inbox[dst].put(dumps(delivery_to_wire(dl)))
+            with self._lock:
+                # telemetry (positions, accounting); chi took the fast path
+                for tx in self.drain_vehicle_samples(first):
+                    self._route_and_dispatch(tx)
+                now_sim = self._now_sim()
+                self.t = now_sim
+                core.granted(now_sim)
+                self.handle_control(now_sim)
+                self.check_departures()
+                self._dispatch(now_sim)
+                next_timer = self._timers[0][0] if self._timers else None
             if t_end is not None and now_sim >= t_end and not (vehicles & self.liveness.alive):
                 return
             # Block until a vehicle publishes or the next delivery timer is due (or a
             # short poll, to notice SIGTERM, control requests and departures).
-            wait = 0.1 if not timers else max(0.0, (timers[0][0] - now_sim) / speed)
+            wait = 0.1 if next_timer is None else max(0.0, (next_timer - now_sim) / speed)
             try:
                 first = self._rx.get(timeout=min(wait, 0.1))
             except queue.Empty:
