@@ -598,6 +598,7 @@ class Launcher:
         self.rpc = Supervisor(socket_path(info.run_dir))
         self.proc: subprocess.Popen[bytes] | None = None
         self.session: Any = None
+        self._design_error: str | None = None
         self._live_sub: Any = None
         self.watch = AliveWatch()
         self.pids: dict[str, int] = {}
@@ -614,6 +615,19 @@ class Launcher:
             return str(p)
 
     # ------------------------------------------------------------------ supervisord
+    def _design(self) -> None:
+        """Write the run's shared design (gains, scheduled topology versions)."""
+        from cpf.errors import CpfError
+        from cpf.fleet import build_fleet
+        from cpf.scenario import load_scenario
+        from network.rundir import write_run_design
+
+        try:
+            fleet = build_fleet(load_scenario(self.info.scenario_path))
+            write_run_design(self.info, fleet.design_json())
+        except (CpfError, OSError) as exc:
+            self._design_error = f"gain design failed: {exc}"
+
     def start_supervisord(self) -> None:
         """Start supervisord (child, own session) and wait until its RPC answers RUNNING."""
         rd = self.info.path
@@ -839,7 +853,14 @@ class Launcher:
         keep = False
         rc = 1
         try:
+            # The gain design (cvxpy import + SOCP, ~1 s) overlaps supervisord's start-up;
+            # the shim and every other process then read it from the run directory.
+            designer = threading.Thread(target=self._design, name="design", daemon=True)
+            designer.start()
             self.start_supervisord()
+            designer.join()
+            if self._design_error is not None:
+                raise LaunchError(self._design_error)
             self.start_fleet()
             if self.detach:
                 keep = True

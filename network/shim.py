@@ -70,7 +70,15 @@ from cpf.messages import (
 )
 from cpf.scenario import load_scenario
 from cpf.sim import NetworkCore, TopologyRejected
-from network.rundir import Mode, Role, RunInfo, user_name, write_run_design
+from network.rundir import (
+    DESIGN_FILE,
+    Mode,
+    Role,
+    RunInfo,
+    load_run_fleet,
+    user_name,
+    write_run_design,
+)
 
 #: Wall seconds a vehicle may take to answer one grant before the run is failed.
 GRANT_TIMEOUT_S = 30.0
@@ -679,8 +687,12 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
 
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
     run = RunInfo.load(run_dir)
-    fleet = build_fleet(load_scenario(run.scenario_path))
-    write_run_design(run, fleet.design_json())
+    # the launcher designs the gains while supervisord starts; design them here otherwise
+    if (run.path / DESIGN_FILE).exists():
+        fleet = load_run_fleet(run)
+    else:
+        fleet = build_fleet(load_scenario(run.scenario_path))
+        write_run_design(run, fleet.design_json())
     stop = threading.Event()
 
     def handler(signum: int, frame: FrameType | None) -> None:

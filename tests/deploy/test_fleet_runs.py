@@ -211,6 +211,16 @@ def test_lost_vehicle_is_reported_with_reachability(guard: Path) -> None:  # noq
             os.kill(leader, signal.SIGKILL)
             assert gone.wait(30), "the router never noticed the lost vehicle"
             sub.undeclare()
+
+            # the shim's answer is the acknowledgement (queries within a deadline, no sleep)
+            def status_now() -> dict:  # type: ignore[type-arg]
+                replies = list(session.get(f"cpf/{info.fleet}/control/status", timeout=10.0))
+                return json.loads(next(r.ok for r in replies if r.ok).payload.to_bytes())
+
+            deadline = time.monotonic() + 30.0
+            status = status_now()
+            while not status["lost"] and time.monotonic() < deadline:
+                status = status_now()
         show = run_cpf(["topology", "show", "--run-dir", str(rd)], guard, 90)
         status = json.loads(show.stdout)
         assert status["lost"] == [1]
