@@ -42,6 +42,7 @@ from cpf.agent import AgentCore, Delivery, Telemetry, TopologySwitch, Transmissi
 from cpf.errors import CpfError, MessageError
 from cpf.messages import (
     SCHEMA_VERSION,
+    Reason,
     delivery_from_wire,
     dumps,
     key_alive,
@@ -123,32 +124,32 @@ def parse_grant(
 ) -> tuple[int, float, bool, list[Delivery | TopologySwitch]]:
     """(n, T, final, events) of a lockstep grant; MessageError when malformed."""
     if obj.get("kind") != "grant":
-        raise MessageError("type", f"expected a grant, got kind {obj.get('kind')!r}")
+        raise MessageError(Reason.TYPE.value, f"expected a grant, got kind {obj.get('kind')!r}")
     n = obj.get("n")
     T = obj.get("T")
     final = obj.get("final")
     raw = obj.get("deliveries")
     if not isinstance(n, int) or isinstance(n, bool) or n < 0:
-        raise MessageError("type", "grant field 'n' is not a non-negative integer")
+        raise MessageError(Reason.TYPE.value, "grant field 'n' is not a non-negative integer")
     if isinstance(T, bool) or not isinstance(T, int | float) or T != T or T in (
         float("inf"), float("-inf")
     ):
-        raise MessageError("type", "grant field 'T' is not a finite number")
+        raise MessageError(Reason.TYPE.value, "grant field 'T' is not a finite number")
     if not isinstance(final, bool):
-        raise MessageError("type", "grant field 'final' is not a boolean")
+        raise MessageError(Reason.TYPE.value, "grant field 'final' is not a boolean")
     if not isinstance(raw, list):
-        raise MessageError("type", "grant field 'deliveries' is not a list")
+        raise MessageError(Reason.TYPE.value, "grant field 'deliveries' is not a list")
     events: list[Delivery | TopologySwitch] = []
     for d in raw:
         if not isinstance(d, dict):
-            raise MessageError("type", "a delivery is not an object")
+            raise MessageError(Reason.TYPE.value, "a delivery is not an object")
         events.append(delivery_from_wire(d))
     switches = obj.get("switches", [])
     if not isinstance(switches, list):
-        raise MessageError("type", "grant field 'switches' is not a list")
+        raise MessageError(Reason.TYPE.value, "grant field 'switches' is not a list")
     for sw in switches:
         if not isinstance(sw, dict):
-            raise MessageError("type", "a switch is not an object")
+            raise MessageError(Reason.TYPE.value, "a switch is not an object")
         events.append(switch_from_wire(sw))
     return n, float(T), final, events
 
@@ -174,7 +175,8 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 obj = loads(payload.to_bytes() if payload is not None else b"")
                 n, T, final, dels = parse_grant(obj)
                 if n <= last_n:
-                    raise MessageError("sequence", f"grant {n} not above previous {last_n}")
+                    raise MessageError(Reason.SEQUENCE.value,
+                                       f"grant {n} not above previous {last_n}")
                 for d in dels:
                     core.queue(d)
             except (MessageError, CpfError) as exc:
@@ -249,12 +251,10 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 if kind == "start":
                     w = obj.get("wall0")
                     if isinstance(w, bool) or not isinstance(w, int | float):
-                        raise MessageError("type", "start field 'wall0' is not a number")
+                        raise MessageError(Reason.TYPE.value, "start field 'wall0' is not a number")
                     if wall0 is None:
                         wall0 = float(w)
                     continue
-                if kind == "stop":
-                    return 0
                 if kind == "switch":
                     sw = switch_from_wire(obj)
                     if wall0 is not None:
@@ -263,7 +263,7 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                     continue
                 d = delivery_from_wire(obj)
                 if wall0 is None:
-                    raise MessageError("sequence", "delivery before the start message")
+                    raise MessageError(Reason.SEQUENCE.value, "delivery before the start message")
                 now_sim = t0 + (time.time() - wall0) * speed
                 outputs.publish(core.advance(now_sim))
                 core.queue(d, at=max(d.t_deliver, core.t))

@@ -29,7 +29,6 @@ from __future__ import annotations
 import enum
 import heapq
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from cpf.errors import CausalityError, CpfError, DivergenceError
@@ -129,6 +128,30 @@ class AgentConfig:
             raise CpfError(f"agent {self.vehicle_id}: clock_drift must lie in (-0.5, 0.5)")
         if self.vehicle_id in self.neighbors:
             raise CpfError(f"agent {self.vehicle_id}: a vehicle cannot be its own neighbour")
+
+    def clock_instant(self, k: int) -> float:
+        """When this vehicle's clock reads t0 + k h + tx_offset (true time, s)."""
+        if self.clock_offset == 0.0 and self.clock_drift == 0.0:
+            return self.t0 + k * self.h + self.tx_offset
+        return self.t0 + (k * self.h + self.tx_offset - self.clock_offset) / (
+            1.0 + self.clock_drift
+        )
+
+    def first_send_index(self) -> int:
+        """The first k whose clock instant is at or after t0 (a clock ahead skips some)."""
+        k = 0
+        while self.clock_instant(k) < self.t0 - TIME_TOL:
+            k += 1
+        return k
+
+    def send_instants(self, t_end: float) -> list[float]:
+        """Every transmission instant in [t0, t_end], s."""
+        k = self.first_send_index()
+        out = []
+        while self.clock_instant(k) <= t_end + TIME_TOL:
+            out.append(self.clock_instant(k))
+            k += 1
+        return out
 
 
 @dataclass(frozen=True)
@@ -235,11 +258,7 @@ class AgentCore:
         self._tx_seq = 0
         self._tm_seq = 0
         self._k_send = 0  # index of the next transmission instant
-        self._k_first = 0
-        if config.clock_offset > 0.0:
-            # the vehicle's clock is ahead: skip instants it reached before t0
-            while self.send_instant(0) < config.t0 - TIME_TOL:
-                self._k_first += 1
+        self._k_first = config.first_send_index()
         self._q_sample = 0  # index of the next periodic sample
         phi0 = c.formation.at(c.t0)[0]
         plant = c.plant
@@ -294,15 +313,8 @@ class AgentCore:
         return self._tx_seq - 1
 
     def send_instant(self, k: int) -> float:
-        """The k-th transmission instant, s: when the vehicle's clock reads t0 + k h + offset_i.
-
-        Counted from the first such instant at or after t0 (``_k_first``).
-        """
-        c = self.config
-        kk = k + self._k_first
-        if c.clock_offset == 0.0 and c.clock_drift == 0.0:
-            return c.t0 + kk * c.h + c.tx_offset
-        return c.t0 + (kk * c.h + c.tx_offset - c.clock_offset) / (1.0 + c.clock_drift)
+        """The k-th transmission instant at or after t0, s (see AgentConfig.clock_instant)."""
+        return self.config.clock_instant(k + self._k_first)
 
     def next_send_time(self) -> float:
         """The next transmission instant not yet reached (or reached but not yet sent)."""
@@ -461,7 +473,10 @@ class AgentCore:
 
     # ------------------------------------------------------------------ outputs
     def telemetry(self, update: bool) -> Telemetry:
-        """A telemetry sample of the current state (left limit at the current instant)."""
+        """A telemetry sample of the current state (left limit at the current instant).
+
+        Recomputes the terms of :meth:`_deriv` (kept inline there: it is the hot path).
+        """
         t = self._t
         x = self._x
         chi = x[-1]
@@ -583,7 +598,3 @@ class AgentCore:
             self._arrive(out)
         return out
 
-
-def chi_hat_sum(hats: Sequence[tuple[int, float]]) -> float:
-    """Sum of predictor values (convenience for analysis)."""
-    return math.fsum(v for _, v in hats)

@@ -103,7 +103,8 @@ class Fleet:
             h=self.scenario.time.h,
             topology=self.topology,
             link=self.link_model() if link is None else link,
-            first_sends={i: AgentCore(c).next_send_time() for i, c in self.configs.items()},
+            first_sends={i: c.clock_instant(c.first_send_index())
+                         for i, c in self.configs.items()},
         )
         for ann in self.scheduled:
             core.schedule(ann)

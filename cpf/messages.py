@@ -59,6 +59,26 @@ def key_topology(fleet: str) -> str:
     return f"cpf/{fleet}/topology"
 
 
+def key_net_status(fleet: str) -> str:
+    """Run status published by the shim (running, vehicle-lost, ended with last seqs)."""
+    return f"cpf/{fleet}/net/status"
+
+
+def key_net_reject(fleet: str) -> str:
+    """Messages the shim rejected (key, reason, detail)."""
+    return f"cpf/{fleet}/net/reject"
+
+
+def key_logger_reject(fleet: str) -> str:
+    """Messages the logger rejected (kept out of the data channels)."""
+    return f"cpf/{fleet}/logger/reject"
+
+
+def key_control(fleet: str, leaf: str) -> str:
+    """Operator requests to the shim: ``topology``, ``status``."""
+    return f"cpf/{fleet}/control/{leaf}"
+
+
 def key_alive(fleet: str, role: str, ident: int | str) -> str:
     return f"cpf/{fleet}/alive/{role}/{ident}"
 

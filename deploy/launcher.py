@@ -58,6 +58,7 @@ from typing import IO, Any
 import psutil
 
 from cpf.errors import CpfError
+from cpf.messages import key_control
 from cpf.scenario import load_scenario
 from network.rundir import (
     PROCESSES_FILE,
@@ -799,7 +800,7 @@ class Launcher:
         if self.session is None:
             return None
         try:
-            replies = list(self.session.get(f"cpf/{self.info.fleet}/control/status",
+            replies = list(self.session.get(key_control(self.info.fleet, "status"),
                                             timeout=timeout))
         except Exception:
             return None

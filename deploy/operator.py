@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from cpf.errors import CpfError
+from cpf.messages import key_control
 from network.rundir import RUN_FILE, Role, RunDirError, RunInfo, read_secret, user_name
 
 RUNS_DIR = "runs"
@@ -71,7 +72,7 @@ def request(info: RunInfo, leaf: str, payload: dict[str, Any]) -> dict[str, Any]
         raise OperatorError(f"cannot reach the shim of {info.fleet} at "
                             f"{info.router_endpoint}: {exc}") from None
     try:
-        replies = list(session.get(f"cpf/{info.fleet}/control/{leaf}",
+        replies = list(session.get(key_control(info.fleet, leaf),
                                    payload=json.dumps({"v": 1, **payload}).encode(),
                                    timeout=REPLY_TIMEOUT_S))
     finally:

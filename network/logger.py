@@ -57,12 +57,14 @@ from cpf.messages import (
     SequenceTracker,
     delivery_from_wire,
     key_alive,
+    key_logger_reject,
     net_event_from_wire,
     telemetry_from_wire,
     topology_from_wire,
     transmission_from_wire,
     vehicle_id_from_key,
 )
+from cpf.messages import key_net_status as key_status
 from cpf.trace import METADATA_RUN, Kind, TraceWriter, kind_of_topic, seconds_to_ns
 from network.rundir import Role, RunInfo, load_run_fleet, read_processes, read_secret, user_name
 
@@ -81,16 +83,6 @@ _MCAP_TIME_LIMIT_NS = 2**64  # MCAP log_time is a uint64 of ns
 
 METADATA_SEQUENCE = "cpf.sequence"
 METADATA_LOGGER = "cpf.logger"
-
-
-def key_status(fleet: str) -> str:
-    """The shim's run status topic (same key as ``network.shim.key_status``)."""
-    return f"cpf/{fleet}/net/status"
-
-
-def key_logger_reject(fleet: str) -> str:
-    """Topic of the logger's reject records."""
-    return f"cpf/{fleet}/logger/reject"
 
 
 class EndReason(enum.Enum):

@@ -15,7 +15,6 @@ import enum
 import json
 import os
 import re
-import secrets
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -152,12 +151,14 @@ class RunInfo:
 
 def write_credentials(info: RunInfo, users: Iterable[str]) -> dict[str, str]:
     """Generate a random password per user; write secrets/ and the router dictionary."""
-    creds = {u: secrets.token_hex(16) for u in users}
+    from network.zenoh_config import generate_credentials, write_credentials_file
+
+    creds = generate_credentials(users)
     info.secrets_dir.mkdir(parents=True, exist_ok=True)
     os.chmod(info.secrets_dir, 0o700)
     for user, pw in creds.items():
         _write_private(info.secrets_dir / user, pw)
-    _write_private(info.credentials_file, "".join(f"{u}:{p}\n" for u, p in creds.items()))
+    write_credentials_file(creds, info.credentials_file)
     return creds
 
 

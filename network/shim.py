@@ -47,7 +47,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from cpf.agent import TIME_TOL, AgentCore, Delivery, TopologySwitch, Transmission
+from cpf.agent import TIME_TOL, Delivery, TopologySwitch, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.fleet import Fleet, build_fleet
 from cpf.messages import (
@@ -57,8 +57,13 @@ from cpf.messages import (
     delivery_to_wire,
     dumps,
     key_alive,
+    key_chi,
+    key_control,
     key_inbox,
     key_net_event,
+    key_net_reject,
+    key_net_status,
+    key_state,
     key_topology,
     loads,
     net_event_to_wire,
@@ -86,14 +91,6 @@ GRANT_TIMEOUT_S = 30.0
 READY_TIMEOUT_S = 60.0
 #: Wall seconds to wait for the logger to leave after the end of the run.
 LOGGER_EXIT_TIMEOUT_S = 30.0
-
-
-def key_status(fleet: str) -> str:
-    return f"cpf/{fleet}/net/status"
-
-
-def key_reject(fleet: str) -> str:
-    return f"cpf/{fleet}/net/reject"
 
 
 class ShimError(CpfError):
@@ -170,7 +167,6 @@ class Shim:
         self.core: NetworkCore = fleet.make_core(
             link=fleet.link_model(), t_end=math.inf if run.forever else fleet.t_end
         )
-        self.router = self.core
         self._announced = 0
         self._control: queue.Queue[Any] = queue.Queue()
         self._lost_reported: set[int] = set()
@@ -190,8 +186,8 @@ class Shim:
         }
         self._pub_event = session.declare_publisher(key_net_event(self.F), **kw)
         self._pub_topology = session.declare_publisher(key_topology(self.F), **kw)
-        self._pub_status = session.declare_publisher(key_status(self.F), **kw)
-        self._pub_reject = session.declare_publisher(key_reject(self.F), **kw)
+        self._pub_status = session.declare_publisher(key_net_status(self.F), **kw)
+        self._pub_reject = session.declare_publisher(key_net_reject(self.F), **kw)
         self._inbox = {i: session.declare_publisher(key_inbox(self.F, i), **kw) for i in self.ids}
         self.liveness = Liveness(self.F)
         self._live_sub = session.liveliness().declare_subscriber(
@@ -203,10 +199,10 @@ class Shim:
             f"cpf/{self.F}/vehicle/*/*", self._on_vehicle_sample
         )
         self._status_q = session.declare_queryable(
-            f"cpf/{self.F}/control/status", self._on_status_query
+            key_control(self.F, "status"), self._on_status_query
         )
         self._topology_q = session.declare_queryable(
-            f"cpf/{self.F}/control/topology", self._control.put
+            key_control(self.F, "topology"), self._control.put
         )
         self.t = fleet.scenario.time.t0
         self.grants = 0
@@ -412,11 +408,7 @@ class Shim:
     def final_chi_seq(self, vid: int) -> int:
         """Sequence number of vehicle ``vid``'s last transmission at or before t_end
         (its own schedule: TDMA offset, clock offset and drift included)."""
-        probe = AgentCore(self.fleet.configs[vid])
-        k = 0
-        while probe.send_instant(k) <= self.fleet.t_end + TIME_TOL:
-            k += 1
-        return k - 1
+        return len(self.fleet.configs[vid].send_instants(self.fleet.t_end)) - 1
 
     def finish(self) -> None:
         """Wait for the vehicles to leave, announce the end, wait for the logger.
@@ -434,7 +426,7 @@ class Shim:
         # last transmissions are in before closing the books (bounded).  In lockstep they
         # were routed from the acknowledgements already; only account them here.
         realtime = self.run.mode is Mode.REALTIME
-        want = {f"cpf/{self.F}/vehicle/{i}/chi": self.final_chi_seq(i) for i in self.ids
+        want = {key_chi(self.F, i): self.final_chi_seq(i) for i in self.ids
                 if i not in self._lost_reported}
         deadline = time.monotonic() + 5.0
         item: tuple[str, bytes] | None = None
@@ -495,10 +487,11 @@ class Shim:
             reports = {}
             for i in self.ids:
                 ack = self._one_ack(i, handlers[i], n)
-                for leaf, field_name in (("state", "state_seq"), ("chi", "chi_seq")):
+                for key, field_name in ((key_state(self.F, i), "state_seq"),
+                                        (key_chi(self.F, i), "chi_seq")):
                     seq = ack.get(field_name)
                     if isinstance(seq, int) and not isinstance(seq, bool) and seq >= 0:
-                        self.accounts.seen(f"cpf/{self.F}/vehicle/{i}/{leaf}", seq)
+                        self.accounts.seen(key, seq)
                 p_send = _position(ack.get("p_send"))
                 for raw in ack["transmissions"]:
                     txs.append((transmission_from_wire(raw, key_id=i), p_send))

@@ -157,6 +157,7 @@ def test_clock_offset_and_drift_shift_transmissions() -> None:
         want = [t for t in all_k if 0.0 <= t <= 35.0]
         assert len(sends) == len(want)
         assert_allclose(sends, want, atol=1e-9)  # TIME_TOL snapping
+        assert_allclose(a.config.send_instants(35.0), want, atol=1e-12)  # the shim's schedule
 
 
 def test_stale_and_duplicate_deliveries_are_ignored() -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -52,14 +53,14 @@ def _states(path: Path, fleet: str) -> dict[int, list[dict]]:  # type: ignore[ty
     return out
 
 
-def _fleet_run(scenario: Path, tmp: Path, *extra: str) -> tuple[Path, RunInfo]:
+def _fleet_run(scenario: Path, tmp: Path, *extra: str) -> tuple[Path, RunInfo, str]:
     out = tmp / "fleet.mcap"
     rd = tmp / "run"
     res = run_cpf(["run", str(scenario), "--out", str(out), "--run-dir", str(rd), *extra],
                   tmp, 300)
     assert res.returncode == 0, res.stderr + res.stdout
     assert leftovers(tmp) == []
-    return out, RunInfo.load(rd)
+    return out, RunInfo.load(rd), res.stderr
 
 
 def _check_processes(info: RunInfo, n_vehicles: int) -> None:
@@ -80,7 +81,7 @@ def _check_processes(info: RunInfo, n_vehicles: int) -> None:
 )
 def test_lockstep_fleet_equals_simulate(guard: Path, name: str) -> None:  # noqa: F811
     scenario = ROOT / "scenarios" / name
-    out, info = _fleet_run(scenario, guard)
+    out, info, _ = _fleet_run(scenario, guard)
     scn = load_scenario(scenario)
     _check_processes(info, len(scn.vehicles))
     ref = guard / "sim.mcap"
@@ -118,7 +119,9 @@ def test_lockstep_fleet_equals_simulate(guard: Path, name: str) -> None:  # noqa
 @pytest.mark.timeout(300)
 def test_realtime_speed_30_converges_like_the_reference(guard: Path) -> None:  # noqa: F811
     scenario = ROOT / "scenarios" / "paper.toml"
-    out, info = _fleet_run(scenario, guard, "--mode", "realtime", "--speed", "30")
+    out, info, stderr = _fleet_run(scenario, guard, "--mode", "realtime", "--speed", "30")
+    # progress while it runs: the shim's simulated time, from its status answers
+    assert re.search(r"t = \d+\.\d s \(\d+ %\)", stderr), stderr
     _check_processes(info, 3)
     st = _states(out, info.fleet)
     last = {vid: s[-1] for vid, s in st.items()}
