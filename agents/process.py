@@ -1,6 +1,6 @@
 """The vehicle process: one OS process per vehicle, a Zenoh adapter around ``AgentCore``.
 
-``python -m agents.process --run-dir DIR --vehicle I``
+``python -m cpf.agents.process --run-dir DIR --vehicle I``
 
 The process builds the very same :class:`cpf.agent.AgentCore` as ``cpf simulate``
 from the run's scenario and gains, connects to the shim's router as Zenoh user
@@ -54,8 +54,8 @@ from cpf.messages import (
     telemetry_to_wire,
     transmission_to_wire,
 )
+from cpf.rundir import Mode, Role, RunInfo, load_run_fleet, read_secret, user_name
 from cpf.scenario import load_scenario
-from network.rundir import Mode, Role, RunInfo, load_run_fleet, read_secret, user_name
 
 #: How often a blocked main loop wakes to check for SIGTERM, s (wall).
 POLL_S = 0.2
@@ -287,7 +287,7 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
     """Run vehicle ``vehicle`` of the run in ``run_dir`` until the run ends."""
     import zenoh
 
-    from network.zenoh_config import client_config
+    from cpf.network.zenoh_config import client_config
 
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
     run = RunInfo.load(run_dir)
@@ -321,7 +321,7 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
 
 def _cli(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m agents.process",
+        prog="python -m cpf.agents.process",
         description="One vehicle of a fleet run (started by 'cpf run'/'cpf up').",
     )
     p.add_argument("--run-dir", required=True, type=Path, help="the run directory")

@@ -83,8 +83,8 @@ def role_of(cmdline: Sequence[str], launcher_pid: int, pid: int) -> str:
     if pid == launcher_pid:
         return "launcher"
     text = " ".join(cmdline)
-    for needle, role in (("network.shim", "shim"), ("network.logger", "logger"),
-                         ("agents.process", "vehicle"), ("supervisord", "supervisord")):
+    for needle, role in (("cpf.network.shim", "shim"), ("cpf.recorder.logger", "logger"),
+                         ("cpf.agents.process", "vehicle"), ("supervisord", "supervisord")):
         if needle in text:
             return role
     return "other"
@@ -430,8 +430,8 @@ class Observer:
     def _open(self) -> None:
         import zenoh
 
-        from network.rundir import Role, RunInfo, read_secret, user_name
-        from network.zenoh_config import client_config
+        from cpf.network.zenoh_config import client_config
+        from cpf.rundir import Role, RunInfo, read_secret, user_name
 
         run = RunInfo.load(self.run_dir)
         user = user_name(Role.LOGGER)

@@ -199,7 +199,7 @@ def renice_shim(run_dir: Path, nice: int) -> str:
 
     for p in psutil.process_iter(["cmdline"]):
         cmd = p.info["cmdline"] or []
-        if "network.shim" in cmd and str(run_dir) in cmd:
+        if "cpf.network.shim" in cmd and str(run_dir) in cmd:
             tids = [t.id for t in p.threads()]
             for tid in tids:
                 os.setpriority(os.PRIO_PROCESS, tid, nice)
@@ -354,7 +354,7 @@ class RouterSide:
     def __init__(self, port: int, n: int) -> None:
         import zenoh
 
-        from network.zenoh_config import router_config
+        from cpf.network.zenoh_config import router_config
 
         self.session = zenoh.open(router_config(port, credentials_file=None, acl=None))
         rs = self.session
@@ -476,7 +476,7 @@ class RouterHandle:
     def __init__(self, n: int, *, in_process: bool) -> None:
         import subprocess
 
-        from network.zenoh_config import free_tcp_port
+        from cpf.network.zenoh_config import free_tcp_port
 
         self.port = free_tcp_port()
         self.side: RouterSide | None = None
@@ -517,7 +517,7 @@ def bench_micro(count: int, paced: int, gap: float, *, in_process: bool) -> None
 
     from cpf.agent import Transmission
     from cpf.messages import dumps, transmission_to_wire
-    from network.zenoh_config import client_config
+    from cpf.network.zenoh_config import client_config
 
     where = "one process" if in_process else "router side in its own process (as the shim)"
     print(f"== B. micro-benchmark ({where}): router session + clients A and B on loopback; "
@@ -594,7 +594,7 @@ def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:
 
     from cpf.agent import Transmission
     from cpf.messages import dumps, transmission_to_wire
-    from network.zenoh_config import client_config
+    from cpf.network.zenoh_config import client_config
 
     where = "one process" if in_process else "router side in its own process"
     print(f"== C. burst micro-benchmark ({where}): {n} chi at once over the complete graph "

@@ -1,7 +1,7 @@
 """The per-vehicle step code: plant + path following (Sec. V) + coordination (6)-(8).
 
 ``AgentCore`` is pure (no I/O, no clock): the reference simulator (``cpf.sim``) and
-the vehicle process (``agents.process``) both drive it with the same calls, so a
+the vehicle process (``cpf.agents.process``) both drive it with the same calls, so a
 lockstep fleet reproduces ``cpf simulate`` exactly.
 
 State of a vehicle with a plant, integrated by fixed-step RK4:

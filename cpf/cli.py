@@ -1,7 +1,10 @@
 """The ``cpf`` command line.
 
-Subcommands are registered by the module that implements them; this file only
-assembles the parser.  Every subcommand returns an exit code: 0 success, 1 a failed
+This is the composition root: it registers every subcommand from the module that
+implements it (the core's ``simulate``/``gains``, the fleet's ``run``/``up``/``status``/
+``down``, the operator's ``topology``, the analysis's ``analyze``/``recover``).
+
+Every subcommand returns an exit code: 0 success, 1 a failed
 run (or a rejected request), 2 bad input (one line on stderr naming the bad field or
 value; a scenario whose graph has no globally reachable vertex is bad input), and
 ``cpf gains`` uses 3 for a graph without a globally reachable vertex.
@@ -18,6 +21,9 @@ from cpf import __version__
 
 def build_parser() -> argparse.ArgumentParser:
     from cpf import commands
+    from cpf.analysis import cli as analysis_cli
+    from cpf.deploy import cli as fleet_cli
+    from cpf.deploy import operator
     from cpf.gains import add_gains_parser
 
     parser = argparse.ArgumentParser(
@@ -33,7 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     commands.add_simulate_parser(sub)
     add_gains_parser(sub)
-    commands.add_extra_parsers(sub)
+    fleet_cli.add_parsers(sub)
+    operator.add_parsers(sub)
+    analysis_cli.add_parsers(sub)
     return parser
 
 

@@ -234,15 +234,3 @@ def add_simulate_parser(sub: Any) -> None:
     )
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_simulate)
-
-
-def add_extra_parsers(sub: Any) -> None:
-    """Subcommands implemented outside the core (fleet, analysis), if installed."""
-    for modname in ("deploy.cli", "deploy.operator", "cpf.analysis.cli"):
-        try:
-            mod = __import__(modname, fromlist=["add_parsers"])
-        except ModuleNotFoundError as exc:
-            if exc.name is not None and modname.startswith(exc.name):
-                continue
-            raise
-        mod.add_parsers(sub)

@@ -9,7 +9,7 @@ T" with T the earliest pending transmission instant of any vehicle (or the end o
 the run), so a run costs O(duration / h) rounds.
 
 :func:`run_lockstep` drives :class:`cpf.agent.AgentCore` objects in one process with
-it (``cpf simulate``); ``network.shim`` drives agent processes over Zenoh with the
+it (``cpf simulate``); ``cpf.network.shim`` drives agent processes over Zenoh with the
 very same core, in the same order (by vehicle id, then time), so both produce the
 same trace.
 """

@@ -1,2 +1,2 @@
 """Fleet launcher: supervisord configuration from a scenario and the ``cpf run/up/status/down``
-commands (see ``deploy/launcher.py`` and ``notes/fleet_contract.md``)."""
+commands (see ``deploy/launcher.py``)."""

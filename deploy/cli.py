@@ -1,7 +1,7 @@
 """``cpf run``, ``cpf up``, ``cpf status``, ``cpf down``: the fleet as real processes.
 
-Registered into the ``cpf`` command by :func:`add_parsers` (``cpf/commands.py``
-``add_extra_parsers``); ``python -m deploy.cli ...`` runs the same commands alone.
+Registered into the ``cpf`` command by :func:`add_parsers` (called by the composition root
+:mod:`cpf.cli`); ``python -m cpf.deploy.cli ...`` runs the same commands alone.
 
 Exit codes: 0 success; 1 a failed run (or, for status, not everything RUNNING);
 2 bad input, including a scenario that does not load (one line on stderr);
@@ -26,7 +26,7 @@ def _fail(cmd: str, msg: str) -> int:
 
 
 def _speed(cmd: str, text: str) -> float | None:
-    from network.rundir import MAX_SPEED
+    from cpf.rundir import MAX_SPEED
 
     try:
         s = float(text)
@@ -40,8 +40,8 @@ def _speed(cmd: str, text: str) -> float | None:
 
 
 def _launch(args: argparse.Namespace, cmd: str, *, forever: bool) -> int:
-    from deploy.launcher import LaunchError, launch, prepare_run
-    from network.rundir import Mode
+    from cpf.deploy.launcher import LaunchError, launch, prepare_run
+    from cpf.rundir import Mode
 
     speed = _speed(cmd, args.speed)
     if speed is None:
@@ -82,7 +82,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from deploy.launcher import status
+    from cpf.deploy.launcher import status
 
     try:
         return status(args.run_dir)
@@ -91,7 +91,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_down(args: argparse.Namespace) -> int:
-    from deploy.launcher import down
+    from cpf.deploy.launcher import down
 
     try:
         return down(args.run_dir)

@@ -59,8 +59,7 @@ import psutil
 
 from cpf.errors import CpfError
 from cpf.messages import key_control
-from cpf.scenario import load_scenario
-from network.rundir import (
+from cpf.rundir import (
     PROCESSES_FILE,
     RESULT_FILE,
     Mode,
@@ -71,6 +70,7 @@ from network.rundir import (
     write_credentials,
     write_processes,
 )
+from cpf.scenario import load_scenario
 
 CONF_FILE = "supervisord.conf"
 PID_FILE = "supervisord.pid"
@@ -146,11 +146,12 @@ def fleet_programs(info: RunInfo, vehicle_ids: Sequence[int]) -> tuple[Program, 
     """The programs of a run in start order: shim, logger, one vehicle per id."""
     rd = ("--run-dir", info.run_dir)
     progs = [
-        Program("shim", Role.SHIM, 0, "network.shim", rd, 200),
-        Program("logger", Role.LOGGER, 0, "network.logger", rd, 100),
+        Program("shim", Role.SHIM, 0, "cpf.network.shim", rd, 200),
+        Program("logger", Role.LOGGER, 0, "cpf.recorder.logger", rd, 100),
     ]
     progs += [
-        Program(f"vehicle-{i}", Role.VEHICLE, i, "agents.process", (*rd, "--vehicle", str(i)), 300)
+        Program(f"vehicle-{i}", Role.VEHICLE, i, "cpf.agents.process",
+                (*rd, "--vehicle", str(i)), 300)
         for i in sorted(vehicle_ids)
     ]
     return tuple(progs)
@@ -180,10 +181,10 @@ def _conf_value(value: str, what: str) -> str:
 
 
 def import_root() -> Path:
-    """The directory the fleet's packages (network, agents, cpf) are imported from."""
-    import network
+    """The directory the ``cpf`` package (fleet processes included) is imported from."""
+    import cpf
 
-    return Path(network.__file__).resolve().parent.parent
+    return Path(cpf.__file__).parent.parent
 
 
 def render_config(
@@ -237,7 +238,7 @@ def prepare_run(
             ``runs/<fleet>-<YYYYmmdd-HHMMSS>-<hex>`` under the current directory.
         python: the interpreter the programs run with.
     """
-    from network.zenoh_config import free_tcp_port
+    from cpf.network.zenoh_config import free_tcp_port
 
     scn_path = Path(scenario_path).resolve()
     scn = load_scenario(scn_path)
@@ -620,8 +621,8 @@ class Launcher:
         """Write the run's shared design (gains, scheduled topology versions)."""
         from cpf.errors import CpfError
         from cpf.fleet import build_fleet
+        from cpf.rundir import write_run_design
         from cpf.scenario import load_scenario
-        from network.rundir import write_run_design
 
         try:
             fleet = build_fleet(load_scenario(self.info.scenario_path))
@@ -688,7 +689,7 @@ class Launcher:
         """Open the operator's Zenoh session to the shim's router (retried until it listens)."""
         import zenoh
 
-        from network.zenoh_config import client_config
+        from cpf.network.zenoh_config import client_config
 
         user = user_name(Role.OPERATOR)
         password = read_secret(self.info, user)

@@ -21,7 +21,7 @@ from typing import IO, Any
 
 from cpf.errors import CpfError
 from cpf.messages import key_control
-from network.rundir import RUN_FILE, Role, RunDirError, RunInfo, read_secret, user_name
+from cpf.rundir import RUN_FILE, Role, RunDirError, RunInfo, read_secret, user_name
 
 RUNS_DIR = "runs"
 #: Wall seconds to wait for the shim's answer.
@@ -62,7 +62,7 @@ def request(info: RunInfo, leaf: str, payload: dict[str, Any]) -> dict[str, Any]
     """One query to ``cpf/F/control/<leaf>``; the shim's JSON answer."""
     import zenoh
 
-    from network.zenoh_config import client_config
+    from cpf.network.zenoh_config import client_config
 
     user = user_name(Role.OPERATOR)
     cfg = client_config(info.router_port, user=user, password=read_secret(info, user))

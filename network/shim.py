@@ -1,6 +1,6 @@
 """The network shim: the fleet's only route between vehicles.
 
-``python -m network.shim --run-dir DIR``
+``python -m cpf.network.shim --run-dir DIR``
 
 Opens the Zenoh session in router mode (every other process connects to it as a
 client, with per-run credentials and an ACL that confines each vehicle to its own
@@ -73,9 +73,7 @@ from cpf.messages import (
     transmission_from_wire,
     vehicle_id_from_key,
 )
-from cpf.scenario import load_scenario
-from cpf.sim import NetworkCore, TopologyRejected
-from network.rundir import (
+from cpf.rundir import (
     DESIGN_FILE,
     Mode,
     Role,
@@ -84,6 +82,8 @@ from network.rundir import (
     user_name,
     write_run_design,
 )
+from cpf.scenario import load_scenario
+from cpf.sim import NetworkCore, TopologyRejected
 
 #: Wall seconds a vehicle may take to answer one grant before the run is failed.
 GRANT_TIMEOUT_S = 30.0
@@ -660,7 +660,7 @@ def router_config_for_run(run: RunInfo, vehicle_ids: tuple[int, ...]) -> Any:
     Vehicles additionally answer the lockstep grants: a queryable on their own inbox
     (ingress declare_queryable and reply, egress query on that key only).
     """
-    from network.zenoh_config import AclFlow, AclMessage, AclRule, fleet_acl, router_config
+    from cpf.network.zenoh_config import AclFlow, AclMessage, AclRule, fleet_acl, router_config
 
     extra = []
     for i in vehicle_ids:
@@ -720,7 +720,7 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
 
 def _cli(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m network.shim",
+        prog="python -m cpf.network.shim",
         description="The network shim of a fleet run (started by 'cpf run'/'cpf up').",
     )
     p.add_argument("--run-dir", required=True, type=Path, help="the run directory")

@@ -1,4 +1,4 @@
-"""``cpf analyze`` and ``cpf recover`` (registered by :func:`cpf.commands.add_extra_parsers`).
+"""``cpf analyze`` and ``cpf recover`` (registered by the composition root :mod:`cpf.cli`).
 
 Exit codes: 0 success (warnings about a damaged file or a violated theory bound are
 printed, not fatal, unless ``--strict``), 1 ``--strict`` and there were warnings,

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from agents.process import parse_grant
 from cpf.agent import Delivery, TopologySwitch
+from cpf.agents.process import parse_grant
 from cpf.errors import MessageError
 from cpf.messages import delivery_to_wire, switch_to_wire
 

@@ -24,9 +24,9 @@ from test_launcher import (  # noqa: F401 (guard is a fixture)
 
 from cpf.commands import Summary, simulate
 from cpf.fleet import build_fleet
+from cpf.rundir import RunInfo
 from cpf.scenario import load_scenario
 from cpf.trace import iter_messages, read_metadata
-from network.rundir import RunInfo
 
 STATE_FIELDS = ("t", "eta", "nu", "tau", "gamma", "xi", "chi", "phi", "phi_dot", "pf_error",
                 "zeta", "v_d", "z1", "z2", "V", "chi_hat", "update", "seq")
@@ -186,8 +186,8 @@ def test_lost_vehicle_is_reported_with_reachability(guard: Path) -> None:  # noq
 
     import zenoh
 
-    from network.rundir import read_secret
-    from network.zenoh_config import client_config
+    from cpf.network.zenoh_config import client_config
+    from cpf.rundir import read_secret
 
     rd = guard / "run"
     up = run_cpf(["up", str(ROOT / "scenarios" / "leader6.toml"), "--speed", "2",
@@ -248,8 +248,8 @@ def test_shim_rejects_and_counts_bad_vehicle_messages(guard: Path) -> None:  # n
     counts it, records it on cpf/F/net/reject, and the fleet runs on."""
     import zenoh
 
-    from network.rundir import read_secret
-    from network.zenoh_config import client_config
+    from cpf.network.zenoh_config import client_config
+    from cpf.rundir import read_secret
 
     rd = guard / "run"
     up = run_cpf(["up", str(ROOT / "scenarios" / "paper.toml"), "--speed", "10",

@@ -24,9 +24,8 @@ from pathlib import Path
 import psutil
 import pytest
 
-from cpf.trace import iter_messages, read_metadata
-from deploy import cli
-from deploy.launcher import (
+from cpf.deploy import cli
+from cpf.deploy.launcher import (
     CONF_FILE,
     Launcher,
     LaunchError,
@@ -37,7 +36,8 @@ from deploy.launcher import (
     socket_path,
     status,
 )
-from network.rundir import Mode, RunInfo, read_secret
+from cpf.rundir import Mode, RunInfo, read_secret
+from cpf.trace import iter_messages, read_metadata
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -135,10 +135,10 @@ def test_supervisord_config_is_what_supervisord_reads(tmp_path: Path) -> None:
         assert p.environment["PYTHONUNBUFFERED"] == "1"
         assert p.environment["PYTHONPATH"] == str(ROOT)
         assert p.command.split()[3:5] == ["--run-dir", info.run_dir]
-    assert progs["vehicle-2"].command.split()[:3] == [sys.executable, "-m", "agents.process"]
+    assert progs["vehicle-2"].command.split()[:3] == [sys.executable, "-m", "cpf.agents.process"]
     assert progs["vehicle-2"].command.split()[-2:] == ["--vehicle", "2"]
-    assert progs["shim"].command.split()[2] == "network.shim"
-    assert progs["logger"].command.split()[2] == "network.logger"
+    assert progs["shim"].command.split()[2] == "cpf.network.shim"
+    assert progs["logger"].command.split()[2] == "cpf.recorder.logger"
     assert opts.nodaemon is True
     assert opts.logfile == str(tmp_path / "run" / "supervisord.log")
     assert opts.server_configs[0]["file"] == str(socket_path(info.run_dir))
@@ -235,7 +235,7 @@ def test_cpf_has_the_fleet_commands() -> None:
     parser = build_parser()
     for argv in (["run", "s.toml", "--out", "o.mcap"], ["up", "s.toml"], ["status"], ["down"]):
         args = parser.parse_args(argv)
-        assert args.func.__module__ == "deploy.cli", argv
+        assert args.func.__module__ == "cpf.deploy.cli", argv
 
 
 # --------------------------------------------------------------------------- real fleets

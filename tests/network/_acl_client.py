@@ -36,7 +36,7 @@ from typing import Any
 
 import zenoh
 
-from network.zenoh_config import client_config, wait_for_liveliness
+from cpf.network.zenoh_config import client_config, wait_for_liveliness
 
 WAIT_S = 10.0
 

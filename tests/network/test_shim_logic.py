@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 
 from cpf.fleet import build_fleet
+from cpf.network.shim import remaining_graph_report, topology_request
 from cpf.scenario import load_scenario
 from cpf.sim import TopologyRejected
-from network.shim import remaining_graph_report, topology_request
 
 ROOT = Path(__file__).resolve().parents[2]
 

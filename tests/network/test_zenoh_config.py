@@ -29,7 +29,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from network.zenoh_config import (
+from cpf.network.zenoh_config import (
     AclFlow,
     AclMessage,
     AclRule,

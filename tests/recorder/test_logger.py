@@ -1,4 +1,4 @@
-"""The logger's pure core (network.logger.LogSink / pump): validation, accounting, MCAP.
+"""The logger's pure core (cpf.recorder.logger.LogSink / pump): validation, accounting, MCAP.
 
 No Zenoh here: the tests feed payload bytes exactly as the subscriber callback would.
 """
@@ -24,8 +24,7 @@ from cpf.messages import (
     telemetry_to_wire,
     transmission_to_wire,
 )
-from cpf.trace import TraceWriter, iter_messages, read_attachments, read_metadata
-from network.logger import (
+from cpf.recorder.logger import (
     EndReason,
     LogSink,
     drain,
@@ -34,6 +33,7 @@ from network.logger import (
     pump,
     validate,
 )
+from cpf.trace import TraceWriter, iter_messages, read_attachments, read_metadata
 
 F = "testfleet-0a1b2c"
 WALL = 1_700_000_000_000_000_000  # ns, an arbitrary wall receive time

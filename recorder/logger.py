@@ -1,6 +1,6 @@
 """The logger process: one MCAP file per fleet run.
 
-``python -m network.logger --run-dir DIR``
+``python -m cpf.recorder.logger --run-dir DIR``
 
 Connects to the shim's router as Zenoh user ``logger``, subscribes to the whole
 fleet key space ``cpf/F/**`` and writes every valid message to the run's MCAP
@@ -65,8 +65,8 @@ from cpf.messages import (
     vehicle_id_from_key,
 )
 from cpf.messages import key_net_status as key_status
+from cpf.rundir import Role, RunInfo, load_run_fleet, read_processes, read_secret, user_name
 from cpf.trace import METADATA_RUN, Kind, TraceWriter, kind_of_topic, seconds_to_ns
-from network.rundir import Role, RunInfo, load_run_fleet, read_processes, read_secret, user_name
 
 #: Wall seconds to wait, after the shim's "ended", for the expected sequence numbers.
 END_WAIT_S = 10.0
@@ -413,7 +413,7 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
     import zenoh
 
     from cpf.commands import run_metadata
-    from network.zenoh_config import client_config
+    from cpf.network.zenoh_config import client_config
 
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
     run = RunInfo.load(run_dir)
@@ -486,7 +486,7 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
 
 def _cli(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m network.logger",
+        prog="python -m cpf.recorder.logger",
         description="The logger of a fleet run (started by 'cpf run'/'cpf up'): writes "
         "every message of the fleet's key space to the run's MCAP file.",
     )

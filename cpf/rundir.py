@@ -151,7 +151,7 @@ class RunInfo:
 
 def write_credentials(info: RunInfo, users: Iterable[str]) -> dict[str, str]:
     """Generate a random password per user; write secrets/ and the router dictionary."""
-    from network.zenoh_config import generate_credentials, write_credentials_file
+    from cpf.network.zenoh_config import generate_credentials, write_credentials_file
 
     creds = generate_credentials(users)
     info.secrets_dir.mkdir(parents=True, exist_ok=True)
