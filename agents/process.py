@@ -41,28 +41,36 @@ from typing import Any
 from cpf.agent import AgentCore, Delivery, Telemetry, TopologySwitch, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.messages import (
-    SCHEMA_VERSION,
+    LIMITS,
+    ChiMessage,
+    Keys,
     Reason,
-    delivery_from_wire,
+    Role,
+    Start,
+    decode_grant,
+    decode_inbox,
     dumps,
-    key_alive,
-    key_chi,
-    key_inbox,
-    key_state,
-    loads,
-    switch_from_wire,
-    telemetry_to_wire,
-    transmission_to_wire,
+    encode_ack,
+    encode_chi,
+    encode_telemetry,
+    user_name,
 )
-from cpf.rundir import Mode, Role, RunInfo, load_run_fleet, read_secret, user_name
+from cpf.rundir import Mode, RunInfo, load_run_fleet, read_secret
 from cpf.scenario import load_scenario
+from cpf.sim import ack_of, apply_grant
 
 #: How often a blocked main loop wakes to check for SIGTERM, s (wall).
-POLL_S = 0.2
+POLL_S = 0.1
+#: Exit status of a vehicle whose shim disappeared mid-run.
+EXIT_SHIM_LOST = 3
 
 
 class StopRequested(Exception):
     """SIGTERM/SIGINT arrived: leave the loop and close the session."""
+
+
+class ShimLost(Exception):
+    """The shim's liveliness token disappeared: no router, no run."""
 
 
 @dataclass
@@ -74,7 +82,10 @@ class Counters:
 
     def reject(self, reason: str, detail: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
-        print(f"agent: rejected inbox message ({reason}): {detail}", file=sys.stderr, flush=True)
+        n = self.rejected[reason]
+        if n <= 20 or n % 1000 == 0:
+            print(f"agent: rejected inbox message ({reason}, {n} so far): {detail}",
+                  file=sys.stderr, flush=True)
 
 
 def load_core(run: RunInfo, vehicle: int) -> AgentCore:
@@ -88,7 +99,7 @@ def load_core(run: RunInfo, vehicle: int) -> AgentCore:
 class Outputs:
     """Publishes telemetry and transmissions of one vehicle."""
 
-    def __init__(self, session: Any, fleet: str, vid: int, counters: Counters,
+    def __init__(self, session: Any, keys: Keys, vid: int, counters: Counters,
                  wall_stamp: bool) -> None:
         import zenoh
 
@@ -96,8 +107,8 @@ class Outputs:
             "congestion_control": zenoh.CongestionControl.BLOCK,
             "reliability": zenoh.Reliability.RELIABLE,
         }
-        self._state = session.declare_publisher(key_state(fleet, vid), **kw)
-        self._chi = session.declare_publisher(key_chi(fleet, vid), **kw)
+        self._state = session.declare_publisher(keys.state(vid), **kw)
+        self._chi = session.declare_publisher(keys.chi(vid), **kw)
         self._counters = counters
         self._wall = wall_stamp
 
@@ -108,120 +119,102 @@ class Outputs:
         outs = sorted(outs, key=lambda o: (o.t, isinstance(o, Telemetry)))
         for out in outs:
             if isinstance(out, Telemetry):
-                self._state.put(dumps(telemetry_to_wire(out)))
+                self._state.put(encode_telemetry(out))
             else:
-                obj = transmission_to_wire(out)
-                if self._wall:
-                    obj["wall_ns"] = time.time_ns()
-                self._chi.put(dumps(obj))
+                wall = time.time_ns() if self._wall else None
+                self._chi.put(encode_chi(ChiMessage(out, wall)))
                 txs.append(out)
             self._counters.published += 1
         return txs
 
 
-def parse_grant(
-    obj: dict[str, Any],
-) -> tuple[int, float, bool, list[Delivery | TopologySwitch]]:
-    """(n, T, final, events) of a lockstep grant; MessageError when malformed."""
-    if obj.get("kind") != "grant":
-        raise MessageError(Reason.TYPE.value, f"expected a grant, got kind {obj.get('kind')!r}")
-    n = obj.get("n")
-    T = obj.get("T")
-    final = obj.get("final")
-    raw = obj.get("deliveries")
-    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
-        raise MessageError(Reason.TYPE.value, "grant field 'n' is not a non-negative integer")
-    if isinstance(T, bool) or not isinstance(T, int | float) or T != T or T in (
-        float("inf"), float("-inf")
-    ):
-        raise MessageError(Reason.TYPE.value, "grant field 'T' is not a finite number")
-    if not isinstance(final, bool):
-        raise MessageError(Reason.TYPE.value, "grant field 'final' is not a boolean")
-    if not isinstance(raw, list):
-        raise MessageError(Reason.TYPE.value, "grant field 'deliveries' is not a list")
-    events: list[Delivery | TopologySwitch] = []
-    for d in raw:
-        if not isinstance(d, dict):
-            raise MessageError(Reason.TYPE.value, "a delivery is not an object")
-        events.append(delivery_from_wire(d))
-    switches = obj.get("switches", [])
-    if not isinstance(switches, list):
-        raise MessageError(Reason.TYPE.value, "grant field 'switches' is not a list")
-    for sw in switches:
-        if not isinstance(sw, dict):
-            raise MessageError(Reason.TYPE.value, "a switch is not an object")
-        events.append(switch_from_wire(sw))
-    return n, float(T), final, events
+class Inbox:
+    """Zenoh callbacks only enqueue here (never block); the main thread takes."""
+
+    SHIM_LOST = object()
+
+    def __init__(self) -> None:
+        self.q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+
+    def take(self, stop: threading.Event, timeout: float) -> Any:
+        """The next item, or None after ``timeout`` s; raises on stop or shim loss."""
+        if stop.is_set():
+            raise StopRequested()
+        try:
+            item = self.q.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return None
+        if item is Inbox.SHIM_LOST:
+            raise ShimLost()
+        return item
+
+
+def watch_shim(session: Any, keys: Keys, inbox: Inbox) -> Any:
+    """A liveliness subscriber that tells ``inbox`` when the shim's token goes away."""
+    import zenoh
+
+    def on_sample(sample: Any) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            inbox.q.put(Inbox.SHIM_LOST)
+
+    return session.liveliness().declare_subscriber(keys.alive(Role.SHIM, 0), on_sample,
+                                                   history=True)
 
 
 def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Event,
                  counters: Counters) -> int:
     vid = core.vehicle_id
-    outputs = Outputs(session, run.fleet, vid, counters, wall_stamp=False)
-    inbox: queue.Queue[Any] = queue.Queue()
-    qable = session.declare_queryable(key_inbox(run.fleet, vid), inbox.put)
-    token = session.liveliness().declare_token(key_alive(run.fleet, "vehicle", vid))
+    keys = Keys(run.fleet)
+    outputs = Outputs(session, keys, vid, counters, wall_stamp=False)
+    inbox = Inbox()
+    qable = session.declare_queryable(keys.inbox(vid), inbox.q.put)
+    shim = watch_shim(session, keys, inbox)
+    token = session.liveliness().declare_token(keys.alive(Role.VEHICLE, vid))
     try:
         last_n = -1
         while True:
-            try:
-                query = inbox.get(timeout=POLL_S)
-            except queue.Empty:
-                if stop.is_set():
-                    raise StopRequested() from None
+            query = inbox.take(stop, POLL_S)
+            if query is None:
                 continue
             try:
                 payload = query.payload
-                obj = loads(payload.to_bytes() if payload is not None else b"")
-                n, T, final, dels = parse_grant(obj)
-                if n <= last_n:
+                grant = decode_grant(payload.to_bytes() if payload is not None else b"")
+                if grant.n <= last_n:
                     raise MessageError(Reason.SEQUENCE.value,
-                                       f"grant {n} not above previous {last_n}")
-                for d in dels:
-                    core.queue(d)
+                                       f"grant {grant.n} not above previous {last_n}")
+                outs = apply_grant(core, grant)  # all or nothing
             except (MessageError, CpfError) as exc:
                 counters.reject(getattr(exc, "reason", "invalid"), str(exc))
-                query.reply_err(dumps({"v": SCHEMA_VERSION, "error": str(exc)}))
+                query.reply_err(dumps({"v": 1, "error": str(exc)[:400]}))
                 continue
-            last_n = n
+            last_n = grant.n
             counters.grants += 1
-            counters.deliveries += len(dels)
-            txs = outputs.publish(core.advance(T))
-            pos = core.position()
-            p_send = core.position_at_last_send()
-            ack = {
-                "v": SCHEMA_VERSION,
-                "kind": "ack",
-                "id": vid,
-                "n": n,
-                "t": core.t,
-                "p": None if pos is None else list(pos),
-                "p_send": None if p_send is None else list(p_send),
-                "next_send": core.next_send_time(),
-                "state_seq": core.last_telemetry_seq,
-                "ignored": {"non_neighbour": core.rejected_events,
-                            "stale": core.stale_deliveries},
-                "chi_seq": core.last_transmission_seq,
-                "transmissions": [transmission_to_wire(tx) for tx in txs],
-            }
-            query.reply(query.key_expr, dumps(ack))
+            counters.deliveries += len(grant.deliveries)
+            txs = outputs.publish(outs)
+            query.reply(query.key_expr, encode_ack(ack_of(core, grant.n, txs)))
             del query
-            if final:
+            if grant.final:
                 return 0
     finally:
         token.undeclare()
+        shim.undeclare()
         qable.undeclare()
 
 
 def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Event,
                  counters: Counters, t_end: float | None) -> int:
     vid = core.vehicle_id
-    outputs = Outputs(session, run.fleet, vid, counters, wall_stamp=True)
-    inbox: queue.Queue[Any] = queue.Queue()
-    sub = session.declare_subscriber(
-        key_inbox(run.fleet, vid), lambda s: inbox.put(s.payload.to_bytes())
-    )
-    token = session.liveliness().declare_token(key_alive(run.fleet, "vehicle", vid))
+    keys = Keys(run.fleet)
+    outputs = Outputs(session, keys, vid, counters, wall_stamp=True)
+    inbox = Inbox()
+
+    def on_inbox(sample: Any) -> None:
+        size = len(sample.payload)
+        inbox.q.put(sample.payload.to_bytes() if size <= LIMITS.inbox else size)
+
+    sub = session.declare_subscriber(keys.inbox(vid), on_inbox)
+    shim = watch_shim(session, keys, inbox)
+    token = session.liveliness().declare_token(keys.alive(Role.VEHICLE, vid))
     t0 = core.t
     speed = run.speed
     wall0: float | None = None
@@ -239,39 +232,33 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 if t_end is not None:
                     nxt = min(nxt, t_end)
                 timeout = min(POLL_S, max(0.0, (nxt - t0) / speed + wall0 - time.time()))
-            try:
-                raw = inbox.get(timeout=timeout)
-            except queue.Empty:
-                if stop.is_set():
-                    raise StopRequested() from None
+            raw = inbox.take(stop, timeout)
+            if raw is None:
                 continue
             try:
-                obj = loads(raw)
-                kind = obj.get("kind")
-                if kind == "start":
-                    w = obj.get("wall0")
-                    if isinstance(w, bool) or not isinstance(w, int | float):
-                        raise MessageError(Reason.TYPE.value, "start field 'wall0' is not a number")
+                if isinstance(raw, int):
+                    raise MessageError(Reason.SIZE.value, f"{raw} bytes, more than "
+                                                          f"{LIMITS.inbox}")
+                msg = decode_inbox(raw)
+                if isinstance(msg, Start):
                     if wall0 is None:
-                        wall0 = float(w)
+                        wall0 = msg.wall0
                     continue
-                if kind == "switch":
-                    sw = switch_from_wire(obj)
-                    if wall0 is not None:
-                        outputs.publish(core.advance(t0 + (time.time() - wall0) * speed))
-                    core.queue(sw, at=max(sw.t_effective, core.t))
-                    continue
-                d = delivery_from_wire(obj)
                 if wall0 is None:
-                    raise MessageError(Reason.SEQUENCE.value, "delivery before the start message")
-                now_sim = t0 + (time.time() - wall0) * speed
-                outputs.publish(core.advance(now_sim))
-                core.queue(d, at=max(d.t_deliver, core.t))
-                counters.deliveries += 1
+                    raise MessageError(Reason.SEQUENCE.value,
+                                       f"{type(msg).__name__} before the start message")
+                outputs.publish(core.advance(t0 + (time.time() - wall0) * speed))
+                if isinstance(msg, TopologySwitch):
+                    core.queue(msg, at=max(msg.t_effective, core.t))
+                else:
+                    assert isinstance(msg, Delivery)
+                    core.queue(msg, at=max(msg.t_deliver, core.t))
+                    counters.deliveries += 1
             except (MessageError, CpfError) as exc:
                 counters.reject(getattr(exc, "reason", "invalid"), str(exc))
     finally:
         token.undeclare()
+        shim.undeclare()
         sub.undeclare()
 
 
@@ -309,12 +296,16 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
         except StopRequested:
             say(f"vehicle {vehicle}: stop requested at t = {core.t:.3f} s")
             rc = 0
+        except ShimLost:
+            say(f"vehicle {vehicle}: error: the shim left at t = {core.t:.3f} s; stopping")
+            rc = EXIT_SHIM_LOST
     say(
         f"vehicle {vehicle}: done at t = {core.t:.3f} s; grants {counters.grants}, "
         f"deliveries {counters.deliveries}, published {counters.published}, "
         f"rejected {sum(counters.rejected.values())} {counters.rejected or ''}, "
-        f"deliveries ignored: {core.rejected_events} from non-neighbours, "
-        f"{core.stale_deliveries} stale or duplicate"
+        f"deliveries ignored: {core.non_neighbour_deliveries} from non-neighbours, "
+        f"{core.stale_deliveries} stale or duplicate, {core.causality_rejects} past their "
+        f"instant"
     )
     return rc
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 import enum
 import heapq
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from cpf.errors import CausalityError, CpfError, DivergenceError
@@ -40,6 +41,30 @@ from cpf.vehicle import VesselModel, plant_derivative
 #: Two instants closer than this are the same instant (s).  Event times are computed
 #: as t0 + k*h etc. and may differ from grid points t0 + m*dt by rounding only.
 TIME_TOL = 1e-9
+
+
+def update_index(t0: float, h: float, t: float) -> float:
+    """(t - t0) / h: the (fractional) index k of instant t (s) among t_k = t0 + k h."""
+    return (t - t0) / h
+
+
+def is_update_instant(t0: float, h: float, t: float) -> bool:
+    """Whether t (s) is an update instant t_k = t0 + k h, k >= 0, up to rounding."""
+    k = update_index(t0, h, t)
+    return k > -TIME_TOL and abs(k - round(k)) <= TIME_TOL * max(1.0, abs(k))
+
+
+def next_update_instant(t0: float, h: float, t: float, *, strict: bool) -> float:
+    """The first update instant t_k = t0 + k h (k >= 0) after t (``strict``) or at or after
+    t (s).  The one rounding rule of the project: instants within TIME_TOL relative are
+    the same instant."""
+    k = update_index(t0, h, t)
+    kr = round(k)
+    if abs(k - kr) <= TIME_TOL * max(1.0, abs(k)):
+        kn = kr + 1 if strict else kr
+    else:
+        kn = math.ceil(k)
+    return t0 + max(kn, 0) * h
 
 
 class Compensation(enum.Enum):
@@ -279,7 +304,11 @@ class AgentCore:
         self._hat: dict[int, tuple[float, float]] = {j: (chi0, c.t0) for j in c.neighbors}
         self._hat_sum0 = 0.0
         self._recompute_hat_sum()
-        self.rejected_events = 0
+        #: events refused because their instant was already past (causality)
+        self.causality_rejects = 0
+        #: deliveries ignored because the sender is not (or no longer) a neighbour
+        self.non_neighbour_deliveries = 0
+        #: deliveries ignored as duplicates or overtaken by newer ones
         self.stale_deliveries = 0
         self._last_seq: dict[int, int] = {}
         self._pos_at_send: tuple[float, float] | None = None
@@ -355,14 +384,35 @@ class AgentCore:
         reset is extrapolated with the predictor model (7) from ``t_deliver`` to the
         instant of application, so it equals the on-time reset followed by the model.
         """
-        te = event.t_deliver if isinstance(event, Delivery) else event.t_effective
-        if at is not None:
-            te = at
+        te = self._instant(event, at)
         if not math.isfinite(te) or te < self._t - TIME_TOL:
-            self.rejected_events += 1
+            self.causality_rejects += 1
             raise CausalityError(
                 f"agent {self.vehicle_id}: event at t={te} is before the agent's time {self._t}"
             )
+        self._push(event, te)
+
+    def queue_all(self, events: Sequence[Delivery | TopologySwitch]) -> None:
+        """Queue every event of a grant, or none: when one event is in the past nothing is
+        queued and CausalityError names it (the grant is refused as a whole)."""
+        instants = [self._instant(ev, None) for ev in events]
+        for ev, te in zip(events, instants, strict=True):
+            if not math.isfinite(te) or te < self._t - TIME_TOL:
+                self.causality_rejects += 1
+                raise CausalityError(
+                    f"agent {self.vehicle_id}: {type(ev).__name__} at t={te} is before the "
+                    f"agent's time {self._t}; the grant was not applied"
+                )
+        for ev, te in zip(events, instants, strict=True):
+            self._push(ev, te)
+
+    @staticmethod
+    def _instant(event: Delivery | TopologySwitch, at: float | None) -> float:
+        if at is not None:
+            return at
+        return event.t_deliver if isinstance(event, Delivery) else event.t_effective
+
+    def _push(self, event: Delivery | TopologySwitch, te: float) -> None:
         self._order += 1
         rank = 1 if isinstance(event, Delivery) else 0
         heapq.heappush(self._queue, _Queued(te, rank, self._order, event))
@@ -376,7 +426,7 @@ class AgentCore:
             if isinstance(ev, Delivery):
                 if ev.src not in self._hat:
                     # not (or no longer) a neighbour: the network should not have sent it
-                    self.rejected_events += 1
+                    self.non_neighbour_deliveries += 1
                     continue
                 if ev.seq <= self._last_seq.get(ev.src, -1):
                     # a duplicate, or overtaken by a newer transmission (reordering):

@@ -1,4 +1,9 @@
-"""CLI subcommands built on the core: ``cpf simulate`` (and the seams for later ones)."""
+"""CLI subcommands built on the core: ``cpf simulate``, ``cpf gains`` and ``cpf check``.
+
+:mod:`cpf.gains` (the SOCP and the per-vehicle search) is imported only when ``cpf gains``
+runs: importing this module (the recorder does, for :func:`run_metadata`) loads neither
+scipy nor cvxpy.
+"""
 
 from __future__ import annotations
 
@@ -12,29 +17,39 @@ import platform
 import socket
 import sys
 import time
-from collections.abc import Callable
+import tomllib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+import numpy as np
+
 from cpf.agent import Telemetry, Transmission
-from cpf.errors import CpfError, ScenarioError
-from cpf.fleet import Fleet, build_fleet
+from cpf.errors import (
+    CoordinationParameterError,
+    CpfError,
+    GainDesignError,
+    GraphError,
+    NoGloballyReachableVertex,
+    ScenarioError,
+    UnknownPresetError,
+)
+from cpf.fleet import Fleet, build_fleet, scenario_graph
+from cpf.graphs import Digraph, Family
 from cpf.messages import (
+    ChiMessage,
+    Keys,
     NetEvent,
     TopologyAnnouncement,
-    key_chi,
-    key_net_event,
-    key_state,
-    key_topology,
-    net_event_to_wire,
-    telemetry_to_wire,
-    topology_to_wire,
-    transmission_to_wire,
+    encode_chi,
+    encode_net_event,
+    encode_telemetry,
+    encode_topology,
 )
-from cpf.scenario import load_scenario, scenario_to_dict
+from cpf.scenario import Scenario, load_scenario, scenario_to_dict
 from cpf.sim import Record, RecordKind, RunStats, run_lockstep
-from cpf.trace import METADATA_RUN, TraceWriter
+from cpf.trace import METADATA_RUN, TraceWriter, seconds_to_ns
 
 
 def package_versions() -> dict[str, str]:
@@ -48,20 +63,21 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def record_to_wire(fleet_name: str, rec: Record) -> tuple[str, dict[str, Any]]:
-    """The (key expression, JSON object) of one run record (DESIGN.md key space)."""
+def record_to_wire(keys: Keys, rec: Record) -> tuple[str, bytes]:
+    """The (key expression, payload) of one run record: exactly what the fleet's
+    processes publish on that key (see :mod:`cpf.messages`)."""
     p = rec.payload
     if rec.kind is RecordKind.STATE:
         assert isinstance(p, Telemetry)
-        return key_state(fleet_name, p.vehicle_id), telemetry_to_wire(p)
+        return keys.state(p.vehicle_id), encode_telemetry(p)
     if rec.kind is RecordKind.CHI:
         assert isinstance(p, Transmission)
-        return key_chi(fleet_name, p.src), transmission_to_wire(p)
+        return keys.chi(p.src), encode_chi(ChiMessage(p))
     if rec.kind is RecordKind.NET_EVENT:
         assert isinstance(p, NetEvent)
-        return key_net_event(fleet_name), net_event_to_wire(p)
+        return keys.net_event, encode_net_event(p)
     assert isinstance(p, TopologyAnnouncement)
-    return key_topology(fleet_name), topology_to_wire(p)
+    return keys.topology, encode_topology(p)
 
 
 def run_metadata(fleet: Fleet, mode: str, processes: list[dict[str, Any]]) -> dict[str, str]:
@@ -159,13 +175,15 @@ def simulate(
             writer.add_metadata(METADATA_RUN, run_metadata(fleet, "simulate", procs))
             writer.add_attachment("scenario.toml", scn.source_text.encode(), "application/toml")
 
+        keys = Keys(scn.fleet)
+
         def sink(rec: Record) -> None:
             if rec.kind is RecordKind.STATE:
                 assert isinstance(rec.payload, Telemetry)
                 summary.observe(rec.payload)
             if writer is not None:
-                topic, obj = record_to_wire(scn.fleet, rec)
-                writer.write_obj(topic, rec.t, obj)
+                topic, data = record_to_wire(keys, rec)
+                writer.write(topic, seconds_to_ns(rec.t), data)
 
         stats = run_lockstep(agents, core, sink, progress=progress)
     finally:
@@ -234,3 +252,254 @@ def add_simulate_parser(sub: Any) -> None:
     )
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_simulate)
+
+
+# --------------------------------------------------------------------------- cpf gains
+EXIT_OK = 0
+EXIT_SOLVER = 1
+EXIT_BAD_INPUT = 2
+EXIT_NO_GLOBALLY_REACHABLE = 3
+
+
+def gains_from_graph(
+    graph: Digraph,
+    h: float,
+    k_max: float,
+    per_vehicle: bool,
+    rng: np.random.Generator | None,
+) -> dict[str, Any]:
+    """The ``cpf gains`` result as a JSON-ready dict (seam for ``--scenario``).
+
+    Keys of :meth:`GainDesign.to_json_dict`, plus ``"per_vehicle"``
+    (:meth:`PerVehicleResult.to_json_dict`) when ``per_vehicle`` is true (then ``rng`` is
+    required).
+    """
+    from cpf.gains import design_gains, per_vehicle_search
+
+    out = design_gains(graph, h, k_max).to_json_dict()
+    if per_vehicle:
+        if rng is None:
+            raise CoordinationParameterError("rng", "the per-vehicle search needs a generator")
+        out["per_vehicle"] = per_vehicle_search(graph, h, rng, k_max=k_max).to_json_dict()
+    return out
+
+
+def add_gains_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Register the ``gains`` subcommand (sets ``func=run_gains``)."""
+    from cpf.gains import DEFAULT_K_MAX
+
+    parser = subparsers.add_parser(
+        "gains",
+        help="coordination gains by the SOCP (15) of the paper",
+        description=(
+            "Restricted optimal coordination gains K_c = k_c h^-1 D^+ (paper Sec. VI-C) for a "
+            "communication graph, with rho(E11) and sigma(E11). Exit codes: 0 ok, 1 solver "
+            "failure, 2 bad input, 3 graph without a globally reachable vertex."
+        ),
+    )
+    graph = parser.add_mutually_exclusive_group()
+    graph.add_argument(
+        "--topology",
+        metavar="FAMILY",
+        help="graph family: " + ", ".join(f.value for f in Family) + " (needs --vehicles)",
+    )
+    graph.add_argument(
+        "--edges",
+        metavar="EDGES",
+        help='edges "j->i,..." (i receives from j), e.g. "2->1,3->2,1->3"',
+    )
+    graph.add_argument(
+        "--scenario",
+        metavar="FILE",
+        help="take the graph, h and k_max from a scenario TOML (--period overrides h)",
+    )
+    parser.add_argument("--vehicles", type=int, metavar="N", help="number of vehicles (ids 1..N)")
+    parser.add_argument("--leader", type=int, help="leader id for --topology star")
+    parser.add_argument("--period", type=float, metavar="H", help="update period h, s")
+    parser.add_argument(
+        "--k-max", type=float, default=DEFAULT_K_MAX, help=f"cap on k_c (default {DEFAULT_K_MAX})"
+    )
+    parser.add_argument(
+        "--per-vehicle", action="store_true", help="also search per-vehicle gains for (13)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed for --topology random and --per-vehicle"
+    )
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.set_defaults(func=run_gains)
+
+
+def graph_from_args(args: argparse.Namespace, rng: np.random.Generator) -> Digraph:
+    """The graph named by ``--topology/--vehicles/--leader`` or ``--edges [--vehicles]``.
+
+    Raises:
+        GraphError: missing or inconsistent options, bad edge text, unknown family.
+    """
+    vehicles: int | None = args.vehicles
+    if vehicles is not None and vehicles < 1:
+        raise GraphError(f"--vehicles must be >= 1, got {vehicles}")
+    if args.edges is not None:
+        ids = None if vehicles is None else range(1, vehicles + 1)
+        return Digraph.from_text(ids, args.edges)
+    if args.topology is None:
+        raise GraphError("give a graph: --topology FAMILY --vehicles N, or --edges")
+    family = Family.parse(args.topology)
+    if vehicles is None:
+        raise GraphError("--topology needs --vehicles N")
+    return Digraph.family(family, range(1, vehicles + 1), leader=args.leader, rng=rng)
+
+
+def _format_table(result: dict[str, Any]) -> str:
+    def eig(pair: Sequence[float]) -> str:
+        return f"{pair[0]:.6f}{pair[1]:+.6f}i"
+
+    lines = [
+        f"graph        {result['edges'] or '(no edges)'}   (ids {result['ids']})",
+        f"period h     {result['h']:g} s",
+        f"k_c*         {result['kc']:.6f}   (y* = {result['y']:.6f}, k_max = {result['k_max']:g})",
+        f"rho(E11*)    {result['rho']:.6f}",
+        f"sigma(E11*)  {', '.join(eig(p) for p in result['eigenvalues'])}",
+        "K_c*         "
+        + ", ".join(f"{i}: {k:.6g}" for i, k in zip(result["ids"], result["Kc"], strict=True))
+        + "  (1/s)",
+    ]
+    pv = result.get("per_vehicle")
+    if pv is not None:
+        lines += [
+            f"per-vehicle  rho = {pv['rho_per_vehicle']:.6f}"
+            f" (restricted {pv['rho_restricted']:.6f},"
+            f" improved: {'yes' if pv['improved'] else 'no'})",
+            "  k_ci       "
+            + ", ".join(f"{i}: {k:.6g}" for i, k in zip(pv["ids"], pv["kc"], strict=True))
+            + "  (1/s)",
+        ]
+    return "\n".join(lines)
+
+
+def run_gains(args: argparse.Namespace) -> int:
+    """Run ``cpf gains``: print JSON (``--json``) or a table; return the exit code.
+
+    Errors print one line ``cpf gains: error: ...`` on stderr and return 2 (bad input),
+    3 (no globally reachable vertex) or 1 (solver failure).
+    """
+    from cpf.gains import DEFAULT_K_MAX
+
+    try:
+        rng = np.random.default_rng(args.seed)
+        if getattr(args, "scenario", None) is not None:
+            scn = load_scenario(args.scenario)
+            graph = scenario_graph(scn)
+            if args.period is None:
+                args.period = scn.time.h
+            if scn.coordination.k_max is not None and args.k_max == DEFAULT_K_MAX:
+                args.k_max = scn.coordination.k_max
+        else:
+            graph = graph_from_args(args, rng)
+        if args.period is None:
+            raise CoordinationParameterError("--period", "the update period h (s) is required")
+        result = gains_from_graph(graph, args.period, args.k_max, args.per_vehicle, rng)
+    except NoGloballyReachableVertex as exc:
+        print(f"cpf gains: error: {exc}", file=sys.stderr)
+        return EXIT_NO_GLOBALLY_REACHABLE
+    except GainDesignError as exc:
+        print(f"cpf gains: error: {exc}", file=sys.stderr)
+        return EXIT_SOLVER
+    except CpfError as exc:
+        print(f"cpf gains: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(json.dumps(result, indent=2) if args.json else _format_table(result))
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- cpf check
+EXIT_CHECK_OK = 0
+EXIT_CHECK_REFUSED = 2
+
+
+def _vehicle_entry(scn: Scenario, vid: int) -> str:
+    """The field of vehicle ``vid`` in the file (``vehicles[k]``, file order)."""
+    try:
+        doc = tomllib.loads(scn.source_text)
+        for k, raw in enumerate(doc["vehicles"]):
+            if raw.get("id") == vid:
+                return f"vehicles[{k}]"
+    except (ValueError, RecursionError, KeyError, TypeError, AttributeError):
+        pass  # pragma: no cover - the text was validated by load_scenario
+    return f"vehicle {vid}"
+
+
+def check_scenario(path: str | Path, *, design: bool = True) -> None:
+    """Validate one scenario file the way ``cpf simulate`` does before it runs.
+
+    Loads it (:func:`cpf.scenario.load_scenario`) and, with ``design``, builds the fleet
+    (:func:`cpf.fleet.build_fleet`: vehicle models, gains of every topology, RK4 step).
+
+    Raises:
+        ScenarioError: the first refusal, ``field`` naming the entry.
+    """
+    scn = load_scenario(path)
+    if not design:
+        return
+    for v in scn.vehicles:
+        if not v.is_virtual:
+            from cpf.vehicle import preset
+
+            try:
+                preset(v.preset)
+            except UnknownPresetError as exc:
+                raise ScenarioError(f"{_vehicle_entry(scn, v.id)}.preset", str(exc)) from None
+    try:
+        build_fleet(scn)
+    except ScenarioError:
+        raise
+    except NoGloballyReachableVertex as exc:  # pragma: no cover - refused by the loader
+        raise ScenarioError("topology", str(exc)) from None
+    except GainDesignError as exc:
+        raise ScenarioError("coordination.gains", str(exc)) from None
+    except CpfError as exc:
+        raise ScenarioError("<scenario>", str(exc)) from None
+
+
+def cmd_check(args: argparse.Namespace, out: TextIO | None = None,
+              err: TextIO | None = None) -> int:
+    """Run ``cpf check FILE...``: one line per file; exit 2 if any was refused, else 0."""
+    out = sys.stdout if out is None else out
+    err = sys.stderr if err is None else err
+    refused = 0
+    for name in args.files:
+        try:
+            check_scenario(name, design=not args.no_design)
+        except ScenarioError as exc:
+            refused += 1
+            print(f"cpf check: {name}: {exc}", file=err, flush=True)
+        else:
+            if not args.quiet:
+                print(f"{name}: ok", file=out, flush=True)
+    return EXIT_CHECK_REFUSED if refused else EXIT_CHECK_OK
+
+
+def add_check_parser(sub: Any) -> None:
+    """Register the ``check`` subcommand (sets ``func=cmd_check``)."""
+    p = sub.add_parser(
+        "check",
+        help="validate scenario files (without running them)",
+        description=(
+            "Validate any number of scenario TOML files in one process, as 'cpf simulate' "
+            "and 'cpf run' do before they start: the schema and every value (types, ranges, "
+            "references, path continuity, the topology's globally reachable vertex), then "
+            "the vehicle models and the coordination gains of every topology (SOCP (15)) "
+            "and the RK4 step. Prints 'FILE: ok' on stdout for a valid file and one line "
+            "'cpf check: FILE: FIELD: what was expected, what was found' on stderr for a "
+            "refused one, e.g. 'cpf check: bad.toml: time.dt: expected a number > 0, found "
+            "-0.05'. Exit codes: 0 every file is valid, 2 at least one was refused."
+        ),
+    )
+    p.add_argument("files", nargs="+", metavar="FILE", help="scenario TOML files")
+    p.add_argument(
+        "--no-design",
+        action="store_true",
+        help="only load and validate the files (no vehicle models, gains or RK4 check; "
+        "faster, needs no SOCP solver)",
+    )
+    p.add_argument("--quiet", "-q", action="store_true", help="print only the refused files")
+    p.set_defaults(func=cmd_check)

@@ -4,24 +4,32 @@
 initial topology announcement and one :class:`cpf.agent.AgentConfig` per vehicle.
 The simulator, the network shim and every agent process call it on the same
 scenario, so they agree on everything without exchanging it.
+
+A topology change requested while a fleet runs goes through the same code as a
+topology in the scenario file: :func:`graph_for_request` validates it with
+:class:`cpf.graphs.GraphSpec` (the rules of ``[topology]``: known ids, virtual
+vehicles do not receive, a globally reachable vertex) and :func:`graph_announcement`
+designs its gains by the scenario's rule, as for the scenario's ``[[events]]``.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from cpf.agent import AgentConfig, AgentCore, PlantConfig
 from cpf.errors import ScenarioError
 from cpf.formation import FormationSchedule, Transition
-from cpf.graphs import Digraph
+from cpf.graphs import EXPLICIT, Digraph, TopologyError, topology_graph
 from cpf.messages import TopologyAnnouncement
 from cpf.netspec import tdma_offsets
 from cpf.pathfollow import PFGains
 from cpf.paths import Arc, CompositePath, Line, Reparam
 from cpf.scenario import ArcSpec, GainMode, LineSpec, PathSpec, Scenario, TopologySpec
 from cpf.sim import LinkModel, NetworkCore
+from cpf.tomlcheck import found
 from cpf.vehicle import preset
 
 
@@ -79,10 +87,10 @@ class Fleet:
 
     def design_json(self) -> dict[str, Any]:
         """The run's design (gains and scheduled topology versions) as JSON."""
-        from cpf.messages import topology_to_wire
+        from cpf.messages import topology_obj
 
         return {"gains": self.gains.to_json(),
-                "scheduled": [topology_to_wire(a) for a in self.scheduled]}
+                "scheduled": [topology_obj(a) for a in self.scheduled]}
 
     def link_model(self) -> LinkModel:
         """The scenario's network (the paper's ideal one when there is no [network])."""
@@ -116,8 +124,65 @@ class Fleet:
 
 
 def scenario_graph(scn: Scenario, topology: TopologySpec | None = None) -> Digraph:
+    """The digraph of the scenario's topology (or of ``topology``, e.g. an event's)."""
     top = scn.topology if topology is None else topology
-    return Digraph(ids=top.ids, edges=frozenset(top.edges))
+    return top.graph()
+
+
+def graph_for_request(fleet: Fleet, req: Mapping[str, object]) -> Digraph:
+    """The validated graph of a live topology request, by the rules of a scenario's topology.
+
+    ``req`` is ``{"edges": "2->1,3->2"}`` or ``{"family": NAME, "leader": ID, "p": P,
+    "seed": S}`` (``family`` as in a scenario, aliases accepted; ``leader`` for star only,
+    ``p`` required and ``seed`` optional for random only, default the scenario's seed;
+    ``{"family": "edges", "edges": ...}`` is accepted too; a key whose value is None counts
+    as absent). The rules are exactly those of ``[topology]`` (the same code:
+    :meth:`cpf.graphs.GraphSpec.parse` and :meth:`~cpf.graphs.GraphSpec.build`): unknown
+    keys and keys of another family are refused, every id must be a vehicle of the fleet,
+    virtual vehicles cannot receive, and the graph must have a globally reachable vertex.
+    A random family on a fleet with a virtual leader draws the same graph as in a scenario.
+
+    Raises:
+        TopologyError: a :class:`cpf.errors.GraphError` whose one-line message starts with
+            the request key at fault (``"edges: unknown vehicle id 9 in edge 9->2; ..."``);
+            :class:`cpf.graphs.TopologyUnreachable` (also a
+            :class:`cpf.errors.NoGloballyReachableVertex`) when no vertex is globally
+            reachable.
+    """
+    if not isinstance(req, Mapping):
+        raise TopologyError("", f"expected a request object with 'edges' or 'family', found "
+                            f"{found(req)}")
+    spec = {k: v for k, v in req.items() if v is not None}
+    if "family" not in spec:
+        if "edges" not in spec:
+            raise TopologyError(
+                "family", "give 'edges' (\"j->i,...\") or 'family' (ring, biring, chain, star, "
+                "complete, random)"
+            )
+        spec["family"] = EXPLICIT
+    scn = fleet.scenario
+    virtual = tuple(v.id for v in scn.vehicles if v.is_virtual)
+    return topology_graph(spec, fleet.graph.ids, no_input=virtual, default_seed=scn.seed)
+
+
+def graph_announcement(
+    scn: Scenario, graph: Digraph, version: int, t_effective: float
+) -> TopologyAnnouncement:
+    """The announcement of a topology change to ``graph``, gains by the scenario's rule.
+
+    The gains are designed as for the scenario's own topology (:func:`compute_gains`: SOCP
+    (15), restricted or explicit, with ``k_max``) and must pass the RK4 step check
+    (:func:`check_integration_step`); used for the scenario's ``[[events]]`` and for live
+    requests (after :func:`graph_for_request`).
+
+    Raises:
+        ScenarioError: the gains do not converge (explicit ``Kc``) or are too fast for
+            ``time.dt``.
+        GainDesignError: the SOCP solvers failed.
+    """
+    gains = compute_gains(scn, graph)
+    check_integration_step(scn, graph, gains.Kc)
+    return announcement(scn, graph, gains, version, t_effective)
 
 
 def first_update_instant_at_or_after(t0: float, h: float, t: float) -> float:
@@ -149,7 +214,7 @@ def compute_gains(scn: Scenario, graph: Digraph) -> Gains:
     cvxpy and scipy are imported here, not at module level: agent processes receive
     the gains computed once per run and start without them.
     """
-    from cpf.gains import DEFAULT_K_MAX, design_gains
+    from cpf.gains import DEFAULT_K_MAX, design_gains, restricted_gains
     from cpf.theory import coordination_rho
 
     h = scn.time.h
@@ -161,8 +226,7 @@ def compute_gains(scn: Scenario, graph: Digraph) -> Gains:
     if coord.gains is GainMode.RESTRICTED:
         if coord.kc is None:
             raise ScenarioError("coordination.kc", "required when gains = 'restricted'")
-        dplus = [1.0 / len(graph.neighbors(i)) if graph.neighbors(i) else 0.0 for i in graph.ids]
-        Kc = tuple(coord.kc / h * dp for dp in dplus)
+        Kc = restricted_gains(graph, coord.kc, h)
         return Gains(GainMode.RESTRICTED, coord.kc, Kc, coordination_rho(graph, Kc, h), {})
     if coord.Kc is None:
         raise ScenarioError("coordination.Kc", "required when gains = 'explicit'")
@@ -249,10 +313,7 @@ def build_fleet(
                 f"events[{k}].t", f"takes effect at update instant {t_eff:g} s, which is not "
                 "after t0 and after the previous change"
             )
-        g = scenario_graph(scn, ev.topology)
-        g_gains = compute_gains(scn, g)
-        check_integration_step(scn, g, g_gains.Kc)
-        planned.append(announcement(scn, g, g_gains, k + 2, t_eff))
+        planned.append(graph_announcement(scn, scenario_graph(scn, ev.topology), k + 2, t_eff))
     if scheduled is not None:
         if len(scheduled) != len(scn.events):
             raise ScenarioError("events", f"{len(scheduled)} shared announcements for "
@@ -311,11 +372,11 @@ def build_fleet(
 def build_fleet_from_design(scn: Scenario, design: dict[str, Any]) -> Fleet:
     """:func:`build_fleet` with the gains and scheduled versions of :meth:`Fleet.design_json`."""
     from cpf.errors import MessageError
-    from cpf.messages import topology_from_wire
+    from cpf.messages import topology_from_obj
 
     try:
         gains = Gains.from_json(design["gains"])
-        scheduled = tuple(topology_from_wire(a) for a in design["scheduled"])
+        scheduled = tuple(topology_from_obj(a) for a in design["scheduled"])
     except (KeyError, TypeError, ValueError, MessageError) as exc:
         raise ScenarioError("gains.json", f"malformed shared design: {exc}") from None
     return build_fleet(scn, gains=gains, scheduled=scheduled)

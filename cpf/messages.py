@@ -1,9 +1,40 @@
-"""Wire messages (DESIGN.md "Messages"): pure conversions between domain objects and JSON.
+"""The wire: every Zenoh key and every message of the fleet, in one place.
 
-Every message is a JSON object with a schema version field ``v``.  Decoders
-validate everything (types, finiteness, sender id against the key's id) and raise
-:class:`cpf.errors.MessageError` with a short ``reason`` tag; :class:`SequenceTracker`
-checks per-sender increasing sequence numbers.  Nothing here does I/O.
+Nothing here does I/O.  This module owns:
+
+* :class:`Keys` -- builds every key expression of one fleet's key space
+  ``cpf/F/...`` and parses a received key back into a :class:`KeyInfo`
+  (the ACL generator, the shim, the vehicles, the logger and the trace writer all
+  use it; no other module spells a key);
+* the Zenoh user names of the fleet's processes (:func:`user_name`);
+* one frozen typed value per message, each with exactly one encoder
+  (``encode_*``, value -> bytes) and one decoder (``decode_*``, bytes -> value):
+
+  ======================  ============================  =============================
+  message                 key                           value
+  ======================  ============================  =============================
+  chi                     ``vehicle/{i}/chi``           :class:`ChiMessage`
+  telemetry               ``vehicle/{i}/state``         :class:`cpf.agent.Telemetry`
+  delivery                ``vehicle/{i}/inbox``         :class:`cpf.agent.Delivery`
+  topology switch         ``vehicle/{i}/inbox``         :class:`cpf.agent.TopologySwitch`
+  start (realtime)        ``vehicle/{i}/inbox``         :class:`Start`
+  grant (lockstep query)  ``vehicle/{i}/inbox``         :class:`Grant`
+  ack (reply to a grant)  ``vehicle/{i}/inbox``         :class:`Ack`
+  net event               ``net/event``                 :class:`NetEvent`
+  run status              ``net/status``, control reply :class:`RunStatus`
+  reject record           ``net/reject``, ``logger/..`` :class:`RejectRecord`
+  topology                ``topology``                  :class:`TopologyAnnouncement`
+  control request         ``control/topology``          :class:`TopologyRequest`
+  control reply           ``control/topology``          :class:`TopologyReply`
+  ======================  ============================  =============================
+
+Every decoder goes through one strict parser, :func:`parse`: a size limit per
+message kind (:class:`Limits`), valid UTF-8 JSON, an object, schema version ``v``
+exactly the integer 1 (``true`` is not 1), no ``NaN``/``Infinity``, no float that
+overflows, no integer of more than 19 digits, nesting at most :data:`MAX_DEPTH`.
+A decoder raises :class:`cpf.errors.MessageError` (with a :class:`Reason`) and
+nothing else, whatever the bytes.  Semantic checks that need the run (bounds on
+chi and t, sequence windows) belong to the receiver (see ``cpf.network.shim``).
 """
 
 from __future__ import annotations
@@ -11,26 +42,36 @@ from __future__ import annotations
 import enum
 import json
 import math
-from collections.abc import Mapping
+import re
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 from cpf.agent import Delivery, Telemetry, TopologySwitch, Transmission
 from cpf.errors import MessageError
 
 SCHEMA_VERSION = 1
+#: Deepest JSON nesting any message of the protocol needs (status: versions/edges/pair).
+MAX_DEPTH = 6
+#: Digits of the largest integer accepted (|n| < 10**19, beyond any seq, id or count).
+MAX_INT_DIGITS = 19
 
 
 class Reason(enum.Enum):
     """Why a message was rejected (the ``reason`` of MessageError)."""
 
+    SIZE = "size"
     JSON = "json"
+    DEPTH = "depth"
     SCHEMA = "schema"
     TYPE = "type"
     NONFINITE = "nonfinite"
+    RANGE = "range"
     SENDER = "sender"
     SEQUENCE = "sequence"
     MISSING = "missing"
+    KEY = "key"
+    TIME = "time"
 
 
 class Outcome(enum.Enum):
@@ -38,81 +79,284 @@ class Outcome(enum.Enum):
     DROPPED = "dropped"
 
 
-# --------------------------------------------------------------------------- keys
-def key_chi(fleet: str, vid: int) -> str:
-    return f"cpf/{fleet}/vehicle/{vid}/chi"
+# =========================================================================== keys
+class Role(enum.Enum):
+    """Role segment of liveliness keys ``cpf/F/alive/{role}/{id}`` and of user names."""
+
+    SHIM = "shim"
+    LOGGER = "logger"
+    VEHICLE = "vehicle"
+    OPERATOR = "operator"
 
 
-def key_state(fleet: str, vid: int) -> str:
-    return f"cpf/{fleet}/vehicle/{vid}/state"
+def user_name(role: Role, ident: int = 0) -> str:
+    """Zenoh user name of a process: ``vehicle-<i>``, ``logger``, ``operator``, ``shim``."""
+    return f"vehicle-{ident}" if role is Role.VEHICLE else role.value
 
 
-def key_inbox(fleet: str, vid: int) -> str:
-    return f"cpf/{fleet}/vehicle/{vid}/inbox"
+class KeyKind(enum.Enum):
+    """What a key of the fleet's key space carries."""
+
+    CHI = "chi"
+    STATE = "state"
+    INBOX = "inbox"
+    NET_EVENT = "net/event"
+    NET_STATUS = "net/status"
+    NET_REJECT = "net/reject"
+    LOGGER_REJECT = "logger/reject"
+    TOPOLOGY = "topology"
+    CONTROL_TOPOLOGY = "control/topology"
+    CONTROL_STATUS = "control/status"
+    ALIVE = "alive"
 
 
-def key_net_event(fleet: str) -> str:
-    return f"cpf/{fleet}/net/event"
+_VEHICLE_LEAVES = {"chi": KeyKind.CHI, "state": KeyKind.STATE, "inbox": KeyKind.INBOX}
+_FLEET_KEYS = {k.value: k for k in KeyKind if "/" in k.value or k is KeyKind.TOPOLOGY}
+_FLEET_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+_ID_RE = re.compile(r"^(0|[1-9][0-9]{0,8})$")
 
 
-def key_topology(fleet: str) -> str:
-    return f"cpf/{fleet}/topology"
+@dataclass(frozen=True)
+class KeyInfo:
+    """A parsed key: its kind, the vehicle id of ``vehicle/{i}/...`` keys, the role and
+    id of ``alive/{role}/{id}`` keys."""
+
+    kind: KeyKind
+    vehicle: int | None = None
+    role: Role | None = None
+    ident: int | None = None
 
 
-def key_net_status(fleet: str) -> str:
-    """Run status published by the shim (running, vehicle-lost, ended with last seqs)."""
-    return f"cpf/{fleet}/net/status"
+@dataclass(frozen=True)
+class Keys:
+    """The key space ``cpf/{fleet}/...`` of one fleet run: builds and parses every key.
+
+    Args:
+        fleet: the run's fleet name, one key chunk of ``[A-Za-z0-9_-]``.
+    """
+
+    fleet: str
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.fleet, str) or not _FLEET_RE.match(self.fleet):
+            raise MessageError(Reason.KEY.value, f"fleet {self.fleet!r} must match "
+                                                 "[A-Za-z0-9_-]+")
+
+    @property
+    def prefix(self) -> str:
+        return f"cpf/{self.fleet}"
+
+    @property
+    def everything(self) -> str:
+        """``cpf/F/**``: the logger's subscription."""
+        return f"{self.prefix}/**"
+
+    # ---------------------------------------------------------------- vehicle keys
+    def vehicle(self, vid: int, kind: KeyKind) -> str:
+        if kind not in _VEHICLE_LEAVES.values():
+            raise MessageError(Reason.KEY.value, f"{kind} is not a vehicle key")
+        return f"{self.prefix}/vehicle/{_vid(vid)}/{kind.value}"
+
+    def chi(self, vid: int) -> str:
+        return self.vehicle(vid, KeyKind.CHI)
+
+    def state(self, vid: int) -> str:
+        return self.vehicle(vid, KeyKind.STATE)
+
+    def inbox(self, vid: int) -> str:
+        return self.vehicle(vid, KeyKind.INBOX)
+
+    def all_vehicles(self, kind: KeyKind) -> str:
+        """``cpf/F/vehicle/*/<leaf>``: one leaf of every vehicle."""
+        if kind not in _VEHICLE_LEAVES.values():
+            raise MessageError(Reason.KEY.value, f"{kind} is not a vehicle key")
+        return f"{self.prefix}/vehicle/*/{kind.value}"
+
+    # ---------------------------------------------------------------- fleet keys
+    def of(self, kind: KeyKind) -> str:
+        """A fleet-wide key (net/event, net/status, net/reject, logger/reject, topology,
+        control/topology, control/status)."""
+        if kind not in _FLEET_KEYS.values():
+            raise MessageError(Reason.KEY.value, f"{kind} is not a fleet-wide key")
+        return f"{self.prefix}/{kind.value}"
+
+    @property
+    def net_event(self) -> str:
+        return self.of(KeyKind.NET_EVENT)
+
+    @property
+    def net_status(self) -> str:
+        return self.of(KeyKind.NET_STATUS)
+
+    @property
+    def net_reject(self) -> str:
+        return self.of(KeyKind.NET_REJECT)
+
+    @property
+    def logger_reject(self) -> str:
+        return self.of(KeyKind.LOGGER_REJECT)
+
+    @property
+    def topology(self) -> str:
+        return self.of(KeyKind.TOPOLOGY)
+
+    @property
+    def control_topology(self) -> str:
+        return self.of(KeyKind.CONTROL_TOPOLOGY)
+
+    @property
+    def control_status(self) -> str:
+        return self.of(KeyKind.CONTROL_STATUS)
+
+    # ---------------------------------------------------------------- liveliness
+    def alive(self, role: Role, ident: int = 0) -> str:
+        return f"{self.prefix}/alive/{role.value}/{_vid(ident)}"
+
+    def alive_of(self, role: Role | None = None) -> str:
+        """``cpf/F/alive/**`` or ``cpf/F/alive/{role}/**``."""
+        return f"{self.prefix}/alive/**" if role is None else f"{self.prefix}/alive/{role.value}/**"
+
+    # ---------------------------------------------------------------- parsing
+    def parse(self, key: str) -> KeyInfo:
+        """The kind (and vehicle id, or role and id) of a key of this fleet.
+
+        Raises:
+            MessageError(reason='key'): not a key of this fleet's key space.
+        """
+        info = parse_key(key)
+        if not key.startswith(self.prefix + "/"):
+            raise MessageError(Reason.KEY.value, f"key {key[:120]!r} is outside {self.prefix}/**")
+        return info
 
 
-def key_net_reject(fleet: str) -> str:
-    """Messages the shim rejected (key, reason, detail)."""
-    return f"cpf/{fleet}/net/reject"
-
-
-def key_logger_reject(fleet: str) -> str:
-    """Messages the logger rejected (kept out of the data channels)."""
-    return f"cpf/{fleet}/logger/reject"
-
-
-def key_control(fleet: str, leaf: str) -> str:
-    """Operator requests to the shim: ``topology``, ``status``."""
-    return f"cpf/{fleet}/control/{leaf}"
-
-
-def key_alive(fleet: str, role: str, ident: int | str) -> str:
-    return f"cpf/{fleet}/alive/{role}/{ident}"
-
-
-def vehicle_id_from_key(key: str) -> int:
-    """The ``{i}`` of ``cpf/F/vehicle/{i}/...``; MessageError if the key is not of that form."""
+def parse_key(key: str) -> KeyInfo:
+    """The kind of a key ``cpf/<any fleet>/...``; MessageError(reason='key') otherwise."""
+    if not isinstance(key, str) or len(key) > 256:
+        raise MessageError(Reason.KEY.value, "key is not a string of at most 256 characters")
     parts = key.split("/")
-    if len(parts) < 5 or parts[0] != "cpf" or parts[2] != "vehicle":
-        raise MessageError(Reason.SENDER.value, f"not a vehicle key: {key!r}")
-    try:
-        vid = int(parts[3])
-    except ValueError:
-        raise MessageError(Reason.SENDER.value, f"bad vehicle id in key {key!r}") from None
+    if len(parts) < 3 or parts[0] != "cpf" or not _FLEET_RE.match(parts[1]):
+        raise MessageError(Reason.KEY.value, f"not a cpf key: {key[:120]!r}")
+    rest = parts[2:]
+    if rest[0] == "vehicle":
+        if len(rest) == 3 and _ID_RE.match(rest[1]) and rest[2] in _VEHICLE_LEAVES:
+            return KeyInfo(_VEHICLE_LEAVES[rest[2]], vehicle=int(rest[1]))
+    elif rest[0] == "alive":
+        if len(rest) == 3 and _ID_RE.match(rest[2]):
+            try:
+                role = Role(rest[1])
+            except ValueError:
+                pass
+            else:
+                return KeyInfo(KeyKind.ALIVE, role=role, ident=int(rest[2]))
+    else:
+        kind = _FLEET_KEYS.get("/".join(rest))
+        if kind is not None:
+            return KeyInfo(kind)
+    raise MessageError(Reason.KEY.value, f"unknown key {key[:120]!r}")
+
+
+def _vid(vid: int) -> int:
+    if isinstance(vid, bool) or not isinstance(vid, int) or not 0 <= vid < 10**9:
+        raise MessageError(Reason.KEY.value, f"id {vid!r} must be an integer in [0, 1e9)")
     return vid
 
 
-# --------------------------------------------------------------------------- helpers
-def dumps(obj: Mapping[str, Any]) -> bytes:
-    """Compact JSON; refuses NaN/inf so nothing non-finite goes on the wire."""
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+# =========================================================================== strict parser
+@dataclass(frozen=True)
+class Limits:
+    """Largest accepted payload of each message kind, bytes.
+
+    A chi message is about 100 bytes and a telemetry sample about 1 KiB plus 30
+    bytes per neighbour; the bounds leave a wide margin for fleets of 1,000
+    vehicles on a complete graph while keeping one message's cost bounded.
+    """
+
+    chi: int = 1024
+    state: int = 64 * 1024
+    inbox: int = 4096
+    grant: int = 4 * 1024 * 1024
+    ack: int = 256 * 1024
+    event: int = 4096
+    status: int = 4 * 1024 * 1024
+    control: int = 64 * 1024
+    topology: int = 1024 * 1024
+    reject: int = 8192
 
 
-def loads(payload: bytes | str) -> dict[str, Any]:
+LIMITS = Limits()
+
+
+def _reject_constant(name: str) -> float:
+    raise MessageError(Reason.NONFINITE.value, f"{name} is not a finite number")
+
+
+def _finite_float(text: str) -> float:
+    x = float(text)
+    if not math.isfinite(x):
+        raise MessageError(Reason.NONFINITE.value, f"{text[:40]} overflows a float")
+    return x
+
+
+def _bounded_int(text: str) -> int:
+    digits = len(text) - (text[0] == "-")
+    if digits > MAX_INT_DIGITS:
+        raise MessageError(Reason.RANGE.value, f"integer of {digits} digits")
+    return int(text)
+
+
+def _depth_ok(obj: Any, limit: int) -> bool:
+    if isinstance(obj, dict):
+        return limit > 0 and all(_depth_ok(v, limit - 1) for v in obj.values())
+    if isinstance(obj, list):
+        return limit > 0 and all(_depth_ok(v, limit - 1) for v in obj)
+    return True
+
+
+def parse(raw: bytes | bytearray | memoryview | str, *, max_bytes: int) -> dict[str, Any]:
+    """The one strict decoder of the protocol: bytes -> a JSON object of schema 1.
+
+    Raises:
+        MessageError: reason ``size`` (over ``max_bytes``), ``json`` (not UTF-8 JSON),
+            ``nonfinite``, ``range`` (integer of more than 19 digits), ``depth``
+            (nested deeper than MAX_DEPTH), ``type`` (not an object), ``schema``
+            (``v`` is not the integer 1).  Never anything else.
+    """
+    if isinstance(raw, str):
+        raw = raw.encode("utf-8", errors="surrogatepass")
+    if len(raw) > max_bytes:
+        raise MessageError(Reason.SIZE.value, f"{len(raw)} bytes, more than {max_bytes}")
     try:
-        obj = json.loads(payload)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise MessageError(Reason.JSON.value, str(exc)) from None
+        obj = json.loads(
+            bytes(raw),
+            parse_constant=_reject_constant,
+            parse_float=_finite_float,
+            parse_int=_bounded_int,
+        )
+    except MessageError:
+        raise
+    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
+        raise MessageError(Reason.JSON.value, f"not JSON: {str(exc)[:120]}") from None
     if not isinstance(obj, dict):
-        raise MessageError(Reason.TYPE.value, "message is not a JSON object")
-    if obj.get("v") != SCHEMA_VERSION:
-        raise MessageError(Reason.SCHEMA.value, f"schema version {obj.get('v')!r} != 1")
+        raise MessageError(Reason.TYPE.value, f"message is a JSON {type(obj).__name__}, "
+                                              "not an object")
+    if not _depth_ok(obj, MAX_DEPTH):
+        raise MessageError(Reason.DEPTH.value, f"nested deeper than {MAX_DEPTH}")
+    v = obj.get("v")
+    if isinstance(v, bool) or not isinstance(v, int) or v != SCHEMA_VERSION:
+        raise MessageError(Reason.SCHEMA.value,
+                           f"schema version {str(v)[:20]!r} != {SCHEMA_VERSION}")
     return obj
 
 
+def dumps(obj: Mapping[str, Any]) -> bytes:
+    """Compact JSON; refuses NaN/inf so nothing non-finite goes on the wire."""
+    try:
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError as exc:
+        raise MessageError(Reason.NONFINITE.value, f"cannot encode: {exc}") from None
+
+
+# =========================================================================== field readers
 def _get(obj: Mapping[str, Any], name: str) -> Any:
     if name not in obj:
         raise MessageError(Reason.MISSING.value, f"field {name!r} missing")
@@ -140,24 +384,83 @@ def _int(obj: Mapping[str, Any], name: str, minimum: int = 0) -> int:
     if isinstance(val, bool) or not isinstance(val, int):
         raise MessageError(Reason.TYPE.value, f"field {name!r} is not an integer")
     if val < minimum:
-        raise MessageError(Reason.TYPE.value, f"field {name!r} is below {minimum}")
+        raise MessageError(Reason.RANGE.value, f"field {name!r} is below {minimum}")
     return val
 
 
-def _vec3(obj: Mapping[str, Any], name: str) -> tuple[float, float, float] | None:
+def _opt_int(obj: Mapping[str, Any], name: str, minimum: int = 0) -> int | None:
+    if obj.get(name) is None:
+        return None
+    return _int(obj, name, minimum)
+
+
+def _bool(obj: Mapping[str, Any], name: str) -> bool:
+    val = _get(obj, name)
+    if not isinstance(val, bool):
+        raise MessageError(Reason.TYPE.value, f"field {name!r} is not a boolean")
+    return val
+
+
+def _str(obj: Mapping[str, Any], name: str, max_len: int = 1024) -> str:
+    val = _get(obj, name)
+    if not isinstance(val, str) or len(val) > max_len:
+        raise MessageError(Reason.TYPE.value, f"field {name!r} is not a string of at most "
+                                              f"{max_len} characters")
+    return val
+
+
+def _opt_str(obj: Mapping[str, Any], name: str, max_len: int = 1024) -> str | None:
+    if obj.get(name) is None:
+        return None
+    return _str(obj, name, max_len)
+
+
+def _list(obj: Mapping[str, Any], name: str) -> list[Any]:
+    val = _get(obj, name)
+    if not isinstance(val, list):
+        raise MessageError(Reason.TYPE.value, f"field {name!r} is not a list")
+    return val
+
+
+def _objects(obj: Mapping[str, Any], name: str) -> list[Mapping[str, Any]]:
+    items = _list(obj, name)
+    if not all(isinstance(x, dict) for x in items):
+        raise MessageError(Reason.TYPE.value, f"an item of {name!r} is not an object")
+    return items
+
+
+def _kind(obj: Mapping[str, Any], want: str) -> None:
+    if obj.get("kind") != want:
+        raise MessageError(Reason.TYPE.value,
+                           f"expected a {want!r} message, got kind {str(obj.get('kind'))[:40]!r}")
+
+
+def _vec(obj: Mapping[str, Any], name: str, n: int) -> tuple[float, ...] | None:
     val = obj.get(name)
     if val is None:
         return None
-    if not isinstance(val, list) or len(val) != 3:
-        raise MessageError(Reason.TYPE.value, f"field {name!r} is not a list of 3 numbers")
-    out = []
-    for k, x in enumerate(val):
-        if isinstance(x, bool) or not isinstance(x, int | float):
-            raise MessageError(Reason.TYPE.value, f"field {name}[{k}] is not a number")
-        if not math.isfinite(x):
-            raise MessageError(Reason.NONFINITE.value, f"field {name}[{k}] is not finite")
-        out.append(float(x))
-    return (out[0], out[1], out[2])
+    if not isinstance(val, list) or len(val) != n:
+        raise MessageError(Reason.TYPE.value, f"field {name!r} is not a list of {n} numbers")
+    return tuple(_num({"x": x}, "x") for x in val)
+
+
+def _vec3(obj: Mapping[str, Any], name: str) -> tuple[float, float, float] | None:
+    v = _vec(obj, name, 3)
+    return None if v is None else (v[0], v[1], v[2])
+
+
+def _vec2(obj: Mapping[str, Any], name: str) -> tuple[float, float] | None:
+    v = _vec(obj, name, 2)
+    return None if v is None else (v[0], v[1])
+
+
+def _int_counts(obj: Mapping[str, Any], name: str) -> dict[str, int]:
+    val = obj.get(name, {})
+    if not isinstance(val, dict) or not all(
+        isinstance(v, int) and not isinstance(v, bool) for v in val.values()
+    ):
+        raise MessageError(Reason.TYPE.value, f"field {name!r} is not an object of counts")
+    return dict(val)
 
 
 def _check_sender(vid: int, key_id: int | None) -> None:
@@ -165,31 +468,68 @@ def _check_sender(vid: int, key_id: int | None) -> None:
         raise MessageError(Reason.SENDER.value, f"id {vid} does not match the key's id {key_id}")
 
 
-# --------------------------------------------------------------------------- chi
-def transmission_to_wire(tx: Transmission) -> dict[str, Any]:
+T = TypeVar("T")
+
+
+def _decode(raw: bytes | bytearray | memoryview | str, max_bytes: int,
+            build: Callable[[dict[str, Any]], T]) -> T:
+    return build(parse(raw, max_bytes=max_bytes))
+
+
+# =========================================================================== chi
+@dataclass(frozen=True)
+class ChiMessage:
+    """One transmission of chi_i on ``vehicle/{i}/chi``.
+
+    Attributes:
+        tx: the transmission (sender id, seq, send time t s, chi).
+        wall_ns: realtime only: the sender's wall clock at the put, ns since the epoch.
+    """
+
+    tx: Transmission
+    wall_ns: int | None = None
+
+
+def _chi_obj(tx: Transmission) -> dict[str, Any]:
     return {"v": SCHEMA_VERSION, "id": tx.src, "seq": tx.seq, "t": tx.t, "chi": tx.chi}
 
 
-def transmission_from_wire(obj: Mapping[str, Any], key_id: int | None = None) -> Transmission:
+def _chi_from(obj: Mapping[str, Any], key_id: int | None) -> Transmission:
     vid = _int(obj, "id", 1)
     _check_sender(vid, key_id)
     return Transmission(src=vid, seq=_int(obj, "seq"), t=_num(obj, "t"), chi=_num(obj, "chi"))
 
 
-# --------------------------------------------------------------------------- state
-def telemetry_to_wire(tm: Telemetry) -> dict[str, Any]:
-    def v3(x: tuple[float, float, float] | None) -> list[float] | None:
-        return None if x is None else [x[0], x[1], x[2]]
+def encode_chi(msg: ChiMessage) -> bytes:
+    obj = _chi_obj(msg.tx)
+    if msg.wall_ns is not None:
+        obj["wall_ns"] = msg.wall_ns
+    return dumps(obj)
 
-    return {
+
+def decode_chi(raw: bytes | str, key_id: int | None = None) -> ChiMessage:
+    """A chi message; ``key_id``: the id of the key it arrived on (must equal ``id``)."""
+    def build(obj: dict[str, Any]) -> ChiMessage:
+        return ChiMessage(_chi_from(obj, key_id), _opt_int(obj, "wall_ns"))
+
+    return _decode(raw, LIMITS.chi, build)
+
+
+# =========================================================================== telemetry
+def _v3(x: tuple[float, float, float] | None) -> list[float] | None:
+    return None if x is None else [x[0], x[1], x[2]]
+
+
+def encode_telemetry(tm: Telemetry) -> bytes:
+    return dumps({
         "v": SCHEMA_VERSION,
         "id": tm.vehicle_id,
         "seq": tm.seq,
         "t": tm.t,
         "update": tm.update,
-        "eta": v3(tm.eta),
-        "nu": v3(tm.nu),
-        "tau": v3(tm.tau),
+        "eta": _v3(tm.eta),
+        "nu": _v3(tm.nu),
+        "tau": _v3(tm.tau),
         "gamma": tm.gamma,
         "xi": tm.xi,
         "chi": tm.chi,
@@ -198,55 +538,212 @@ def telemetry_to_wire(tm: Telemetry) -> dict[str, Any]:
         "pf_error": tm.pf_error,
         "zeta": tm.zeta,
         "v_d": tm.v_d,
-        "z1": v3(tm.z1),
-        "z2": v3(tm.z2),
+        "z1": _v3(tm.z1),
+        "z2": _v3(tm.z2),
         "V": tm.V,
         "chi_hat": {str(j): val for j, val in tm.chi_hat},
         "topology_version": tm.topology_version,
-    }
+    })
 
 
-def telemetry_from_wire(obj: Mapping[str, Any], key_id: int | None = None) -> Telemetry:
-    vid = _int(obj, "id", 1)
-    _check_sender(vid, key_id)
-    upd = _get(obj, "update")
-    if not isinstance(upd, bool):
-        raise MessageError(Reason.TYPE.value, "field 'update' is not a boolean")
-    hats_raw = _get(obj, "chi_hat")
-    if not isinstance(hats_raw, dict):
-        raise MessageError(Reason.TYPE.value, "field 'chi_hat' is not an object")
-    hats = []
-    for k in hats_raw:
-        try:
-            j = int(k)
-        except ValueError:
-            raise MessageError(Reason.TYPE.value, f"chi_hat key {k!r} is not an id") from None
-        hats.append((j, _num(hats_raw, k)))
-    return Telemetry(
-        vehicle_id=vid,
-        seq=_int(obj, "seq"),
-        t=_num(obj, "t"),
-        update=upd,
-        xi=_num(obj, "xi"),
-        chi=_num(obj, "chi"),
-        phi=_num(obj, "phi"),
-        phi_dot=_num(obj, "phi_dot"),
-        chi_hat=tuple(sorted(hats)),
-        topology_version=_int(obj, "topology_version"),
-        eta=_vec3(obj, "eta"),
-        nu=_vec3(obj, "nu"),
-        tau=_vec3(obj, "tau"),
-        gamma=_opt_num(obj, "gamma"),
-        pf_error=_opt_num(obj, "pf_error"),
-        zeta=_opt_num(obj, "zeta"),
-        v_d=_opt_num(obj, "v_d"),
-        z1=_vec3(obj, "z1"),
-        z2=_vec3(obj, "z2"),
-        V=_opt_num(obj, "V"),
-    )
+def decode_telemetry(raw: bytes | str, key_id: int | None = None) -> Telemetry:
+    """A telemetry sample; ``key_id``: the id of the key it arrived on."""
+    def build(obj: dict[str, Any]) -> Telemetry:
+        vid = _int(obj, "id", 1)
+        _check_sender(vid, key_id)
+        hats_raw = _get(obj, "chi_hat")
+        if not isinstance(hats_raw, dict):
+            raise MessageError(Reason.TYPE.value, "field 'chi_hat' is not an object")
+        hats = []
+        for k in hats_raw:
+            if not _ID_RE.match(k):
+                raise MessageError(Reason.TYPE.value, f"chi_hat key {k[:20]!r} is not an id")
+            hats.append((int(k), _num(hats_raw, k)))
+        return Telemetry(
+            vehicle_id=vid,
+            seq=_int(obj, "seq"),
+            t=_num(obj, "t"),
+            update=_bool(obj, "update"),
+            xi=_num(obj, "xi"),
+            chi=_num(obj, "chi"),
+            phi=_num(obj, "phi"),
+            phi_dot=_num(obj, "phi_dot"),
+            chi_hat=tuple(sorted(hats)),
+            topology_version=_int(obj, "topology_version"),
+            eta=_vec3(obj, "eta"),
+            nu=_vec3(obj, "nu"),
+            tau=_vec3(obj, "tau"),
+            gamma=_opt_num(obj, "gamma"),
+            pf_error=_opt_num(obj, "pf_error"),
+            zeta=_opt_num(obj, "zeta"),
+            v_d=_opt_num(obj, "v_d"),
+            z1=_vec3(obj, "z1"),
+            z2=_vec3(obj, "z2"),
+            V=_opt_num(obj, "V"),
+        )
+
+    return _decode(raw, LIMITS.state, build)
 
 
-# --------------------------------------------------------------------------- net/event
+# =========================================================================== inbox
+def _delivery_obj(d: Delivery) -> dict[str, Any]:
+    return {"v": SCHEMA_VERSION, "kind": "delivery", "t_deliver": d.t_deliver, "src": d.src,
+            "chi": d.chi, "t_send": d.t_send, "seq": d.seq}
+
+
+def _delivery_from(obj: Mapping[str, Any]) -> Delivery:
+    _kind(obj, "delivery")
+    return Delivery(t_deliver=_num(obj, "t_deliver"), src=_int(obj, "src", 1),
+                    chi=_num(obj, "chi"), t_send=_num(obj, "t_send"), seq=_int(obj, "seq"))
+
+
+def _switch_obj(sw: TopologySwitch) -> dict[str, Any]:
+    return {"v": SCHEMA_VERSION, "kind": "switch", "t_effective": sw.t_effective,
+            "version": sw.version, "neighbors": list(sw.neighbors), "kc": sw.kc}
+
+
+def _switch_from(obj: Mapping[str, Any]) -> TopologySwitch:
+    _kind(obj, "switch")
+    nb = _list(obj, "neighbors")
+    if not all(isinstance(j, int) and not isinstance(j, bool) and j >= 1 for j in nb):
+        raise MessageError(Reason.TYPE.value, "field 'neighbors' is not a list of ids")
+    kc = _num(obj, "kc")
+    if kc < 0:
+        raise MessageError(Reason.RANGE.value, "field 'kc' is negative")
+    return TopologySwitch(t_effective=_num(obj, "t_effective"), version=_int(obj, "version", 1),
+                          neighbors=tuple(nb), kc=kc)
+
+
+@dataclass(frozen=True)
+class Start:
+    """Realtime start: simulated time t0 (s) corresponds to wall time ``wall0`` (s since
+    the epoch); the fleet runs at ``speed`` simulated seconds per wall second."""
+
+    wall0: float
+    t0: float
+    speed: float
+
+
+InboxMessage = Delivery | TopologySwitch | Start
+
+
+def encode_inbox(msg: InboxMessage) -> bytes:
+    """A realtime inbox message (delivery, topology switch or start)."""
+    if isinstance(msg, Delivery):
+        return dumps(_delivery_obj(msg))
+    if isinstance(msg, TopologySwitch):
+        return dumps(_switch_obj(msg))
+    return dumps({"v": SCHEMA_VERSION, "kind": "start", "wall0": msg.wall0, "t0": msg.t0,
+                  "speed": msg.speed})
+
+
+def decode_inbox(raw: bytes | str) -> InboxMessage:
+    def build(obj: dict[str, Any]) -> InboxMessage:
+        kind = obj.get("kind")
+        if kind == "delivery":
+            return _delivery_from(obj)
+        if kind == "switch":
+            return _switch_from(obj)
+        if kind == "start":
+            speed = _num(obj, "speed")
+            if speed <= 0:
+                raise MessageError(Reason.RANGE.value, "field 'speed' is not positive")
+            return Start(wall0=_num(obj, "wall0"), t0=_num(obj, "t0"), speed=speed)
+        raise MessageError(Reason.TYPE.value, f"unknown inbox kind {str(kind)[:40]!r}")
+
+    return _decode(raw, LIMITS.inbox, build)
+
+
+# =========================================================================== grant / ack
+@dataclass(frozen=True)
+class Grant:
+    """Lockstep grant number ``n``: advance to T (s), applying ``events`` on the way;
+    ``final`` ends the run."""
+
+    n: int
+    T: float
+    final: bool
+    deliveries: tuple[Delivery, ...] = ()
+    switches: tuple[TopologySwitch, ...] = ()
+
+
+def encode_grant(g: Grant) -> bytes:
+    return dumps({"v": SCHEMA_VERSION, "kind": "grant", "n": g.n, "T": g.T, "final": g.final,
+                  "deliveries": [_delivery_obj(d) for d in g.deliveries],
+                  "switches": [_switch_obj(s) for s in g.switches]})
+
+
+def decode_grant(raw: bytes | str) -> Grant:
+    def build(obj: dict[str, Any]) -> Grant:
+        _kind(obj, "grant")
+        return Grant(n=_int(obj, "n"), T=_num(obj, "T"), final=_bool(obj, "final"),
+                     deliveries=tuple(_delivery_from(d) for d in _objects(obj, "deliveries")),
+                     switches=tuple(_switch_from(s) for s in _objects(obj, "switches")))
+
+    return _decode(raw, LIMITS.grant, build)
+
+
+@dataclass(frozen=True)
+class Ack:
+    """A vehicle's acknowledgement of grant ``n``.
+
+    Attributes:
+        vid: the vehicle.  n: the grant.  t: its time after the grant, s.
+        p: its position (x, y) m after the grant; p_send: at its last transmission.
+        next_send: its next transmission instant, s.
+        state_seq, chi_seq: last sequence numbers it published (-1: none yet).
+        transmissions: what it transmitted during the grant, in time order.
+        non_neighbour: deliveries ignored because the sender is not a neighbour.
+        stale: deliveries ignored as stale or duplicate.
+        unapplied: deliveries refused because their instant was already past.
+    """
+
+    vid: int
+    n: int
+    t: float
+    next_send: float
+    state_seq: int
+    chi_seq: int
+    transmissions: tuple[Transmission, ...]
+    p: tuple[float, float] | None = None
+    p_send: tuple[float, float] | None = None
+    non_neighbour: int = 0
+    stale: int = 0
+    unapplied: int = 0
+
+
+def encode_ack(a: Ack) -> bytes:
+    return dumps({
+        "v": SCHEMA_VERSION, "kind": "ack", "id": a.vid, "n": a.n, "t": a.t,
+        "p": None if a.p is None else list(a.p),
+        "p_send": None if a.p_send is None else list(a.p_send),
+        "next_send": a.next_send, "state_seq": a.state_seq, "chi_seq": a.chi_seq,
+        "ignored": {"non_neighbour": a.non_neighbour, "stale": a.stale,
+                    "unapplied": a.unapplied},
+        "transmissions": [_chi_obj(tx) for tx in a.transmissions],
+    })
+
+
+def decode_ack(raw: bytes | str, vid: int, n: int) -> Ack:
+    """The ack of grant ``n`` from vehicle ``vid``; anything else is a MessageError."""
+    def build(obj: dict[str, Any]) -> Ack:
+        _kind(obj, "ack")
+        if _int(obj, "id", 1) != vid or _int(obj, "n") != n:
+            raise MessageError(Reason.SEQUENCE.value, f"not the ack of grant {n} from {vid}")
+        ignored = _int_counts(obj, "ignored")
+        return Ack(
+            vid=vid, n=n, t=_num(obj, "t"), next_send=_num(obj, "next_send"),
+            state_seq=_int(obj, "state_seq", -1), chi_seq=_int(obj, "chi_seq", -1),
+            transmissions=tuple(_chi_from(x, vid) for x in _objects(obj, "transmissions")),
+            p=_vec2(obj, "p"), p_send=_vec2(obj, "p_send"),
+            non_neighbour=ignored.get("non_neighbour", 0), stale=ignored.get("stale", 0),
+            unapplied=ignored.get("unapplied", 0),
+        )
+
+    return _decode(raw, LIMITS.ack, build)
+
+
+# =========================================================================== net/event
 @dataclass(frozen=True)
 class NetEvent:
     """One transmission along one edge j->i: delivered (with delay) or dropped (reason).
@@ -267,48 +764,39 @@ class NetEvent:
     reason: str | None = None
 
 
-def net_event_to_wire(ev: NetEvent) -> dict[str, Any]:
-    return {
-        "v": SCHEMA_VERSION,
-        "seq": ev.seq,
-        "t": ev.t_send,
-        "src": ev.src,
-        "dst": ev.dst,
-        "tx_seq": ev.tx_seq,
-        "t_send": ev.t_send,
-        "outcome": ev.outcome.value,
-        "t_deliver": ev.t_deliver,
-        "delay": ev.delay,
-        "reason": ev.reason,
-    }
+def net_event_obj(ev: NetEvent) -> dict[str, Any]:
+    """The JSON object of a net event (also what the simulator's trace holds)."""
+    return {"v": SCHEMA_VERSION, "seq": ev.seq, "t": ev.t_send, "src": ev.src, "dst": ev.dst,
+            "tx_seq": ev.tx_seq, "t_send": ev.t_send, "outcome": ev.outcome.value,
+            "t_deliver": ev.t_deliver, "delay": ev.delay, "reason": ev.reason}
 
 
-def net_event_from_wire(obj: Mapping[str, Any]) -> NetEvent:
-    out_raw = _get(obj, "outcome")
-    try:
-        outcome = Outcome(out_raw)
-    except ValueError:
-        raise MessageError(Reason.TYPE.value, f"bad outcome {out_raw!r}") from None
-    reason = obj.get("reason")
-    if reason is not None and not isinstance(reason, str):
-        raise MessageError(Reason.TYPE.value, "field 'reason' is not a string")
-    return NetEvent(
-        seq=_int(obj, "seq"),
-        src=_int(obj, "src", 1),
-        dst=_int(obj, "dst", 1),
-        tx_seq=_int(obj, "tx_seq"),
-        t_send=_num(obj, "t_send"),
-        outcome=outcome,
-        t_deliver=_opt_num(obj, "t_deliver"),
-        delay=_opt_num(obj, "delay"),
-        reason=reason,
-    )
+def encode_net_event(ev: NetEvent) -> bytes:
+    return dumps(net_event_obj(ev))
 
 
-# --------------------------------------------------------------------------- topology
+def decode_net_event(raw: bytes | str) -> NetEvent:
+    def build(obj: dict[str, Any]) -> NetEvent:
+        out_raw = _get(obj, "outcome")
+        try:
+            outcome = Outcome(out_raw)
+        except (ValueError, TypeError):
+            raise MessageError(Reason.TYPE.value, f"bad outcome {str(out_raw)[:40]!r}") from None
+        return NetEvent(seq=_int(obj, "seq"), src=_int(obj, "src", 1), dst=_int(obj, "dst", 1),
+                        tx_seq=_int(obj, "tx_seq"), t_send=_num(obj, "t_send"), outcome=outcome,
+                        t_deliver=_opt_num(obj, "t_deliver"), delay=_opt_num(obj, "delay"),
+                        reason=_opt_str(obj, "reason", 64))
+
+    return _decode(raw, LIMITS.event, build)
+
+
+# =========================================================================== topology
 @dataclass(frozen=True)
 class TopologyAnnouncement:
-    """The current topology: version, edges (j, i), gains, effective instant (s)."""
+    """The current topology: version, edges (j, i), gains, effective instant (s).
+
+    ``requested_by``: the role that asked for this version (None: the scenario).
+    """
 
     version: int
     t_effective: float
@@ -319,6 +807,7 @@ class TopologyAnnouncement:
     Kc: tuple[float, ...]
     rho: float
     gains_mode: str = "auto"
+    requested_by: str | None = None
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def neighbors(self, vid: int) -> tuple[int, ...]:
@@ -328,16 +817,13 @@ class TopologyAnnouncement:
         return self.Kc[self.ids.index(vid)]
 
     def switch_for(self, vid: int) -> TopologySwitch:
-        return TopologySwitch(
-            t_effective=self.t_effective,
-            version=self.version,
-            neighbors=self.neighbors(vid),
-            kc=self.kc_of(vid),
-        )
+        return TopologySwitch(t_effective=self.t_effective, version=self.version,
+                              neighbors=self.neighbors(vid), kc=self.kc_of(vid))
 
 
-def topology_to_wire(top: TopologyAnnouncement) -> dict[str, Any]:
-    return {
+def topology_obj(top: TopologyAnnouncement) -> dict[str, Any]:
+    """The JSON object of an announcement (also embedded in status and run metadata)."""
+    obj: dict[str, Any] = {
         "v": SCHEMA_VERSION,
         "version": top.version,
         "t": top.t_effective,
@@ -352,24 +838,26 @@ def topology_to_wire(top: TopologyAnnouncement) -> dict[str, Any]:
         "gains_mode": top.gains_mode,
         **dict(top.extra),
     }
+    if top.requested_by is not None:
+        obj["requested_by"] = top.requested_by
+    return obj
 
 
-def topology_from_wire(obj: Mapping[str, Any]) -> TopologyAnnouncement:
-    ids_raw = _get(obj, "ids")
-    edges_raw = _get(obj, "edges")
-    kc_raw = _get(obj, "Kc")
-    if not isinstance(ids_raw, list) or not all(
-        isinstance(i, int) and not isinstance(i, bool) for i in ids_raw
-    ):
+def topology_from_obj(obj: Mapping[str, Any]) -> TopologyAnnouncement:
+    """An announcement from its JSON object (validated; MessageError otherwise)."""
+    ids_raw = _list(obj, "ids")
+    edges_raw = _list(obj, "edges")
+    kc_raw = _list(obj, "Kc")
+    if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in ids_raw):
         raise MessageError(Reason.TYPE.value, "field 'ids' is not a list of integers")
-    if not isinstance(edges_raw, list) or not all(
-        isinstance(e, list) and len(e) == 2 and all(isinstance(x, int) for x in e)
+    if not all(
+        isinstance(e, list) and len(e) == 2
+        and all(isinstance(x, int) and not isinstance(x, bool) for x in e)
         for e in edges_raw
     ):
         raise MessageError(Reason.TYPE.value, "field 'edges' is not a list of [j, i] pairs")
-    if not isinstance(kc_raw, list) or len(kc_raw) != len(ids_raw):
+    if len(kc_raw) != len(ids_raw):
         raise MessageError(Reason.TYPE.value, "field 'Kc' is not a list with one gain per id")
-    kc_vals = tuple(_num({"k": x}, "k") for x in kc_raw)
     return TopologyAnnouncement(
         version=_int(obj, "version"),
         t_effective=_num(obj, "t_effective"),
@@ -377,68 +865,258 @@ def topology_from_wire(obj: Mapping[str, Any]) -> TopologyAnnouncement:
         edges=tuple((int(e[0]), int(e[1])) for e in edges_raw),
         h=_num(obj, "h"),
         kc=_opt_num(obj, "kc"),
-        Kc=kc_vals,
+        Kc=tuple(_num({"k": x}, "k") for x in kc_raw),
         rho=_num(obj, "rho"),
-        gains_mode=str(obj.get("gains_mode", "auto")),
+        gains_mode=_opt_str(obj, "gains_mode", 64) or "auto",
+        requested_by=_opt_str(obj, "requested_by", 64),
     )
 
 
-# --------------------------------------------------------------------------- inbox
-def delivery_to_wire(d: Delivery) -> dict[str, Any]:
-    return {
-        "v": SCHEMA_VERSION,
-        "kind": "delivery",
-        "t_deliver": d.t_deliver,
-        "src": d.src,
-        "chi": d.chi,
-        "t_send": d.t_send,
-        "seq": d.seq,
+def encode_topology(top: TopologyAnnouncement) -> bytes:
+    return dumps(topology_obj(top))
+
+
+def decode_topology(raw: bytes | str) -> TopologyAnnouncement:
+    return _decode(raw, LIMITS.topology, topology_from_obj)
+
+
+# =========================================================================== run status
+class RunState(enum.Enum):
+    """What a run status says."""
+
+    RUNNING = "running"
+    VEHICLE_LOST = "vehicle-lost"
+    FAULT = "fault"
+    ENDED = "ended"
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """The shim's status: published on ``net/status`` and answered on ``control/status``.
+
+    Attributes:
+        state: running, vehicle-lost (``vehicle`` left), fault, ended.
+        t: simulated time, s.  mode: lockstep/realtime.  fleet: the fleet name.
+        grants, delivered, dropped: counters; dropped_by_reason: drops per reason.
+        topology_version: the version holding at t; versions: every announcement.
+        alive: liveliness keys alive.  rejected: rejected messages per reason.
+        lost: vehicles that left before the end; remaining_globally_reachable and
+        remaining_detail: what the graph without them keeps.
+        expected: with ``ended``: last sequence number per key (the logger's goal).
+        faults: with ``fault``/``ended``: what went wrong, one line each.
+        vehicle: with ``vehicle-lost``: the vehicle that left.
+    """
+
+    state: RunState
+    t: float
+    mode: str = ""
+    fleet: str = ""
+    grants: int = 0
+    delivered: int = 0
+    dropped: int = 0
+    dropped_by_reason: Mapping[str, int] = field(default_factory=dict)
+    topology_version: int = 0
+    versions: tuple[TopologyAnnouncement, ...] = ()
+    alive: tuple[str, ...] = ()
+    rejected: Mapping[str, int] = field(default_factory=dict)
+    lost: tuple[int, ...] = ()
+    remaining_globally_reachable: bool = True
+    remaining_detail: str = ""
+    expected: Mapping[str, int] | None = None
+    faults: tuple[str, ...] = ()
+    vehicle: int | None = None
+
+
+def status_obj(st: RunStatus) -> dict[str, Any]:
+    obj: dict[str, Any] = {
+        "v": SCHEMA_VERSION, "state": st.state.value, "t": st.t, "mode": st.mode,
+        "fleet": st.fleet, "grants": st.grants, "delivered": st.delivered,
+        "dropped": st.dropped, "dropped_by_reason": dict(st.dropped_by_reason),
+        "topology_version": st.topology_version,
+        "versions": [topology_obj(v) for v in st.versions],
+        "alive": list(st.alive), "rejected": dict(st.rejected), "lost": list(st.lost),
+        "remaining_globally_reachable": st.remaining_globally_reachable,
+        "remaining_detail": st.remaining_detail, "faults": list(st.faults),
     }
+    if st.expected is not None:
+        obj["expected"] = dict(st.expected)
+    if st.vehicle is not None:
+        obj["vehicle"] = st.vehicle
+    return obj
 
 
-def delivery_from_wire(obj: Mapping[str, Any]) -> Delivery:
-    return Delivery(
-        t_deliver=_num(obj, "t_deliver"),
-        src=_int(obj, "src", 1),
-        chi=_num(obj, "chi"),
-        t_send=_num(obj, "t_send"),
-        seq=_int(obj, "seq"),
-    )
+def encode_status(st: RunStatus) -> bytes:
+    return dumps(status_obj(st))
 
 
-def switch_to_wire(sw: TopologySwitch) -> dict[str, Any]:
-    return {
-        "v": SCHEMA_VERSION,
-        "kind": "switch",
-        "t_effective": sw.t_effective,
-        "version": sw.version,
-        "neighbors": list(sw.neighbors),
-        "kc": sw.kc,
-    }
+def decode_status(raw: bytes | str) -> RunStatus:
+    def build(obj: dict[str, Any]) -> RunStatus:
+        try:
+            state = RunState(obj.get("state"))
+        except ValueError:
+            raise MessageError(Reason.TYPE.value,
+                               f"bad status state {str(obj.get('state'))[:40]!r}") from None
+        expected = None
+        if obj.get("expected") is not None:
+            expected = _int_counts(obj, "expected")
+        alive = _list(obj, "alive") if "alive" in obj else []
+        lost = _list(obj, "lost") if "lost" in obj else []
+        faults = _list(obj, "faults") if "faults" in obj else []
+        if not all(isinstance(a, str) for a in alive + faults):
+            raise MessageError(Reason.TYPE.value, "'alive'/'faults' are not lists of strings")
+        if not all(isinstance(i, int) and not isinstance(i, bool) for i in lost):
+            raise MessageError(Reason.TYPE.value, "'lost' is not a list of ids")
+        versions = _objects(obj, "versions") if "versions" in obj else []
+        rgr = obj.get("remaining_globally_reachable", True)
+        if not isinstance(rgr, bool):
+            raise MessageError(Reason.TYPE.value, "'remaining_globally_reachable' is not a bool")
+        return RunStatus(
+            state=state, t=_num(obj, "t"), mode=_opt_str(obj, "mode", 32) or "",
+            fleet=_opt_str(obj, "fleet", 128) or "", grants=_opt_int(obj, "grants") or 0,
+            delivered=_opt_int(obj, "delivered") or 0, dropped=_opt_int(obj, "dropped") or 0,
+            dropped_by_reason=_int_counts(obj, "dropped_by_reason"),
+            topology_version=_opt_int(obj, "topology_version") or 0,
+            versions=tuple(topology_from_obj(v) for v in versions),
+            alive=tuple(alive), rejected=_int_counts(obj, "rejected"), lost=tuple(lost),
+            remaining_globally_reachable=rgr,
+            remaining_detail=_opt_str(obj, "remaining_detail", 4096) or "",
+            expected=expected, faults=tuple(faults), vehicle=_opt_int(obj, "vehicle"),
+        )
+
+    return _decode(raw, LIMITS.status, build)
 
 
-def switch_from_wire(obj: Mapping[str, Any]) -> TopologySwitch:
-    nb = _get(obj, "neighbors")
-    if not isinstance(nb, list) or not all(
-        isinstance(j, int) and not isinstance(j, bool) and j >= 1 for j in nb
-    ):
-        raise MessageError(Reason.TYPE.value, "field 'neighbors' is not a list of ids")
-    kc = _num(obj, "kc")
-    if kc < 0:
-        raise MessageError(Reason.TYPE.value, "field 'kc' is negative")
-    return TopologySwitch(
-        t_effective=_num(obj, "t_effective"),
-        version=_int(obj, "version", 1),
-        neighbors=tuple(nb),
-        kc=kc,
-    )
+# =========================================================================== rejects
+@dataclass(frozen=True)
+class RejectRecord:
+    """A message a receiver refused (``net/reject`` by the shim, ``logger/reject``).
+
+    Attributes:
+        t: simulated time of the refusal, s.  key: where the message arrived.
+        reason: the :class:`Reason` value.  detail: one line.  size: payload bytes.
+        count: refusals of this (sender key, reason) summarised by this record (the
+        shim records at most one per second per sender and reason).
+        payload: the start of the payload (logger only).
+    """
+
+    t: float
+    key: str
+    reason: str
+    detail: str
+    size: int = 0
+    count: int = 1
+    payload: str | None = None
 
 
-# --------------------------------------------------------------------------- sequences
+def encode_reject(r: RejectRecord) -> bytes:
+    obj: dict[str, Any] = {"v": SCHEMA_VERSION, "t": r.t, "key": r.key[:256],
+                           "reason": r.reason, "detail": r.detail[:512], "size": r.size,
+                           "count": r.count}
+    if r.payload is not None:
+        obj["payload"] = r.payload
+    return dumps(obj)
+
+
+def decode_reject(raw: bytes | str) -> RejectRecord:
+    def build(obj: dict[str, Any]) -> RejectRecord:
+        return RejectRecord(t=_num(obj, "t"), key=_str(obj, "key", 256),
+                            reason=_str(obj, "reason", 64), detail=_str(obj, "detail", 1024),
+                            size=_opt_int(obj, "size") or 0, count=_opt_int(obj, "count") or 1,
+                            payload=_opt_str(obj, "payload", 4096))
+
+    return _decode(raw, LIMITS.reject, build)
+
+
+# =========================================================================== control
+@dataclass(frozen=True)
+class TopologyRequest:
+    """``cpf topology set``: exactly one of ``edges`` ("j->i,...") or ``family``
+    (with optional ``leader``, ``p``, ``seed``)."""
+
+    edges: str | None = None
+    family: str | None = None
+    leader: int | None = None
+    p: float | None = None
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        if (self.edges is None) == (self.family is None):
+            raise MessageError(Reason.TYPE.value, "give exactly one of 'edges' or 'family'")
+
+    def as_spec(self) -> dict[str, Any]:
+        """The request as a mapping with only the fields that were given."""
+        return {k: v for k, v in (("edges", self.edges), ("family", self.family),
+                                  ("leader", self.leader), ("p", self.p),
+                                  ("seed", self.seed)) if v is not None}
+
+
+def encode_topology_request(r: TopologyRequest) -> bytes:
+    return dumps({"v": SCHEMA_VERSION, "kind": "topology-request", **r.as_spec()})
+
+
+def decode_topology_request(raw: bytes | str) -> TopologyRequest:
+    def build(obj: dict[str, Any]) -> TopologyRequest:
+        _kind(obj, "topology-request")
+        p = _opt_num(obj, "p")
+        if p is not None and not 0.0 <= p <= 1.0:
+            raise MessageError(Reason.RANGE.value, "field 'p' is not a probability")
+        return TopologyRequest(edges=_opt_str(obj, "edges", 16384),
+                               family=_opt_str(obj, "family", 64),
+                               leader=_opt_int(obj, "leader"), p=p, seed=_opt_int(obj, "seed"))
+
+    return _decode(raw, LIMITS.control, build)
+
+
+@dataclass(frozen=True)
+class TopologyReply:
+    """The shim's answer to a topology request: accepted (the version, its edges, the
+    update instant from which it holds, rho, the gains) or rejected (the reason)."""
+
+    accepted: bool
+    reason: str = ""
+    version: int | None = None
+    t_effective: float | None = None
+    rho: float | None = None
+    Kc: tuple[float, ...] = ()
+    edges: str = ""
+
+
+def encode_topology_reply(r: TopologyReply) -> bytes:
+    return dumps({"v": SCHEMA_VERSION, "kind": "topology-reply", "accepted": r.accepted,
+                  "reason": r.reason, "version": r.version, "t_effective": r.t_effective,
+                  "rho": r.rho, "Kc": list(r.Kc), "edges": r.edges})
+
+
+def decode_topology_reply(raw: bytes | str) -> TopologyReply:
+    def build(obj: dict[str, Any]) -> TopologyReply:
+        _kind(obj, "topology-reply")
+        kc = _list(obj, "Kc") if "Kc" in obj else []
+        return TopologyReply(accepted=_bool(obj, "accepted"),
+                             reason=_opt_str(obj, "reason", 4096) or "",
+                             version=_opt_int(obj, "version"),
+                             t_effective=_opt_num(obj, "t_effective"), rho=_opt_num(obj, "rho"),
+                             Kc=tuple(_num({"k": x}, "k") for x in kc),
+                             edges=_opt_str(obj, "edges", 65536) or "")
+
+    return _decode(raw, LIMITS.control, build)
+
+
+STATUS_REQUEST = dumps({"v": SCHEMA_VERSION, "kind": "status-request"})
+"""The payload of a ``control/status`` query (the answer is a :class:`RunStatus`)."""
+
+
+# =========================================================================== sequences
 class SequenceTracker:
-    """Per-sender check that sequence numbers increase; counts gaps and rejects."""
+    """Per-sender check that sequence numbers increase; counts gaps and rejects.
 
-    def __init__(self) -> None:
+    Args:
+        window: largest accepted jump above the previous number (None: any); a
+            number further ahead is refused (reason ``sequence``) and NOT adopted, so
+            one forged ``seq = 10**18`` cannot make every later real message stale.
+    """
+
+    def __init__(self, window: int | None = None) -> None:
+        self.window = window
         self.last: dict[str, int] = {}
         self.gaps: dict[str, int] = {}
         self.missing: dict[str, int] = {}
@@ -453,6 +1131,11 @@ class SequenceTracker:
             raise MessageError(
                 Reason.SEQUENCE.value, f"{sender}: sequence {seq} not above previous {prev}"
             )
+        base = -1 if prev is None else prev
+        if self.window is not None and seq > base + self.window:
+            self.rejected[sender] = self.rejected.get(sender, 0) + 1
+            raise MessageError(Reason.SEQUENCE.value,
+                               f"{sender}: sequence {seq} more than {self.window} above {base}")
         if prev is not None and seq > prev + 1:
             self.gaps[sender] = self.gaps.get(sender, 0) + 1
             self.missing[sender] = self.missing.get(sender, 0) + (seq - prev - 1)
@@ -470,3 +1153,4 @@ class SequenceTracker:
             }
             for s in sorted(self.last)
         }
+

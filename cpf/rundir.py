@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from cpf.errors import CpfError
+from cpf.messages import Role, user_name
 
 RUN_FILE = "run.json"
 PROCESSES_FILE = "processes.json"
@@ -36,18 +37,6 @@ class RunDirError(CpfError):
 class Mode(enum.Enum):
     LOCKSTEP = "lockstep"
     REALTIME = "realtime"
-
-
-class Role(enum.Enum):
-    SHIM = "shim"
-    LOGGER = "logger"
-    VEHICLE = "vehicle"
-    OPERATOR = "operator"
-
-
-def user_name(role: Role, ident: int = 0) -> str:
-    """Zenoh user name of a process: ``vehicle-<i>``, ``logger``, ``operator``, ``shim``."""
-    return f"vehicle-{ident}" if role is Role.VEHICLE else role.value
 
 
 _FLEET_RE = re.compile(r"^[a-z0-9_-]+$")

@@ -8,24 +8,35 @@ vehicle until its next grant, and in lockstep mode computes the grants: "advance
 T" with T the earliest pending transmission instant of any vehicle (or the end of
 the run), so a run costs O(duration / h) rounds.
 
-:func:`run_lockstep` drives :class:`cpf.agent.AgentCore` objects in one process with
-it (``cpf simulate``); ``cpf.network.shim`` drives agent processes over Zenoh with the
-very same core, in the same order (by vehicle id, then time), so both produce the
-same trace.
+:func:`drive_lockstep` is the lockstep sequence, written once, over a small
+:class:`LockstepTransport` interface: :func:`run_lockstep` (``cpf simulate``) runs it
+over :class:`InProcessTransport` (agents in this process) and ``cpf.network.shim``
+over Zenoh (agent processes), so both produce the same trace.  In realtime the
+core keeps the deliveries in a timer heap (:meth:`NetworkCore.due`).
 """
 
 from __future__ import annotations
 
 import enum
+import heapq
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from cpf.agent import TIME_TOL, AgentCore, Delivery, Telemetry, TopologySwitch, Transmission
+from cpf.agent import (
+    TIME_TOL,
+    AgentCore,
+    Delivery,
+    Telemetry,
+    TopologySwitch,
+    Transmission,
+    is_update_instant,
+    next_update_instant,
+)
 from cpf.errors import CpfError
 from cpf.links import LinkContext, LinkDecision
-from cpf.messages import NetEvent, Outcome, TopologyAnnouncement
+from cpf.messages import Ack, Grant, NetEvent, Outcome, TopologyAnnouncement
 
 Position = tuple[float, float] | None
 
@@ -42,15 +53,6 @@ class LinkModel(Protocol):
     def decide(
         self, src: int, dst: int, tx: Transmission, ctx: LinkContext | None = None
     ) -> Sequence[LinkDecision]: ...
-
-
-class IdealLink:
-    """The paper's network: instantaneous and lossless (delay 0)."""
-
-    def decide(
-        self, src: int, dst: int, tx: Transmission, ctx: LinkContext | None = None
-    ) -> Sequence[LinkDecision]:
-        return (LinkDecision(delivered=True, delay=0.0, chi=tx.chi),)
 
 
 class TopologyRejected(CpfError):
@@ -76,9 +78,24 @@ class Record:
 Sink = Callable[[Record], None]
 
 
-@dataclass
+@dataclass(frozen=True)
+class CoreSnapshot:
+    """An immutable view of a :class:`NetworkCore` (taken by the thread that owns it)."""
+
+    frontier: float
+    delivered: int
+    dropped: int
+    dropped_by_reason: Mapping[str, int]
+    events: int
+    versions: tuple[TopologyAnnouncement, ...]
+    pending_timers: int
+
+
 class NetworkCore:
     """The shim's logic, pure: topology versions, routing, per-vehicle queues, grants.
+
+    Its state is private; one thread owns it (the simulator's, or the shim's main
+    loop) and others see it through :meth:`snapshot`.
 
     Args:
         ids: vehicle ids.
@@ -89,47 +106,76 @@ class NetworkCore:
         first_sends: each vehicle's first transmission instant, s.
     """
 
-    ids: tuple[int, ...]
-    t0: float
-    t_end: float
-    h: float
-    topology: TopologyAnnouncement
-    link: LinkModel
-    first_sends: Mapping[int, float]
-    versions: list[TopologyAnnouncement] = field(default_factory=list)
-    next_send: dict[int, float] = field(default_factory=dict)
-    pending: dict[int, list[Delivery | TopologySwitch]] = field(default_factory=dict)
-    positions: dict[int, Position] = field(default_factory=dict)
-    frontier: float = -math.inf
-    event_seq: int = 0
-    delivered: int = 0
-    dropped: int = 0
-    dropped_by_reason: dict[str, int] = field(default_factory=dict)
+    def __init__(self, *, ids: tuple[int, ...], t0: float, t_end: float, h: float,
+                 topology: TopologyAnnouncement, link: LinkModel,
+                 first_sends: Mapping[int, float]) -> None:
+        self.ids = tuple(ids)
+        self.t0 = t0
+        self.t_end = t_end
+        self.h = h
+        self._link = link
+        self._versions: list[TopologyAnnouncement] = [topology]
+        self._next_send = {i: float(first_sends[i]) for i in self.ids}
+        self._pending: dict[int, list[Delivery | TopologySwitch]] = {i: [] for i in self.ids}
+        self._positions: dict[int, Position] = {i: None for i in self.ids}
+        self._frontier = t0
+        self._event_seq = 0
+        self._delivered = 0
+        self._dropped = 0
+        self._dropped_by_reason: dict[str, int] = {}
+        # realtime: deliveries waiting for their delivery instant (t_deliver, order, dst)
+        self._timers: list[tuple[float, int, int, Delivery]] = []
+        self._order = 0
 
-    def __post_init__(self) -> None:
-        self.versions = [self.topology]
-        self.next_send = {i: float(self.first_sends[i]) for i in self.ids}
-        self.pending = {i: [] for i in self.ids}
-        self.positions = {i: None for i in self.ids}
-        self.frontier = self.t0
+    # ------------------------------------------------------------------ queries
+    @property
+    def frontier(self) -> float:
+        """Time up to which every vehicle has been granted (lockstep) or now (realtime), s."""
+        return self._frontier
+
+    @property
+    def versions(self) -> tuple[TopologyAnnouncement, ...]:
+        return tuple(self._versions)
+
+    @property
+    def latest(self) -> TopologyAnnouncement:
+        return self._versions[-1]
+
+    @property
+    def last_event_seq(self) -> int:
+        """Sequence number of the last net event (-1: none yet)."""
+        return self._event_seq - 1
+
+    @property
+    def delivered(self) -> int:
+        return self._delivered
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    def position(self, vid: int) -> Position:
+        return self._positions.get(vid)
+
+    def snapshot(self) -> CoreSnapshot:
+        return CoreSnapshot(frontier=self._frontier, delivered=self._delivered,
+                            dropped=self._dropped,
+                            dropped_by_reason=dict(self._dropped_by_reason),
+                            events=self._event_seq, versions=tuple(self._versions),
+                            pending_timers=len(self._timers))
 
     # ------------------------------------------------------------------ topology
     def active_topology(self, t: float) -> TopologyAnnouncement:
         """The topology version holding at instant t (s)."""
-        cur = self.versions[0]
-        for v in self.versions:
+        cur = self._versions[0]
+        for v in self._versions:
             if v.t_effective <= t + TIME_TOL:
                 cur = v
         return cur
 
-    @property
-    def latest(self) -> TopologyAnnouncement:
-        return self.versions[-1]
-
     def next_update_instant(self, t: float) -> float:
         """The first update instant t_k = t0 + k h strictly after t (s)."""
-        k = math.floor((t - self.t0) / self.h + TIME_TOL) + 1
-        return self.t0 + max(k, 0) * self.h
+        return next_update_instant(self.t0, self.h, t, strict=True)
 
     def schedule(self, ann: TopologyAnnouncement) -> None:
         """Adopt a new topology version from ``ann.t_effective`` on.
@@ -140,46 +186,78 @@ class NetworkCore:
         """
         if ann.version != self.latest.version + 1:
             raise TopologyRejected(f"version {ann.version} does not follow {self.latest.version}")
-        if ann.t_effective <= self.frontier + TIME_TOL or ann.t_effective < self.latest.t_effective:
+        if (ann.t_effective <= self._frontier + TIME_TOL
+                or ann.t_effective < self.latest.t_effective):
             raise TopologyRejected(
                 f"effective instant {ann.t_effective:g} s is not after the current time "
-                f"{self.frontier:g} s"
+                f"{self._frontier:g} s"
             )
-        k = (ann.t_effective - self.t0) / self.h
-        if abs(k - round(k)) > 1e-9 * max(1.0, abs(k)):
+        if not is_update_instant(self.t0, self.h, ann.t_effective):
             raise TopologyRejected(f"effective instant {ann.t_effective:g} s is not an update "
                                    "instant t0 + k h")
         if tuple(ann.ids) != tuple(self.ids):
             raise TopologyRejected("the vehicle set cannot change")
-        self.versions.append(ann)
+        self._versions.append(ann)
         for i in self.ids:
-            self.pending[i].append(ann.switch_for(i))
+            self._pending[i].append(ann.switch_for(i))
 
     # ------------------------------------------------------------------ lockstep
     def next_grant(self) -> float:
         """The next grant T: the earliest pending transmission instant, capped at t_end."""
-        return min(min(self.next_send.values(), default=self.t_end), self.t_end)
+        return min(min(self._next_send.values(), default=self.t_end), self.t_end)
 
     def is_final(self, T: float) -> bool:
         return T >= self.t_end - TIME_TOL
 
     def take(self, vid: int) -> list[Delivery | TopologySwitch]:
         """Deliveries and switches to hand to ``vid`` with its next grant."""
-        out = self.pending[vid]
-        self.pending[vid] = []
+        out = self._pending[vid]
+        self._pending[vid] = []
         return out
 
     def granted(self, T: float) -> None:
         """Record that every vehicle has been granted up to T (s)."""
-        self.frontier = max(self.frontier, T)
+        self._frontier = max(self._frontier, T)
 
     def report(self, vid: int, next_send: float, position: Position) -> None:
         """A vehicle's acknowledgement: its next transmission instant and position."""
-        if not math.isfinite(next_send) or next_send < self.frontier - TIME_TOL:
+        if not math.isfinite(next_send) or next_send < self._frontier - TIME_TOL:
             raise CpfError(f"vehicle {vid}: next send instant {next_send!r} is in the past")
-        self.next_send[vid] = next_send
+        self._next_send[vid] = next_send
         if position is not None:
-            self.positions[vid] = position
+            self._positions[vid] = position
+
+    def set_position(self, vid: int, position: Position) -> None:
+        """The latest known position (x, y) of ``vid``, m (telemetry in realtime)."""
+        if vid in self._positions and position is not None:
+            self._positions[vid] = position
+
+    # ------------------------------------------------------------------ realtime
+    def due(self, now: float) -> list[tuple[int, Delivery | TopologySwitch]]:
+        """Realtime: what is to be sent now, as (receiver, event) in order.
+
+        Topology switches go out at once (each agent applies them at their instant);
+        deliveries wait in a timer heap until their delivery instant t_deliver <= now
+        (s); the heap is ordered by (t_deliver, routing order), so equal instants leave
+        in the order they were routed.
+        """
+        out: list[tuple[int, Delivery | TopologySwitch]] = []
+        for i in self.ids:
+            for ev in self.take(i):
+                if isinstance(ev, Delivery):
+                    self._order += 1
+                    heapq.heappush(self._timers, (ev.t_deliver, self._order, i, ev))
+                else:
+                    out.append((i, ev))
+        while self._timers and self._timers[0][0] <= now + TIME_TOL:
+            _, _, dst, dl = heapq.heappop(self._timers)
+            out.append((dst, dl))
+        self._frontier = max(self._frontier, now)
+        return out
+
+    def next_due(self) -> float | None:
+        """Realtime: the earliest delivery instant still waiting (None: nothing), s."""
+        return self._timers[0][0] if self._timers else None
 
     # ------------------------------------------------------------------ routing
     def receivers(self, src: int, t: float) -> tuple[int, ...]:
@@ -193,11 +271,12 @@ class NetworkCore:
         Deliveries are also queued for their receivers (see :meth:`take`).
         """
         if src_pos is not None:
-            self.positions[tx.src] = src_pos
+            self._positions[tx.src] = src_pos
         out: list[tuple[int, Delivery | None, NetEvent]] = []
         for dst in self.receivers(tx.src, tx.t):
-            ctx = LinkContext(src_xy=self.positions.get(tx.src), dst_xy=self.positions.get(dst))
-            decisions = self.link.decide(tx.src, dst, tx, ctx)
+            ctx = LinkContext(src_xy=self._positions.get(tx.src),
+                              dst_xy=self._positions.get(dst))
+            decisions = self._link.decide(tx.src, dst, tx, ctx)
             if not decisions:
                 raise CpfError(f"link model returned no decision for {tx.src}->{dst}")
             for dec in decisions:
@@ -207,12 +286,12 @@ class NetworkCore:
     def _one(
         self, tx: Transmission, dst: int, dec: LinkDecision
     ) -> tuple[int, Delivery | None, NetEvent]:
-        seq = self.event_seq
-        self.event_seq += 1
+        seq = self._event_seq
+        self._event_seq += 1
         if not dec.delivered:
             reason = dec.reason or "loss"
-            self.dropped += 1
-            self.dropped_by_reason[reason] = self.dropped_by_reason.get(reason, 0) + 1
+            self._dropped += 1
+            self._dropped_by_reason[reason] = self._dropped_by_reason.get(reason, 0) + 1
             ev = NetEvent(seq=seq, src=tx.src, dst=dst, tx_seq=tx.seq, t_send=tx.t,
                           outcome=Outcome.DROPPED, reason=reason)
             return dst, None, ev
@@ -221,11 +300,80 @@ class NetworkCore:
         t_d = tx.t + dec.delay
         chi = tx.chi if dec.chi is None else dec.chi
         dl = Delivery(t_deliver=t_d, src=tx.src, chi=chi, t_send=tx.t, seq=tx.seq)
-        self.pending[dst].append(dl)
-        self.delivered += 1
+        self._pending[dst].append(dl)
+        self._delivered += 1
         ev = NetEvent(seq=seq, src=tx.src, dst=dst, tx_seq=tx.seq, t_send=tx.t,
                       outcome=Outcome.DELIVERED, t_deliver=t_d, delay=dec.delay)
         return dst, dl, ev
+
+
+# =========================================================================== lockstep
+class LockstepTransport(Protocol):
+    """How the lockstep driver reaches the vehicles.
+
+    ``grant`` hands vehicle ``grant``'s receiver its grant (deliveries and switches
+    due, advance to T); ``collect`` returns its acknowledgement once it has
+    integrated.  The driver sends every grant of a round before collecting any ack,
+    so vehicle processes integrate in parallel.
+    """
+
+    def grant(self, vid: int, grant: Grant) -> None: ...
+
+    def collect(self, vid: int, n: int) -> Ack: ...
+
+
+def make_grant(n: int, T: float, final: bool, events: Sequence[Delivery | TopologySwitch]
+               ) -> Grant:
+    """Grant ``n``: advance to T (s) with the events due (deliveries, then switches)."""
+    return Grant(n=n, T=T, final=final,
+                 deliveries=tuple(e for e in events if isinstance(e, Delivery)),
+                 switches=tuple(e for e in events if isinstance(e, TopologySwitch)))
+
+
+def apply_grant(agent: AgentCore, grant: Grant) -> list[Telemetry | Transmission]:
+    """What a vehicle does with a grant: queue its events (all or nothing), integrate to
+    T; returns the outputs in time order (the vehicle process and the simulator both
+    call this)."""
+    agent.queue_all([*grant.deliveries, *grant.switches])
+    return agent.advance(grant.T)
+
+
+def ack_of(agent: AgentCore, n: int, txs: Sequence[Transmission]) -> Ack:
+    """The acknowledgement of grant ``n`` by ``agent`` after it applied it."""
+    return Ack(vid=agent.vehicle_id, n=n, t=agent.t, next_send=agent.next_send_time(),
+               state_seq=agent.last_telemetry_seq, chi_seq=agent.last_transmission_seq,
+               transmissions=tuple(txs), p=agent.position(),
+               p_send=agent.position_at_last_send(),
+               non_neighbour=agent.non_neighbour_deliveries, stale=agent.stale_deliveries,
+               unapplied=agent.causality_rejects)
+
+
+@dataclass
+class InProcessTransport:
+    """The simulator's transport: the agents live in this process; their telemetry and
+    transmissions go to ``sink`` as they are produced (agent by agent, by id)."""
+
+    agents: Mapping[int, AgentCore]
+    sink: Sink
+    _grants: dict[int, Grant] = field(default_factory=dict)
+    telemetry: int = 0
+    transmissions: int = 0
+
+    def grant(self, vid: int, grant: Grant) -> None:
+        self._grants[vid] = grant
+
+    def collect(self, vid: int, n: int) -> Ack:
+        agent = self.agents[vid]
+        txs: list[Transmission] = []
+        for out in apply_grant(agent, self._grants.pop(vid)):
+            if isinstance(out, Telemetry):
+                self.telemetry += 1
+                self.sink(Record(RecordKind.STATE, out.t, out))
+            else:
+                self.transmissions += 1
+                txs.append(out)
+                self.sink(Record(RecordKind.CHI, out.t, out))
+        return ack_of(agent, n, txs)
 
 
 @dataclass(frozen=True)
@@ -238,52 +386,66 @@ class RunStats:
     topology_versions: int
 
 
+def drive_lockstep(
+    core: NetworkCore,
+    transport: LockstepTransport,
+    sink: Sink,
+    *,
+    before_round: Callable[[float], None] | None = None,
+    after_round: Callable[[float, Mapping[int, Ack]], None] | None = None,
+) -> int:
+    """The lockstep sequence, the one copy of it (simulator and shim).
+
+    Each round: announce new topology versions to ``sink``; ``before_round(frontier)``
+    (the shim answers control requests there); T = the next grant; grant every
+    vehicle (by id) its deliveries and switches; collect every ack; the core records
+    the grant, each vehicle's next send instant and position; the transmissions of
+    the round are routed in the order vehicle id, then time, and their net events go
+    to ``sink``; ``after_round(T, acks)``.  Returns the number of rounds.
+    """
+    ids = sorted(core.ids)
+    announced = 0
+    n = 0
+    while True:
+        if before_round is not None:
+            before_round(core.frontier)
+        versions = core.versions
+        while announced < len(versions):
+            ann = versions[announced]
+            sink(Record(RecordKind.TOPOLOGY, ann.t_effective, ann))
+            announced += 1
+        T = core.next_grant()
+        final = core.is_final(T)
+        for i in ids:
+            transport.grant(i, make_grant(n, T, final, core.take(i)))
+        acks = {i: transport.collect(i, n) for i in ids}
+        core.granted(T)
+        for i in ids:
+            core.report(i, acks[i].next_send, acks[i].p)
+        for i in ids:
+            for tx in acks[i].transmissions:
+                for _dst, _dl, net_ev in core.route(tx, acks[i].p_send):
+                    sink(Record(RecordKind.NET_EVENT, net_ev.t_send, net_ev))
+        n += 1
+        if after_round is not None:
+            after_round(T, acks)
+        if final:
+            return n
+
+
 def run_lockstep(
     agents: Mapping[int, AgentCore],
     core: NetworkCore,
     sink: Sink,
     progress: Callable[[float], None] | None = None,
 ) -> RunStats:
-    """Run all agents in one process with ``core`` as the network, until core.t_end.
-
-    Order inside one grant is deterministic: agents by id, outputs in time order,
-    then routing of the transmissions in that order -- exactly what the shim does.
-    """
-    ids = sorted(agents)
-    announced = 0
-    grants = n_tx = n_tm = 0
-    while True:
-        while announced < len(core.versions):
-            ann = core.versions[announced]
-            sink(Record(RecordKind.TOPOLOGY, ann.t_effective, ann))
-            announced += 1
-        T = core.next_grant()
-        final = core.is_final(T)
-        grants += 1
-        txs: list[tuple[Transmission, Position]] = []
-        for i in ids:
-            agent = agents[i]
-            for ev in core.take(i):
-                agent.queue(ev)
-            for out in agent.advance(T):
-                if isinstance(out, Telemetry):
-                    n_tm += 1
-                    sink(Record(RecordKind.STATE, out.t, out))
-                else:
-                    n_tx += 1
-                    txs.append((out, agent.position_at_last_send()))
-                    sink(Record(RecordKind.CHI, out.t, out))
-        core.granted(T)
-        for i in ids:
-            core.report(i, agents[i].next_send_time(), agents[i].position())
-        for tx, pos in txs:
-            for _dst, _dl, net_ev in core.route(tx, pos):
-                sink(Record(RecordKind.NET_EVENT, net_ev.t_send, net_ev))
-        if progress is not None:
-            progress(T)
-        if final:
-            break
+    """Run all agents in one process with ``core`` as the network, until core.t_end
+    (the reference simulator: :func:`drive_lockstep` over :class:`InProcessTransport`)."""
+    transport = InProcessTransport(agents, sink)
+    after = None if progress is None else (lambda T, _acks: progress(T))
+    rounds = drive_lockstep(core, transport, sink, after_round=after)
     return RunStats(
-        grants=grants, transmissions=n_tx, delivered=core.delivered, dropped=core.dropped,
-        telemetry=n_tm, topology_versions=len(core.versions),
+        grants=rounds, transmissions=transport.transmissions, delivered=core.delivered,
+        dropped=core.dropped, telemetry=transport.telemetry,
+        topology_versions=len(core.versions),
     )

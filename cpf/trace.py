@@ -27,7 +27,8 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from cpf.errors import TraceError
+from cpf.errors import MessageError, TraceError
+from cpf.messages import KeyKind, parse_key
 
 LIBRARY = "cpf-fleet"
 METADATA_RUN = "cpf.run"
@@ -46,19 +47,24 @@ class Kind(enum.Enum):
     OTHER = "cpf.Message"
 
 
+_KIND_OF_KEY = {
+    KeyKind.STATE: Kind.STATE,
+    KeyKind.CHI: Kind.CHI,
+    KeyKind.INBOX: Kind.INBOX,
+    KeyKind.NET_EVENT: Kind.NET_EVENT,
+    KeyKind.TOPOLOGY: Kind.TOPOLOGY,
+    KeyKind.CONTROL_TOPOLOGY: Kind.CONTROL,
+    KeyKind.CONTROL_STATUS: Kind.CONTROL,
+    KeyKind.ALIVE: Kind.ALIVE,
+}
+
+
 def kind_of_topic(topic: str) -> Kind:
-    parts = topic.split("/")
-    if len(parts) >= 5 and parts[2] == "vehicle":
-        return {"state": Kind.STATE, "chi": Kind.CHI, "inbox": Kind.INBOX}.get(parts[4], Kind.OTHER)
-    if len(parts) >= 4 and parts[2] == "net" and parts[3] == "event":
-        return Kind.NET_EVENT
-    if len(parts) == 3 and parts[2] == "topology":
-        return Kind.TOPOLOGY
-    if len(parts) >= 3 and parts[2] == "control":
-        return Kind.CONTROL
-    if len(parts) >= 3 and parts[2] == "alive":
-        return Kind.ALIVE
-    return Kind.OTHER
+    """The schema kind of a topic (its key parsed by :func:`cpf.messages.parse_key`)."""
+    try:
+        return _KIND_OF_KEY.get(parse_key(topic).kind, Kind.OTHER)
+    except MessageError:
+        return Kind.OTHER
 
 
 _NUM = {"type": "number"}

@@ -8,670 +8,593 @@ keys), forwards each transmission of chi_j along the edges j->i of the current
 topology only, publishes one ``cpf/F/net/event`` per transmission per edge, and in
 lockstep mode is the time authority.
 
-All decisions are taken by :class:`cpf.sim.NetworkCore`, the same pure object that
-``cpf simulate`` uses; this module only moves its inputs and outputs over Zenoh.
+Decisions are taken by pure objects: :class:`cpf.sim.NetworkCore` (routing, link
+models, grants, realtime delivery timers -- the very object ``cpf simulate``
+uses), :class:`cpf.network.ingress.Ingress` (what a vehicle may say) and
+:class:`cpf.network.control.ControlPlane` (topology requests).  This module only
+moves their inputs and outputs.
 
-Lockstep: each grant is a Zenoh query to every vehicle's inbox carrying "advance to
-T", the deliveries and topology switches due to it; T is the earliest pending
-transmission instant of any vehicle, so a run costs O(duration / h) rounds.  Routing
-happens in the simulator's order (by vehicle id, then time), so the trace equals
-the simulator's.
+Concurrency: Zenoh callbacks do one thing, a non-blocking ``put_nowait`` of an
+event into one bounded :class:`Inbound` queue (an overflow is counted and fails the
+run); they never take a lock across a put and never publish.  The main thread owns
+every object above and is the only one that publishes.  The shim subscribes only to
+what it consumes (``vehicle/*/chi``, ``vehicle/*/state``, liveliness, its control
+queryables), never to its own outputs.  Status queries are answered by the main
+thread from its own state.
+
+Lockstep: :func:`cpf.sim.drive_lockstep` over :class:`ZenohTransport` -- each grant
+is a Zenoh query to a vehicle's inbox whose replies come back as events; while
+waiting for the acknowledgements the main loop keeps accounting telemetry and
+answering status queries.  A vehicle that has not acknowledged within
+:data:`ACK_DEADLINE_S` wall seconds, or whose query ends without a reply, fails the
+run with a message naming it (the watchdog): ``cpf run`` never waits forever.
 
 Realtime: transmissions are routed as they arrive; each delivery is put to the
-receiver's inbox when its sampled delay has passed (a timer heap; at once with the
-ideal link).
-
-Control plane: ``cpf/F/control/topology`` (queries from ``cpf topology set``) asks
-for a new topology; the shim validates it (known vehicles, a globally reachable
-vertex), designs its gains (SOCP (15)), answers accept (with the version and the
-update instant from which it holds) or reject (with the reason), and every agent
-switches at that instant.  ``cpf/F/control/status`` answers the shim's status.
-When a vehicle's liveliness token disappears mid-run the shim reports it on
-``cpf/F/net/status`` and says whether the remaining graph still has a globally
-reachable vertex.
+receiver's inbox when its sampled delay has passed (:meth:`NetworkCore.due`).
 """
 
 from __future__ import annotations
 
 import argparse
-import heapq
 import math
 import queue
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, Protocol
 
-from cpf.agent import TIME_TOL, Delivery, TopologySwitch, Transmission
+from cpf.agent import Delivery, Telemetry, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.fleet import Fleet, build_fleet
 from cpf.messages import (
-    SCHEMA_VERSION,
-    SequenceTracker,
-    TopologyAnnouncement,
-    delivery_to_wire,
-    dumps,
-    key_alive,
-    key_chi,
-    key_control,
-    key_inbox,
-    key_net_event,
-    key_net_reject,
-    key_net_status,
-    key_state,
-    key_topology,
-    loads,
-    net_event_to_wire,
-    switch_to_wire,
-    telemetry_from_wire,
-    topology_to_wire,
-    transmission_from_wire,
-    vehicle_id_from_key,
-)
-from cpf.rundir import (
-    DESIGN_FILE,
-    Mode,
+    LIMITS,
+    Ack,
+    Grant,
+    KeyKind,
+    Keys,
+    NetEvent,
+    RejectRecord,
     Role,
-    RunInfo,
-    load_run_fleet,
-    user_name,
-    write_run_design,
+    RunState,
+    RunStatus,
+    Start,
+    TopologyAnnouncement,
+    decode_ack,
+    encode_grant,
+    encode_inbox,
+    encode_net_event,
+    encode_reject,
+    encode_status,
+    encode_topology,
 )
+from cpf.network.control import ControlPlane, remaining_graph_report
+from cpf.network.ingress import Bounds, Ingress, RejectLog
+from cpf.rundir import DESIGN_FILE, Mode, RunInfo, load_run_fleet, write_run_design
 from cpf.scenario import load_scenario
-from cpf.sim import NetworkCore, TopologyRejected
+from cpf.sim import NetworkCore, Record, RecordKind, drive_lockstep
 
-#: Wall seconds a vehicle may take to answer one grant before the run is failed.
-GRANT_TIMEOUT_S = 30.0
+#: Wall seconds a vehicle may take to acknowledge one grant before the run fails.
+ACK_DEADLINE_S = 30.0
 #: Wall seconds to wait for every process to come alive.
 READY_TIMEOUT_S = 60.0
-#: Wall seconds to wait for the logger to leave after the end of the run.
-LOGGER_EXIT_TIMEOUT_S = 30.0
+#: Wall seconds to wait for the vehicles, then the logger, to leave after the end.
+END_TIMEOUT_S = 30.0
+#: Events the inbound queue holds before further ones are dropped (and counted).
+INBOUND_MAX = 200_000
+#: Wall seconds the main loop blocks before it checks its flags.
+POLL_S = 0.1
 
 
 class ShimError(CpfError):
-    """The run cannot continue (a vehicle stopped answering, ...)."""
+    """The run cannot continue (a vehicle stopped answering, the logger left, ...)."""
 
 
 class StopRequested(Exception):
     pass
 
 
+# =========================================================================== events
+@dataclass(frozen=True)
+class Sample:
+    """A vehicle's publication (``raw`` is empty when it was over its size limit)."""
+
+    key: str
+    raw: bytes
+    size: int
+
+
+@dataclass(frozen=True)
+class Reply:
+    """A reply to grant ``n`` of vehicle ``vid`` (``ok``: the payload of an ok reply)."""
+
+    vid: int
+    n: int
+    ok: bytes | None
+    error: str | None
+
+
+@dataclass(frozen=True)
+class ReplyDone:
+    """The query of grant ``n`` to vehicle ``vid`` has ended (all replies are in)."""
+
+    vid: int
+    n: int
+
+
+@dataclass(frozen=True)
+class Request:
+    """An operator query on ``control/topology`` or ``control/status``."""
+
+    kind: KeyKind
+    query: Any
+
+
+@dataclass(frozen=True)
+class AliveChange:
+    key: str
+    alive: bool
+
+
+Event = Sample | Reply | ReplyDone | Request | AliveChange
+
+
+class Inbound:
+    """The one queue from Zenoh callbacks to the main thread.
+
+    ``put`` never blocks: when the queue is full the event is dropped and counted
+    (:attr:`overflow`), and the run fails at its next check.
+    """
+
+    def __init__(self, maxsize: int = INBOUND_MAX) -> None:
+        self._q: queue.Queue[Event] = queue.Queue(maxsize)
+        self._lock = threading.Lock()
+        self.overflow = 0
+
+    def put(self, ev: Event) -> None:
+        try:
+            self._q.put_nowait(ev)
+        except queue.Full:
+            with self._lock:  # only the counter, never across a put
+                self.overflow += 1
+
+    def get(self, timeout: float) -> Event | None:
+        try:
+            return self._q.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return None
+
+
+class Ports(Protocol):
+    """Where the shim's outputs go (Zenoh publishers; a list in tests)."""
+
+    def put(self, key: str, data: bytes) -> None: ...
+
+    def grant(self, vid: int, n: int, data: bytes) -> None: ...
+
+
+# =========================================================================== the shim
 @dataclass
 class Liveness:
-    """Which roles/ids hold a liveliness token, fed by a liveliness subscriber."""
+    """Liveliness keys alive / ever seen / departed, owned by the main thread."""
 
-    fleet: str
     alive: set[str] = field(default_factory=set)
-    cond: threading.Condition = field(default_factory=threading.Condition)
-    departed: list[str] = field(default_factory=list)
     ever: set[str] = field(default_factory=set)
+    departed: list[str] = field(default_factory=list)
 
-    def on_sample(self, sample: Any) -> None:
-        import zenoh
-
-        key = str(sample.key_expr)
-        with self.cond:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(key)
-                self.ever.add(key)
-            else:
-                self.alive.discard(key)
-                self.departed.append(key)
-            self.cond.notify_all()
-
-    def wait(self, pred: Callable[[set[str]], bool], timeout: float,
-             stop: threading.Event) -> bool:
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            while not pred(self.alive):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                if stop.is_set():
-                    raise StopRequested()
-                self.cond.wait(min(left, 0.2))
-            return True
-
-
-@dataclass
-class Accounts:
-    """Last sequence numbers seen per key (for the end-of-run status) and rejects."""
-
-    tracker: SequenceTracker = field(default_factory=SequenceTracker)
-    last: dict[str, int] = field(default_factory=dict)
-    rejected: dict[str, int] = field(default_factory=dict)
-
-    def seen(self, key: str, seq: int) -> None:
-        self.last[key] = max(seq, self.last.get(key, -1))
+    def apply(self, ev: AliveChange) -> None:
+        if ev.alive:
+            self.alive.add(ev.key)
+            self.ever.add(ev.key)
+        else:
+            self.alive.discard(ev.key)
+            self.departed.append(ev.key)
 
 
 class Shim:
-    """Zenoh adapter around :class:`cpf.sim.NetworkCore`."""
+    """The shim's logic over injected ports, fed by an :class:`Inbound` queue.
 
-    def __init__(self, run: RunInfo, fleet: Fleet, session: Any, stop: threading.Event,
-                 log: Callable[[str], None]) -> None:
-        import zenoh
+    Args:
+        run: the run.  fleet: its fleet.  ports: the outputs.  inbound: the events.
+        stop: set by SIGTERM/SIGINT.  log: one-line reports.
+        clock: wall clock, s (time.time).
+    """
 
+    def __init__(self, run: RunInfo, fleet: Fleet, ports: Ports, inbound: Inbound,
+                 stop: threading.Event, log: Callable[[str], None],
+                 clock: Callable[[], float] = time.time) -> None:
         self.run = run
         self.fleet = fleet
-        self.session = session
+        self.ports = ports
+        self.inbound = inbound
         self.stop = stop
         self.log = log
-        self.F = run.fleet
+        self.clock = clock
+        self.keys = Keys(run.fleet)
         self.ids = fleet.graph.ids
         self.core: NetworkCore = fleet.make_core(
             link=fleet.link_model(), t_end=math.inf if run.forever else fleet.t_end
         )
-        self._announced = 0
-        self._control: queue.Queue[Any] = queue.Queue()
-        self._lost_reported: set[int] = set()
-        self.ending = False
-        # realtime: the chi fast path (Zenoh callback thread) and the main loop share the
-        # core, the timers and the accounts under this lock
-        self._lock = threading.Lock()
-        self._fast = False
-        self._timers: list[tuple[float, int, int, Delivery]] = []
-        self._order = 0
-        self._t0 = fleet.scenario.time.t0
-        self._wall0 = time.time()
-        self.accounts = Accounts()
-        kw = {
-            "congestion_control": zenoh.CongestionControl.BLOCK,
-            "reliability": zenoh.Reliability.RELIABLE,
-        }
-        self._pub_event = session.declare_publisher(key_net_event(self.F), **kw)
-        self._pub_topology = session.declare_publisher(key_topology(self.F), **kw)
-        self._pub_status = session.declare_publisher(key_net_status(self.F), **kw)
-        self._pub_reject = session.declare_publisher(key_net_reject(self.F), **kw)
-        self._inbox = {i: session.declare_publisher(key_inbox(self.F, i), **kw) for i in self.ids}
-        self.liveness = Liveness(self.F)
-        self._live_sub = session.liveliness().declare_subscriber(
-            f"cpf/{self.F}/alive/**", self.liveness.on_sample, history=True
-        )
-        # Telemetry/transmission sequence accounting (for the end-of-run status).
-        self._rx: queue.Queue[tuple[str, bytes]] = queue.Queue()
-        self._sub_vehicle = session.declare_subscriber(
-            f"cpf/{self.F}/vehicle/*/*", self._on_vehicle_sample
-        )
-        self._status_q = session.declare_queryable(
-            key_control(self.F, "status"), self._on_status_query
-        )
-        self._topology_q = session.declare_queryable(
-            key_control(self.F, "topology"), self._control.put
-        )
+        self.control = ControlPlane(fleet, self.core)
+        self.rejects = RejectLog(self._record_reject)
+        self.ingress = Ingress(self.keys, Bounds.of(fleet.configs), self.rejects)
+        self.liveness = Liveness()
         self.t = fleet.scenario.time.t0
         self.grants = 0
-        self.token = session.liveliness().declare_token(key_alive(self.F, "shim", 0))
+        self.ending = False
+        self.faults: list[str] = []
+        self._lost: set[int] = set()
+        self._pending_control: list[Request] = []
+        self._acks: dict[tuple[int, int], Reply] = {}
+        self._done: set[tuple[int, int]] = set()
+        self._ack_seqs: dict[str, int] = {}
+        self._announced = 0
+        self._t0 = fleet.scenario.time.t0
+        self._wall0 = clock()
 
-    # ------------------------------------------------------------------ callbacks
-    def _on_vehicle_sample(self, sample: Any) -> None:
-        key = str(sample.key_expr)
-        if key.endswith("/inbox"):
+    # ------------------------------------------------------------------ outputs
+    def _record_reject(self, rec: RejectRecord) -> None:
+        more = f" ({rec.count} since the last report)" if rec.count > 1 else ""
+        self.log(f"shim: rejected message on {rec.key} ({rec.reason}): {rec.detail}{more}")
+        self.ports.put(self.keys.net_reject, encode_reject(rec))
+
+    def sink(self, rec: Record) -> None:
+        """Net events and topology announcements of :func:`drive_lockstep`."""
+        if rec.kind is RecordKind.NET_EVENT:
+            assert isinstance(rec.payload, NetEvent)
+            self.ports.put(self.keys.net_event, encode_net_event(rec.payload))
+        elif rec.kind is RecordKind.TOPOLOGY:
+            assert isinstance(rec.payload, TopologyAnnouncement)
+            self._announce(rec.payload)
+
+    def _announce(self, ann: TopologyAnnouncement) -> None:
+        """Publish a version once (the lockstep driver and the control plane may both
+        offer it)."""
+        if ann.version <= self._announced:
             return
-        raw = sample.payload.to_bytes()
-        if self._fast and key.endswith("/chi"):
-            # realtime fast path: route in Zenoh's callback thread, so a zero-delay
-            # delivery leaves without a hop through the main loop
-            with self._lock:
-                for tx in self.drain_vehicle_samples((key, raw), only_this=True):
-                    self._route_and_dispatch(tx)
+        self.ports.put(self.keys.topology, encode_topology(ann))
+        edges = ",".join(f"{j}->{i}" for j, i in ann.edges)
+        by = f", asked by {ann.requested_by}" if ann.requested_by else ""
+        self.log(f"shim: topology version {ann.version} ({edges}) holds from "
+                 f"t = {ann.t_effective:g} s, rho = {ann.rho:.4f}{by}")
+        self._announced = max(self._announced, ann.version)
+
+    def announce_new(self) -> None:
+        for ann in self.core.versions:
+            if ann.version > self._announced:
+                self._announce(ann)
+
+    # ------------------------------------------------------------------ status
+    def status(self, state: RunState, **extra: Any) -> RunStatus:
+        snap = self.core.snapshot()
+        lost = tuple(sorted(self._lost))
+        ok, detail = (True, "") if not lost else remaining_graph_report(
+            self.core, set(lost), self.t)
+        return RunStatus(
+            state=state, t=self.t, mode=self.run.mode.value, fleet=self.run.fleet,
+            grants=self.grants, delivered=snap.delivered, dropped=snap.dropped,
+            dropped_by_reason=snap.dropped_by_reason,
+            topology_version=self.core.active_topology(self.t).version,
+            versions=snap.versions, alive=tuple(sorted(self.liveness.alive)),
+            rejected=dict(self.rejects.by_reason), lost=lost,
+            remaining_globally_reachable=ok, remaining_detail=detail,
+            faults=tuple(self.faults), **extra,
+        )
+
+    # ------------------------------------------------------------------ events
+    def now_sim(self) -> float:
+        return self._t0 + (self.clock() - self._wall0) * self.run.speed
+
+    def pump(self, timeout: float) -> Event | None:
+        """Handle one event (waiting at most ``timeout`` s); raise on stop or overflow."""
+        if self.stop.is_set():
+            raise StopRequested()
+        if self.inbound.overflow:
+            raise ShimError(f"{self.inbound.overflow} inbound messages dropped: the shim "
+                            "cannot keep up (a vehicle floods it, or the fleet is too fast)")
+        ev = self.inbound.get(timeout)
+        if ev is not None:
+            self.handle(ev)
+        return ev
+
+    def handle(self, ev: Event) -> None:
+        if isinstance(ev, Sample):
+            self.on_sample(ev)
+        elif isinstance(ev, Reply):
+            if ev.ok is not None or (ev.vid, ev.n) not in self._acks:
+                self._acks[(ev.vid, ev.n)] = ev
+        elif isinstance(ev, ReplyDone):
+            self._done.add((ev.vid, ev.n))
+        elif isinstance(ev, AliveChange):
+            self.liveness.apply(ev)
+            if not ev.alive:
+                self.on_departure(ev.key)
+        elif ev.kind is KeyKind.CONTROL_STATUS:
+            ev.query.reply(ev.query.key_expr, encode_status(self.status(RunState.RUNNING)))
+        else:
+            self._pending_control.append(ev)
+
+    def on_sample(self, ev: Sample) -> Transmission | None:
+        """Validate one vehicle publication; realtime routes a chi at once."""
+        # lockstep: this round's grant T (no honest message is later)
+        now = self.core.next_grant() if self.run.mode is Mode.LOCKSTEP else self.now_sim()
+        if not ev.raw and ev.size:
+            limit = LIMITS.chi if ev.key.endswith("/chi") else LIMITS.state
+            self.rejects.reject(now, ev.key, "size", f"{ev.size} bytes, more than {limit}",
+                                ev.size)
+            return None
+        out = self.ingress.accept(ev.key, ev.raw, now)
+        if isinstance(out, Telemetry):
+            if out.eta is not None:
+                self.core.set_position(out.vehicle_id, (out.eta[0], out.eta[1]))
+            return None
+        if out is not None and self.run.mode is Mode.REALTIME and not self.ending:
+            for _dst, _dl, nev in self.core.route(out, self.core.position(out.src)):
+                self.ports.put(self.keys.net_event, encode_net_event(nev))
+            self.dispatch(self.now_sim())
+        return out
+
+    def on_departure(self, key: str) -> None:
+        try:
+            info = self.keys.parse(key)
+        except MessageError:
             return
-        self._rx.put((key, raw))
+        if info.role is Role.LOGGER and not self.ending:
+            raise ShimError("the logger left before the end of the run: the trace is "
+                            "incomplete")
+        if info.role is not Role.VEHICLE or info.ident is None or self.ending:
+            return
+        vid = info.ident
+        if vid in self._lost or vid not in self.ids or self.core.is_final(self.t):
+            return
+        self._lost.add(vid)
+        st = self.status(RunState.VEHICLE_LOST, vehicle=vid)
+        self.faults.append(f"vehicle {vid} left at t = {self.t:.3f} s")
+        self.log(f"shim: vehicle {vid} left at t = {self.t:.3f} s; {st.remaining_detail}")
+        self.ports.put(self.keys.net_status, encode_status(st))
 
-    def _now_sim(self) -> float:
-        return self._t0 + (time.time() - self._wall0) * self.run.speed
+    def handle_control(self, now: float) -> None:
+        """Answer the topology requests received so far (main thread, round boundary)."""
+        pending, self._pending_control = self._pending_control, []
+        for req in pending:
+            payload = req.query.payload
+            raw = payload.to_bytes() if payload is not None else b""
+            reply, ann = self.control.topology(raw, now, role=Role.OPERATOR.value)
+            if ann is None:
+                self.log("shim: topology request rejected")
+            req.query.reply(req.query.key_expr, reply)
+        self.announce_new()
 
-    def _route_and_dispatch(self, tx: Transmission) -> None:
-        """Route one transmission and send what is due at once (lock held)."""
-        events = self.core.route(tx, self.core.positions.get(tx.src))
-        self._dispatch(self._now_sim())
-        for _dst, _dl, ev in events:
-            self._pub_event.put(dumps(net_event_to_wire(ev)))
-
-    def _dispatch(self, now_sim: float) -> None:
-        """Deliveries due by now and topology switches out; later ones to the timers
-        (lock held).  Identical deliveries are encoded once for all their receivers."""
-        cache: dict[tuple[int, int, float, float], bytes] = {}
-        for i in self.ids:
-            for ev in self.core.take(i):
-                if isinstance(ev, Delivery):
-                    self._order += 1
-                    heapq.heappush(self._timers, (ev.t_deliver, self._order, i, ev))
-                else:
-                    self._inbox[i].put(dumps(switch_to_wire(ev)))
-        while self._timers and self._timers[0][0] <= now_sim + TIME_TOL:
-            _, _, dst, dl = heapq.heappop(self._timers)
-            k = (dl.src, dl.seq, dl.t_deliver, dl.chi)
-            payload = cache.get(k)
-            if payload is None:
-                payload = cache[k] = dumps(delivery_to_wire(dl))
-            self._inbox[dst].put(payload)
-
-    def _on_status_query(self, query: Any) -> None:
-        status = self.status("running")
-        query.reply(query.key_expr, dumps(status))
-
-    def status(self, state: str) -> dict[str, Any]:
-        return {
-            "v": SCHEMA_VERSION,
-            "state": state,
-            "t": self.t,
-            "mode": self.run.mode.value,
-            "fleet": self.F,
-            "grants": self.grants,
-            "delivered": self.core.delivered,
-            "dropped": self.core.dropped,
-            "dropped_by_reason": dict(self.core.dropped_by_reason),
-            "topology_version": self.core.active_topology(self.t).version,
-            "versions": [topology_to_wire(v) for v in self.core.versions],
-            "alive": sorted(self.liveness.alive),
-            "rejected": dict(self.accounts.rejected),
-            **self.lost_report(),
-        }
-
-    def lost_report(self) -> dict[str, Any]:
-        """Vehicles that left before the end of the run, and what that leaves of the graph."""
-        with self.liveness.cond:
-            gone = set(self.liveness.ever) - set(self.liveness.alive)
-        lost = sorted(int(k.rsplit("/", 1)[1]) for k in gone if "/alive/vehicle/" in k)
-        if self.ending:
-            lost = sorted(self._lost_reported)  # vehicles leave at the end: not lost
-        if not lost:
-            return {"lost": [], "remaining_globally_reachable": True}
-        ok, detail = remaining_graph_report(self.core, set(lost), self.t)
-        return {"lost": lost, "remaining_globally_reachable": ok, "remaining_detail": detail}
-
-    # ------------------------------------------------------------------ validation
-    def reject(self, key: str, reason: str, detail: str) -> None:
-        self.accounts.rejected[reason] = self.accounts.rejected.get(reason, 0) + 1
-        self.log(f"shim: rejected message on {key} ({reason}): {detail}")
-        self._pub_reject.put(dumps({"v": SCHEMA_VERSION, "t": self.t, "key": key,
-                                    "reason": reason, "detail": detail}))
-
-    def drain_vehicle_samples(
-        self, first: tuple[str, bytes] | None = None, only_this: bool = False
-    ) -> list[Transmission]:
-        """Validate what vehicles published; return the chi transmissions in arrival order."""
-        txs: list[Transmission] = []
-        while True:
-            if first is not None:
-                key, raw = first
-                first = None
-            elif only_this:
-                return txs
-            else:
-                try:
-                    key, raw = self._rx.get_nowait()
-                except queue.Empty:
-                    return txs
-            try:
-                obj = loads(raw)
-                vid = vehicle_id_from_key(key)
-                # Validate the whole message before its sequence number is believed, so a
-                # malformed message cannot poison the sender's sequence account.
-                if key.endswith("/chi"):
-                    tx = transmission_from_wire(obj, key_id=vid)
-                    self.accounts.tracker.check(key, tx.seq)
-                    self.accounts.seen(key, tx.seq)
-                    txs.append(tx)
-                elif key.endswith("/state"):
-                    tm = telemetry_from_wire(obj, key_id=vid)
-                    self.accounts.tracker.check(key, tm.seq)
-                    self.accounts.seen(key, tm.seq)
-                    if tm.eta is not None:
-                        self.core.positions[vid] = (tm.eta[0], tm.eta[1])
-                else:
-                    raise MessageError("type", f"unexpected key {key}")
-            except MessageError as exc:
-                self.reject(key, exc.reason, exc.detail)
-
-    # ------------------------------------------------------------------ common
+    # ------------------------------------------------------------------ start
     def expected_roles(self) -> set[str]:
-        keys = {key_alive(self.F, "vehicle", i) for i in self.ids}
-        keys.add(key_alive(self.F, "logger", 0))
-        return keys
+        want = {self.keys.alive(Role.VEHICLE, i) for i in self.ids}
+        want.add(self.keys.alive(Role.LOGGER, 0))
+        return want
 
     def wait_for_fleet(self) -> None:
         want = self.expected_roles()
         self.log(f"shim: waiting for {len(want)} processes to come alive")
-        if not self.liveness.wait(lambda alive: want <= alive, READY_TIMEOUT_S, self.stop):
-            missing = sorted(want - self.liveness.alive)
-            raise ShimError(f"not alive after {READY_TIMEOUT_S:g} s: {', '.join(missing)}")
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while not want <= self.liveness.alive:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                missing = sorted(want - self.liveness.alive)
+                raise ShimError(f"not alive after {READY_TIMEOUT_S:g} s: {', '.join(missing)}")
+            self.pump(min(left, POLL_S))
+        self.liveness.departed.clear()
         self.log("shim: every process is alive")
 
-    def publish_route(self, tx: Transmission, pos: tuple[float, float] | None = None) -> None:
-        """Route one transmission; deliveries wait in the core's per-vehicle queues."""
-        for _dst, _dl, ev in self.core.route(tx, pos):
-            self._pub_event.put(dumps(net_event_to_wire(ev)))
+    # ------------------------------------------------------------------ lockstep
+    def run_lockstep(self) -> None:
+        def before(frontier: float) -> None:
+            while True:  # what is already queued (telemetry, requests)
+                if self.pump(0.0) is None:
+                    break
+            self.handle_control(frontier)
+            self.rejects.tick()
 
-    def announce(self) -> None:
-        """Publish the topology versions not yet announced."""
-        while self._announced < len(self.core.versions):
-            ann = self.core.versions[self._announced]
-            self._pub_topology.put(dumps(topology_to_wire(ann)))
-            edges = ",".join(f"{j}->{i}" for j, i in ann.edges)
-            self.log(f"shim: topology version {ann.version} ({edges}) holds from "
-                     f"t = {ann.t_effective:g} s, rho = {ann.rho:.4f}")
-            self._announced += 1
+        def after(T: float, acks: Mapping[int, Ack]) -> None:
+            self.t = T
+            self.grants += 1
+            for i, a in acks.items():
+                for kind, seq in ((KeyKind.STATE, a.state_seq), (KeyKind.CHI, a.chi_seq)):
+                    if seq >= 0:
+                        k = self.keys.vehicle(i, kind)
+                        self._ack_seqs[k] = max(seq, self._ack_seqs.get(k, -1))
 
-    def handle_control(self, now: float) -> None:
-        """Answer queued topology requests (main thread only)."""
+        drive_lockstep(self.core, ZenohTransport(self), self.sink, before_round=before,
+                       after_round=after)
+
+    def await_ack(self, vid: int, n: int) -> Ack:
+        """Wait for vehicle ``vid``'s acknowledgement of grant ``n`` (the watchdog)."""
+        deadline = time.monotonic() + ACK_DEADLINE_S
+        while (vid, n) not in self._acks or self._acks[(vid, n)].ok is None:
+            if (vid, n) in self._done:
+                rep = self._acks.get((vid, n))
+                why = f"error reply {rep.error}" if rep is not None and rep.error else \
+                    "no reply (the process is gone or its query timed out)"
+                raise ShimError(f"vehicle {vid} did not acknowledge grant {n}: {why}")
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise ShimError(f"vehicle {vid} did not acknowledge grant {n} within "
+                                f"{ACK_DEADLINE_S:g} s (frozen or overloaded)")
+            self.pump(min(left, POLL_S))
+        rep = self._acks.pop((vid, n))
+        self._done.discard((vid, n))
+        assert rep.ok is not None
+        try:
+            ack = decode_ack(rep.ok, vid, n)
+            for tx in ack.transmissions:
+                self.ingress.check_transmission(tx, self.core.next_grant())
+        except MessageError as exc:
+            raise ShimError(f"vehicle {vid}: bad acknowledgement of grant {n}: {exc}") from None
+        return ack
+
+    # ------------------------------------------------------------------ realtime
+    def dispatch(self, now: float) -> None:
+        """Deliveries due by now (s) and topology switches to the inboxes; identical
+        deliveries are encoded once for all their receivers."""
+        cache: dict[tuple[int, int, float, float], bytes] = {}
+        for dst, ev in self.core.due(now):
+            if isinstance(ev, Delivery):
+                k = (ev.src, ev.seq, ev.t_deliver, ev.chi)
+                data = cache.get(k)
+                if data is None:
+                    data = cache[k] = encode_inbox(ev)
+            else:
+                data = encode_inbox(ev)
+            self.ports.put(self.keys.inbox(dst), data)
+
+    def run_realtime(self) -> None:
+        core = self.core
+        t_end = None if self.run.forever else self.fleet.t_end
+        speed = self.run.speed
+        self.announce_new()
+        self._wall0 = self.clock()
+        start = encode_inbox(Start(wall0=self._wall0, t0=self._t0, speed=speed))
+        for i in self.ids:
+            self.ports.put(self.keys.inbox(i), start)
+        vehicles = {self.keys.alive(Role.VEHICLE, i) for i in self.ids}
         while True:
-            try:
-                query = self._control.get_nowait()
-            except queue.Empty:
+            now = self.now_sim()
+            self.t = now
+            self.handle_control(now)
+            self.dispatch(now)
+            self.rejects.tick()
+            if t_end is not None and now >= t_end and not (vehicles & self.liveness.alive):
                 return
-            try:
-                payload = query.payload
-                req = loads(payload.to_bytes() if payload is not None else b"")
-                ann = topology_request(self.fleet, self.core, req, now)
-                self.core.schedule(ann)
-            except (MessageError, TopologyRejected, CpfError) as exc:
-                why = str(exc)
-                self.log(f"shim: topology request rejected: {why}")
-                query.reply(query.key_expr, dumps({"v": SCHEMA_VERSION, "accepted": False,
-                                                   "reason": why}))
-                continue
-            self.announce()
-            query.reply(query.key_expr, dumps({
-                "v": SCHEMA_VERSION, "accepted": True, "version": ann.version,
-                "t_effective": ann.t_effective, "rho": ann.rho, "Kc": list(ann.Kc),
-                "edges": ",".join(f"{j}->{i}" for j, i in ann.edges),
-            }))
+            nxt = core.next_due()
+            wait = POLL_S if nxt is None else min(POLL_S, max(0.0, (nxt - now) / speed))
+            if self.pump(wait) is not None:
+                while self.pump(0.0) is not None:  # drain what arrived meanwhile
+                    pass
 
-    def check_departures(self) -> None:
-        """Report vehicles whose liveliness token disappeared (once each)."""
-        with self.liveness.cond:
-            departed = list(self.liveness.departed)
-            self.liveness.departed.clear()
-        for key in departed:
-            parts = key.split("/")
-            if len(parts) != 5 or parts[3] != "vehicle":
-                continue
-            vid = int(parts[4])
-            if vid in self._lost_reported or self.core.is_final(self.t):
-                continue
-            self._lost_reported.add(vid)
-            ok, detail = remaining_graph_report(self.core, self._lost_reported, self.t)
-            self.log(f"shim: vehicle {vid} left at t = {self.t:.3f} s; {detail}")
-            self._pub_status.put(dumps({
-                "v": SCHEMA_VERSION, "state": "vehicle-lost", "t": self.t, "vehicle": vid,
-                "lost": sorted(self._lost_reported), "remaining_globally_reachable": ok,
-                "detail": detail,
-            }))
-
+    # ------------------------------------------------------------------ end
     def final_chi_seq(self, vid: int) -> int:
         """Sequence number of vehicle ``vid``'s last transmission at or before t_end
         (its own schedule: TDMA offset, clock offset and drift included)."""
         return len(self.fleet.configs[vid].send_instants(self.fleet.t_end)) - 1
 
+    def _wait(self, done: Callable[[], bool], what: str) -> None:
+        deadline = time.monotonic() + END_TIMEOUT_S
+        while not done():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise ShimError(f"{what} after {END_TIMEOUT_S:g} s")
+            self.pump(min(left, POLL_S))
+
     def finish(self) -> None:
-        """Wait for the vehicles to leave, announce the end, wait for the logger.
-
-        Raises ShimError when a bounded wait runs out (the trace would be incomplete).
-        """
+        """Wait for the vehicles to leave and their last messages, announce the end,
+        wait for the logger.  Raises ShimError when a bounded wait runs out."""
         self.ending = True
-        vehicles = {key_alive(self.F, "vehicle", i) for i in self.ids}
-        if not self.liveness.wait(lambda alive: not (vehicles & alive), GRANT_TIMEOUT_S,
-                                  self.stop):
-            still = sorted(vehicles & self.liveness.alive)
-            raise ShimError(f"vehicles still alive {GRANT_TIMEOUT_S:g} s after the end: "
-                            + ", ".join(still))
-        # Tokens and samples reach us through different callback threads: make sure the
-        # last transmissions are in before closing the books (bounded).  In lockstep they
-        # were routed from the acknowledgements already; only account them here.
-        realtime = self.run.mode is Mode.REALTIME
-        want = {key_chi(self.F, i): self.final_chi_seq(i) for i in self.ids
-                if i not in self._lost_reported}
-        deadline = time.monotonic() + 5.0
-        item: tuple[str, bytes] | None = None
-        while True:
-            with self._lock:
-                for tx in self.drain_vehicle_samples(item):
-                    if realtime:
-                        self._route_and_dispatch(tx)
-            item = None
-            if all(self.accounts.last.get(k, -1) >= v for k, v in want.items()):
-                break
-            if time.monotonic() > deadline:
-                short = [k for k, v in want.items() if self.accounts.last.get(k, -1) < v]
-                raise ShimError(f"final transmissions missing from {', '.join(short)}")
-            try:
-                item = self._rx.get(timeout=0.1)
-            except queue.Empty:
-                continue
-        expected = dict(self.accounts.last)
-        expected[key_net_event(self.F)] = self.core.event_seq - 1
-        status = self.status("ended")
-        status["expected"] = expected
-        self._pub_status.put(dumps(status))
+        vehicles = {self.keys.alive(Role.VEHICLE, i) for i in self.ids}
+        self._wait(lambda: not (vehicles & self.liveness.alive),
+                   "vehicles still alive after the end: "
+                   + ", ".join(sorted(vehicles & self.liveness.alive)))
+        want = {self.keys.chi(i): self.final_chi_seq(i) for i in self.ids
+                if i not in self._lost}
+        self._wait(lambda: all(self.ingress.last.get(k, -1) >= v for k, v in want.items()),
+                   "final transmissions missing from "
+                   + ", ".join(k for k, v in want.items() if self.ingress.last.get(k, -1) < v))
+        self.rejects.flush()
+        expected = dict(self.ingress.last)
+        for k, v in self._ack_seqs.items():
+            expected[k] = max(v, expected.get(k, -1))
+        expected[self.keys.net_event] = self.core.last_event_seq
+        self.ports.put(self.keys.net_status,
+                       encode_status(self.status(RunState.ENDED, expected=expected)))
         self.log(f"shim: run ended at t = {self.t:.3f} s; waiting for the logger to finish")
-        logger = key_alive(self.F, "logger", 0)
-        if not self.liveness.wait(lambda alive: logger not in alive, LOGGER_EXIT_TIMEOUT_S,
-                                  self.stop):
-            raise ShimError(f"logger did not finish within {LOGGER_EXIT_TIMEOUT_S:g} s")
-
-    # ------------------------------------------------------------------ lockstep
-    def run_lockstep(self) -> None:
-        core = self.core
-        n = 0
-        while True:
-            if self.stop.is_set():
-                raise StopRequested()
-            self.handle_control(core.frontier)
-            self.announce()
-            self.check_departures()
-            T = core.next_grant()
-            final = core.is_final(T)
-            handlers = {}
-            for i in self.ids:
-                events = core.take(i)
-                grant = {
-                    "v": SCHEMA_VERSION, "kind": "grant", "n": n, "T": T, "final": final,
-                    "deliveries": [delivery_to_wire(d) for d in events
-                                   if isinstance(d, Delivery)],
-                    "switches": [switch_to_wire(d) for d in events
-                                 if isinstance(d, TopologySwitch)],
-                }
-                handlers[i] = self.session.get(
-                    key_inbox(self.F, i), payload=dumps(grant), timeout=GRANT_TIMEOUT_S
-                )
-            # account the telemetry of the previous grant while the vehicles integrate
-            self.drain_vehicle_samples()
-            txs: list[tuple[Transmission, tuple[float, float] | None]] = []
-            reports = {}
-            for i in self.ids:
-                ack = self._one_ack(i, handlers[i], n)
-                for key, field_name in ((key_state(self.F, i), "state_seq"),
-                                        (key_chi(self.F, i), "chi_seq")):
-                    seq = ack.get(field_name)
-                    if isinstance(seq, int) and not isinstance(seq, bool) and seq >= 0:
-                        self.accounts.seen(key, seq)
-                p_send = _position(ack.get("p_send"))
-                for raw in ack["transmissions"]:
-                    txs.append((transmission_from_wire(raw, key_id=i), p_send))
-                reports[i] = (float(ack["next_send"]), _position(ack.get("p")))
-            core.granted(T)
-            for i, (ns, p) in reports.items():
-                core.report(i, ns, p)
-            for tx, pos in txs:
-                self.publish_route(tx, pos)
-            self.t = T
-            self.grants += 1
-            n += 1
-            if final:
-                return
-
-    def _one_ack(self, vid: int, handler: Any, n: int) -> dict[str, Any]:
-        replies = list(handler)
-        oks = [r.ok for r in replies if r.ok is not None]
-        if not oks:
-            errs = [r.err.payload.to_bytes().decode(errors="replace") for r in replies
-                    if r.err is not None]
-            why = f"error reply {errs[0]}" if errs else "no reply (process gone or timed out)"
-            raise ShimError(f"vehicle {vid} did not acknowledge grant {n}: {why}")
-        try:
-            ack = loads(oks[0].payload.to_bytes())
-            if ack.get("kind") != "ack" or ack.get("n") != n or ack.get("id") != vid:
-                raise MessageError("type", f"not the ack of grant {n} from {vid}: {ack!r:.200}")
-            if not isinstance(ack.get("transmissions"), list):
-                raise MessageError("type", "ack field 'transmissions' is not a list")
-            ns = ack.get("next_send")
-            if isinstance(ns, bool) or not isinstance(ns, int | float):
-                raise MessageError("type", "ack field 'next_send' is not a number")
-        except MessageError as exc:
-            raise ShimError(f"vehicle {vid}: bad acknowledgement: {exc}") from None
-        return ack
-
-    # ------------------------------------------------------------------ realtime
-    def run_realtime(self) -> None:
-        core = self.core
-        t0 = self.fleet.scenario.time.t0
-        t_end = None if self.run.forever else self.fleet.t_end
-        speed = self.run.speed
-        self.announce()
-        self._t0 = t0
-        self._wall0 = time.time()
-        start = dumps({"v": SCHEMA_VERSION, "kind": "start", "wall0": self._wall0, "t0": t0,
-                       "speed": speed})
-        for i in self.ids:
-            self._inbox[i].put(start)
-        self._fast = True
-        vehicles = {key_alive(self.F, "vehicle", i) for i in self.ids}
-        first: tuple[str, bytes] | None = None
-        while True:
-            if self.stop.is_set():
-                raise StopRequested()
-            with self._lock:
-                # telemetry (positions, accounting); chi took the fast path
-                for tx in self.drain_vehicle_samples(first):
-                    self._route_and_dispatch(tx)
-                now_sim = self._now_sim()
-                self.t = now_sim
-                core.granted(now_sim)
-                self.handle_control(now_sim)
-                self.check_departures()
-                self._dispatch(now_sim)
-                next_timer = self._timers[0][0] if self._timers else None
-            if t_end is not None and now_sim >= t_end and not (vehicles & self.liveness.alive):
-                return
-            # Block until a vehicle publishes or the next delivery timer is due (or a
-            # short poll, to notice SIGTERM, control requests and departures).
-            wait = 0.1 if next_timer is None else max(0.0, (next_timer - now_sim) / speed)
-            try:
-                first = self._rx.get(timeout=min(wait, 0.1))
-            except queue.Empty:
-                first = None
-
-    def close(self) -> None:
-        self.token.undeclare()
+        logger = self.keys.alive(Role.LOGGER, 0)
+        self._wait(lambda: logger not in self.liveness.alive, "the logger did not finish")
 
 
-def _position(raw: object) -> tuple[float, float] | None:
-    """(x, y) from a JSON [x, y] (None if absent or malformed)."""
-    if (isinstance(raw, list) and len(raw) == 2
-            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in raw)
-            and all(math.isfinite(v) for v in raw)):
-        return (float(raw[0]), float(raw[1]))
-    return None
+class ZenohTransport:
+    """:class:`cpf.sim.LockstepTransport` over Zenoh: grants are queries, acks replies."""
+
+    def __init__(self, shim: Shim) -> None:
+        self.shim = shim
+
+    def grant(self, vid: int, grant: Grant) -> None:
+        self.shim.ports.grant(vid, grant.n, encode_grant(grant))
+
+    def collect(self, vid: int, n: int) -> Ack:
+        return self.shim.await_ack(vid, n)
 
 
-def topology_request(
-    fleet: Fleet, core: NetworkCore, req: dict[str, Any], now: float
-) -> TopologyAnnouncement:
-    """Validate a topology request and build its announcement (gains by the scenario's rule).
+class ZenohPorts:
+    """The shim's Zenoh publishers (reliable, congestion control BLOCK: nothing is
+    dropped) and its grant queries, whose replies become :class:`Inbound` events."""
 
-    ``req``: {"edges": "j->i,..."} or {"family": NAME, "leader": ID, "p": P, "seed": S}.
-    The change holds from the first update instant after now + h/2 (so every agent
-    hears of it before it takes effect).
+    def __init__(self, session: Any, keys: Keys, ids: tuple[int, ...], inbound: Inbound
+                 ) -> None:
+        import zenoh
 
-    Raises:
-        TopologyRejected: unknown vehicle, bad syntax, no globally reachable vertex, ...
-    """
-    import numpy as np
+        self._zenoh = zenoh
+        self.session = session
+        self.keys = keys
+        self.inbound = inbound
+        kw = {"congestion_control": zenoh.CongestionControl.BLOCK,
+              "reliability": zenoh.Reliability.RELIABLE}
+        fleet_keys = (keys.net_event, keys.net_status, keys.net_reject, keys.topology)
+        self._pubs = {k: session.declare_publisher(k, **kw) for k in fleet_keys}
+        self._pubs.update({keys.inbox(i): session.declare_publisher(keys.inbox(i), **kw)
+                           for i in ids})
 
-    from cpf.errors import GraphError, NoGloballyReachableVertex
-    from cpf.fleet import announcement, compute_gains
-    from cpf.graphs import Digraph, Family
+    def put(self, key: str, data: bytes) -> None:
+        self._pubs[key].put(data)
 
-    ids = fleet.graph.ids
-    try:
-        if "edges" in req:
-            if not isinstance(req["edges"], str):
-                raise TopologyRejected("'edges' must be a string like \"2->1,3->2\"")
-            graph = Digraph.from_text(ids, req["edges"])
-        elif "family" in req:
-            if not isinstance(req["family"], str):
-                raise TopologyRejected("'family' must be a string")
-            seed = req.get("seed", fleet.scenario.seed)
-            if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-                raise TopologyRejected("'seed' must be a non-negative integer")
-            leader = req.get("leader")
-            if leader is not None and (not isinstance(leader, int) or isinstance(leader, bool)):
-                raise TopologyRejected("'leader' must be a vehicle id")
-            p = req.get("p", 0.3)
-            if isinstance(p, bool) or not isinstance(p, int | float) or not 0 <= p <= 1:
-                raise TopologyRejected("'p' must be a probability")
-            graph = Digraph.family(Family.parse(req["family"]), ids, leader=leader,
-                                   rng=np.random.default_rng(seed), p=float(p))
-        else:
-            raise TopologyRejected("give 'edges' or 'family'")
-        for spec in fleet.scenario.vehicles:
-            if spec.is_virtual and graph.neighbors(spec.id):
-                raise TopologyRejected(f"virtual vehicle {spec.id} cannot receive")
-        graph.require_globally_reachable()
-    except NoGloballyReachableVertex as exc:
-        raise TopologyRejected(str(exc)) from None
-    except GraphError as exc:
-        raise TopologyRejected(str(exc)) from None
-    t_eff = core.next_update_instant(now + 0.5 * fleet.scenario.time.h)
-    if t_eff >= core.t_end:
-        raise TopologyRejected(f"the run ends at {core.t_end:g} s, before the next update "
-                               f"instant {t_eff:g} s")
-    gains = compute_gains(fleet.scenario, graph)
-    return announcement(fleet.scenario, graph, gains, core.latest.version + 1, t_eff)
+    def grant(self, vid: int, n: int, data: bytes) -> None:
+        inbound = self.inbound
+
+        def on_reply(reply: Any) -> None:
+            ok = reply.ok
+            if ok is not None:
+                inbound.put(Reply(vid, n, ok.payload.to_bytes()[:LIMITS.ack + 1], None))
+            else:
+                err = reply.err.payload.to_bytes()[:512].decode(errors="replace")
+                inbound.put(Reply(vid, n, None, err))
+
+        def on_done() -> None:
+            inbound.put(ReplyDone(vid, n))
+
+        self.session.get(self.keys.inbox(vid), self._zenoh.handlers.Callback(on_reply, on_done),
+                         payload=data, timeout=ACK_DEADLINE_S)
 
 
-def remaining_graph_report(core: NetworkCore, lost: set[int], t: float) -> tuple[bool, str]:
-    """Whether the graph without the ``lost`` vehicles still has a globally reachable vertex."""
-    from cpf.graphs import Digraph
+def declare_inputs(session: Any, keys: Keys, inbound: Inbound) -> list[Any]:
+    """The shim's subscriptions and queryables; every callback only enqueues."""
+    import zenoh
 
-    top = core.active_topology(t)
-    keep = tuple(i for i in top.ids if i not in lost)
-    if not keep:
-        return False, "no vehicle remains"
-    g = Digraph(ids=keep, edges=frozenset((j, i) for j, i in top.edges
-                                          if j in keep and i in keep))
-    roots = g.globally_reachable_vertices()
-    if roots:
-        return True, (f"the remaining graph still has a globally reachable vertex "
-                      f"({', '.join(map(str, roots))})")
-    return False, "the remaining graph has NO globally reachable vertex: coordination is lost"
+    def on_vehicle(sample: Any) -> None:
+        payload = sample.payload
+        size = len(payload)
+        limit = LIMITS.state if str(sample.key_expr).endswith("/state") else LIMITS.chi
+        raw = payload.to_bytes() if size <= limit else b""
+        inbound.put(Sample(str(sample.key_expr), raw, size))
+
+    def on_alive(sample: Any) -> None:
+        inbound.put(AliveChange(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    return [
+        session.declare_subscriber(keys.all_vehicles(KeyKind.CHI), on_vehicle),
+        session.declare_subscriber(keys.all_vehicles(KeyKind.STATE), on_vehicle),
+        session.liveliness().declare_subscriber(keys.alive_of(), on_alive, history=True),
+        session.declare_queryable(keys.control_status,
+                                  lambda q: inbound.put(Request(KeyKind.CONTROL_STATUS, q))),
+        session.declare_queryable(keys.control_topology,
+                                  lambda q: inbound.put(Request(KeyKind.CONTROL_TOPOLOGY, q))),
+    ]
 
 
 def router_config_for_run(run: RunInfo, vehicle_ids: tuple[int, ...]) -> Any:
-    """The router of a run: loopback port, the run's credentials, the fleet ACL.
+    """The router of a run: loopback port, the run's credentials, the fleet ACL."""
+    from cpf.network.zenoh_config import fleet_acl, router_config
 
-    Vehicles additionally answer the lockstep grants: a queryable on their own inbox
-    (ingress declare_queryable and reply, egress query on that key only).
-    """
-    from cpf.network.zenoh_config import AclFlow, AclMessage, AclRule, fleet_acl, router_config
-
-    extra = []
-    for i in vehicle_ids:
-        u = user_name(Role.VEHICLE, i)
-        inbox = (key_inbox(run.fleet, i),)
-        extra += [
-            AclRule(u, (AclMessage.DECLARE_QUERYABLE, AclMessage.REPLY), inbox,
-                    (AclFlow.INGRESS,)),
-            AclRule(u, (AclMessage.QUERY,), inbox, (AclFlow.EGRESS,)),
-        ]
-    acl = fleet_acl(run.fleet, vehicle_ids, extra_rules=extra)
+    acl = fleet_acl(run.fleet, vehicle_ids)
     return router_config(run.router_port, credentials_file=run.credentials_file, acl=acl)
 
 
@@ -694,8 +617,13 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
     cfg = router_config_for_run(run, fleet.graph.ids)
+    keys = Keys(run.fleet)
+    inbound = Inbound()
     with zenoh.open(cfg) as session:
-        shim = Shim(run, fleet, session, stop, say)
+        ports = ZenohPorts(session, keys, fleet.graph.ids, inbound)
+        shim = Shim(run, fleet, ports, inbound, stop, say)
+        inputs = declare_inputs(session, keys, inbound)
+        token = session.liveliness().declare_token(keys.alive(Role.SHIM, 0))
         say(f"shim: router listening on {run.router_endpoint}, fleet {run.fleet}, "
             f"mode {run.mode.value}")
         try:
@@ -706,15 +634,24 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
             else:
                 shim.run_realtime()
             say(f"shim: {shim.grants} grants, {shim.core.delivered} delivered, "
-                f"{shim.core.dropped} dropped in {time.perf_counter() - t_wall:.2f} s wall")
+                f"{shim.core.dropped} dropped in {time.perf_counter() - t_wall:.2f} s wall; "
+                f"rejected {shim.rejects.total} {shim.rejects.by_reason or ''}")
             shim.finish()
         except StopRequested:
             say(f"shim: stop requested at t = {shim.t:.3f} s")
         except ShimError as exc:
             say(f"shim: error: {exc}")
+            shim.faults.append(str(exc))
+            try:
+                shim.rejects.flush()
+                ports.put(keys.net_status, encode_status(shim.status(RunState.FAULT)))
+            except (CpfError, zenoh.ZError) as pub_exc:  # best effort on the way out
+                say(f"shim: could not publish the fault status: {pub_exc}")
             return 1
         finally:
-            shim.close()
+            token.undeclare()
+            for ent in inputs:
+                ent.undeclare()
     return 0
 
 

@@ -129,7 +129,7 @@ Congestion control, express, reliability
   .drop.wait_before_drop`` (1000 us).  With a slow subscriber on the router
   about two thirds of a burst of 3000 x 20 kB were dropped; the survivors
   arrive in order.  Neither side is told: count drops at the receiver from
-  gaps in a per-sender sequence number (DESIGN.md's ``seq``).
+  gaps in a per-sender sequence number (the messages' ``seq``).
 * ``CongestionControl.BLOCK``: ``put`` waits for room, nothing is lost (3000 of
   3000 above) -- but if the queue stays stuck longer than
   ``...congestion_control.block.wait_before_close`` (5 s by default) the sender
@@ -171,19 +171,14 @@ from typing import Any
 
 import zenoh
 
-from cpf.errors import CpfError
+from cpf.errors import CpfError, MessageError
+from cpf.messages import Keys, Role, user_name
 
 LOOPBACK = "127.0.0.1"
 """The only interface the fleet listens on and connects to."""
 
-SHIM_ROLE = "shim"
-VEHICLE_ROLE = "vehicle"
-LOGGER_ROLE = "logger"
-OPERATOR_ROLE = "operator"
-"""Role segments of the liveliness keys ``cpf/F/alive/{role}/{id}``."""
-
-LOGGER_USER = "logger"
-OPERATOR_USER = "operator"
+LOGGER_USER = user_name(Role.LOGGER)
+OPERATOR_USER = user_name(Role.OPERATOR)
 """Default Zenoh user names of the logger and of operator commands."""
 
 _FLEET_RE = re.compile(r"^[A-Za-z0-9_-]+$")
@@ -248,75 +243,59 @@ class AclRule:
 # --------------------------------------------------------------------------- keys
 
 
-def fleet_prefix(fleet: str) -> str:
-    """``cpf/{fleet}``; ``fleet`` must be one key chunk of ``[A-Za-z0-9_-]``."""
-    if not _FLEET_RE.match(fleet):
-        raise ZenohConfigError(f"fleet {fleet!r} must match [A-Za-z0-9_-]+")
-    return f"cpf/{fleet}"
-
-
-def vehicle_key(fleet: str, vehicle_id: int, leaf: str) -> str:
-    """``cpf/{fleet}/vehicle/{i}/{leaf}`` (leaf: chi, state or inbox)."""
-    if leaf not in ("chi", "state", "inbox"):
-        raise ZenohConfigError(f"vehicle key leaf {leaf!r} is not chi, state or inbox")
-    return f"{fleet_prefix(fleet)}/vehicle/{_check_id(vehicle_id)}/{leaf}"
-
-
-def alive_key(fleet: str, role: str, ident: int) -> str:
-    """Liveliness token key ``cpf/{fleet}/alive/{role}/{id}``."""
-    return f"{fleet_prefix(fleet)}/alive/{role}/{_check_id(ident)}"
-
-
-def vehicle_user(vehicle_id: int) -> str:
-    """Zenoh user name of vehicle i: ``vehicle-{i}``."""
-    return f"{VEHICLE_ROLE}-{_check_id(vehicle_id)}"
+def fleet_keys(fleet: str) -> Keys:
+    """The key space of ``fleet`` (:class:`cpf.messages.Keys`); ZenohConfigError if the
+    name is not one key chunk of ``[A-Za-z0-9_-]``."""
+    try:
+        return Keys(fleet)
+    except MessageError as exc:
+        raise ZenohConfigError(exc.detail) from None
 
 
 # --------------------------------------------------------------------------- ACL
 
 
 def vehicle_rules(fleet: str, vehicle_id: int) -> tuple[AclRule, ...]:
-    """DESIGN.md's rule for vehicle i, as ACL rules of user ``vehicle-{i}``.
+    """The rules of vehicle i (user ``vehicle-{i}``): its own keys and nothing else.
 
     Publish only ``vehicle/{i}/chi`` and ``vehicle/{i}/state``; subscribe only
-    to ``vehicle/{i}/inbox`` and ``topology``; declare the token
-    ``alive/vehicle/{i}``; observe the shim's tokens ``alive/shim/**`` (to wait
-    for the shim).  Egress ``declare_subscriber`` on ``cpf/F/**`` only lets the
-    router tell the vehicle that its publications have subscribers (needed by
-    declared publishers); it grants no data.
+    to ``vehicle/{i}/inbox`` and ``topology``; answer the lockstep grants (a
+    queryable on its own inbox: ingress declare_queryable and reply, egress
+    query); declare the token ``alive/vehicle/{i}``; observe the shim's tokens
+    ``alive/shim/**``.  Egress ``declare_subscriber`` on ``cpf/F/**`` only lets
+    the router tell the vehicle that its publications have subscribers (needed
+    by declared publishers); it grants no data.
     """
-    p = fleet_prefix(fleet)
-    u = vehicle_user(vehicle_id)
-    inbox = (vehicle_key(fleet, vehicle_id, "inbox"), f"{p}/topology")
-    shim_alive = f"{p}/alive/{SHIM_ROLE}/**"
+    k = fleet_keys(fleet)
+    u = user_name(Role.VEHICLE, _check_id(vehicle_id))
+    own_inbox = (k.inbox(vehicle_id),)
+    inbox = (k.inbox(vehicle_id), k.topology)
+    shim_alive = k.alive_of(Role.SHIM)
     ing, eg = (AclFlow.INGRESS,), (AclFlow.EGRESS,)
     m = AclMessage
     return (
-        AclRule(
-            u,
-            (m.PUT,),
-            (vehicle_key(fleet, vehicle_id, "chi"), vehicle_key(fleet, vehicle_id, "state")),
-            ing,
-        ),
+        AclRule(u, (m.PUT,), (k.chi(vehicle_id), k.state(vehicle_id)), ing),
         AclRule(u, (m.DECLARE_SUBSCRIBER,), inbox, ing),
         AclRule(u, (m.PUT,), inbox, eg),
-        AclRule(u, (m.LIVELINESS_TOKEN,), (alive_key(fleet, VEHICLE_ROLE, vehicle_id),), ing),
+        AclRule(u, (m.DECLARE_QUERYABLE, m.REPLY), own_inbox, ing),
+        AclRule(u, (m.QUERY,), own_inbox, eg),
+        AclRule(u, (m.LIVELINESS_TOKEN,), (k.alive(Role.VEHICLE, vehicle_id),), ing),
         AclRule(u, (m.DECLARE_LIVELINESS_SUBSCRIBER, m.LIVELINESS_QUERY), (shim_alive,), ing),
         AclRule(u, (m.LIVELINESS_TOKEN,), (shim_alive,), eg),
-        AclRule(u, (m.DECLARE_SUBSCRIBER,), (f"{p}/**",), eg),
+        AclRule(u, (m.DECLARE_SUBSCRIBER,), (k.everything,), eg),
     )
 
 
 def logger_rules(fleet: str, *, username: str = LOGGER_USER) -> tuple[AclRule, ...]:
     """The logger: subscribe to ``cpf/F/**``, watch ``alive/**``, token ``alive/logger/0``."""
-    p = fleet_prefix(fleet)
+    k = fleet_keys(fleet)
     ing, eg = (AclFlow.INGRESS,), (AclFlow.EGRESS,)
     m = AclMessage
-    everything, alive = (f"{p}/**",), (f"{p}/alive/**",)
+    everything, alive = (k.everything,), (k.alive_of(),)
     return (
         AclRule(username, (m.DECLARE_SUBSCRIBER,), everything, ing),
         AclRule(username, (m.PUT, m.DELETE), everything, eg),
-        AclRule(username, (m.LIVELINESS_TOKEN,), (alive_key(fleet, LOGGER_ROLE, 0),), ing),
+        AclRule(username, (m.LIVELINESS_TOKEN,), (k.alive(Role.LOGGER, 0),), ing),
         AclRule(username, (m.DECLARE_LIVELINESS_SUBSCRIBER, m.LIVELINESS_QUERY), alive, ing),
         AclRule(username, (m.LIVELINESS_TOKEN,), alive, eg),
     )
@@ -329,15 +308,16 @@ def operator_rules(fleet: str, *, username: str = OPERATOR_USER) -> tuple[AclRul
     observing ``alive/**``, and the egress declarations that declared
     publishers/queriers on ``control/**`` need to see the shim.
     """
-    p = fleet_prefix(fleet)
+    k = fleet_keys(fleet)
     ing, eg = (AclFlow.INGRESS,), (AclFlow.EGRESS,)
     m = AclMessage
-    control, alive = (f"{p}/control/**",), (f"{p}/alive/**",)
+    control, alive = (f"{k.prefix}/control/**",), (k.alive_of(),)
     return (
         AclRule(username, (m.PUT, m.QUERY), control, ing),
         AclRule(username, (m.REPLY,), control, eg),
-        AclRule(username, (m.DECLARE_SUBSCRIBER, m.DECLARE_QUERYABLE), (f"{p}/**",), eg),
-        AclRule(username, (m.LIVELINESS_TOKEN,), (f"{p}/alive/{OPERATOR_ROLE}/*",), ing),
+        AclRule(username, (m.DECLARE_SUBSCRIBER, m.DECLARE_QUERYABLE), (k.everything,), eg),
+        AclRule(username, (m.LIVELINESS_TOKEN,), (f"{k.prefix}/alive/{Role.OPERATOR.value}/*",),
+                ing),
         AclRule(username, (m.DECLARE_LIVELINESS_SUBSCRIBER, m.LIVELINESS_QUERY), alive, ing),
         AclRule(username, (m.LIVELINESS_TOKEN,), alive, eg),
     )

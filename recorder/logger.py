@@ -11,16 +11,17 @@ encoding, zstd chunks, flushed at least every second of wall time):
   valid ``t`` is stamped with the last valid ``t`` seen (0 before any);
 * ``publish_time`` = the wall-clock receive time (ns since the epoch).
 
-Every message is validated (:func:`validate`): a JSON object, schema version
-``v == 1``, only finite numbers, for ``vehicle/<i>/...`` keys an ``id`` equal to
-``i``, the typed decoders of :mod:`cpf.messages` for the known kinds, and per-key
-increasing sequence numbers (``seq`` of state/chi/net-event, ``version`` of the
+Every message is validated (:func:`validate`): its key is parsed by
+:class:`cpf.messages.Keys` and its payload goes through the decoder of that key's
+message kind (the one strict decoder of :mod:`cpf.messages`: size limit, schema 1,
+finite numbers, bounded integers and depth, typed fields, for ``vehicle/<i>/...``
+keys an ``id`` equal to ``i``), then per-key increasing sequence numbers (``seq`` of state/chi/net-event, ``version`` of the
 topology).  A rejected message is not written to its data channel; it is counted
 by reason and recorded on the topic ``cpf/F/logger/reject`` (key, reason, detail,
 the start of the payload), so nothing is dropped silently.
 
 Readiness: the token ``cpf/F/alive/logger/0`` is declared only after the
-subscriber.  End of run (``fleet_contract.md``): on ``cpf/F/net/status`` with
+subscriber.  End of run (see ``docs/design.md``): on ``cpf/F/net/status`` with
 ``state == "ended"`` and ``expected`` ``{key: last_seq}`` the logger waits
 (at most :data:`END_WAIT_S` wall seconds) until every expected key has reached its
 last sequence number, reports what is missing, finishes the MCAP (metadata
@@ -37,7 +38,6 @@ from __future__ import annotations
 import argparse
 import enum
 import json
-import math
 import queue
 import signal
 import sys
@@ -52,21 +52,25 @@ from typing import Any
 from cpf.errors import CpfError, MessageError
 from cpf.fleet import Fleet
 from cpf.messages import (
-    SCHEMA_VERSION,
+    KeyKind,
+    Keys,
     Reason,
+    RejectRecord,
+    Role,
+    RunState,
     SequenceTracker,
-    delivery_from_wire,
-    key_alive,
-    key_logger_reject,
-    net_event_from_wire,
-    telemetry_from_wire,
-    topology_from_wire,
-    transmission_from_wire,
-    vehicle_id_from_key,
+    decode_chi,
+    decode_inbox,
+    decode_net_event,
+    decode_reject,
+    decode_status,
+    decode_telemetry,
+    decode_topology,
+    encode_reject,
+    user_name,
 )
-from cpf.messages import key_net_status as key_status
-from cpf.rundir import Role, RunInfo, load_run_fleet, read_processes, read_secret, user_name
-from cpf.trace import METADATA_RUN, Kind, TraceWriter, kind_of_topic, seconds_to_ns
+from cpf.rundir import RunInfo, load_run_fleet, read_processes, read_secret
+from cpf.trace import METADATA_RUN, TraceWriter, seconds_to_ns
 
 #: Wall seconds to wait, after the shim's "ended", for the expected sequence numbers.
 END_WAIT_S = 10.0
@@ -95,126 +99,65 @@ class EndReason(enum.Enum):
 
 
 # --------------------------------------------------------------------------- validation
-def _reject_constant(name: str) -> float:
-    raise MessageError(Reason.NONFINITE.value, f"{name} is not a finite number")
-
-
-def _finite_float(text: str) -> float:
-    x = float(text)
-    if not math.isfinite(x):
-        raise MessageError(Reason.NONFINITE.value, f"{text} overflows a float")
-    return x
-
-
-def _bounded_int(text: str) -> int:
-    n = int(text)
-    try:
-        float(n)
-    except OverflowError:
-        raise MessageError(Reason.NONFINITE.value, f"integer of {len(text)} digits") from None
-    return n
-
-
-def parse_payload(payload: bytes) -> dict[str, Any]:
-    """Decode one message: a JSON object with ``v == 1`` and only finite numbers.
-
-    ``json.loads`` accepts ``NaN``/``Infinity`` and turns ``1e999`` into inf; both
-    are rejected here (reason ``nonfinite``).
-    """
-    try:
-        obj = json.loads(
-            payload,
-            parse_constant=_reject_constant,
-            parse_float=_finite_float,
-            parse_int=_bounded_int,
-        )
-    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
-        raise MessageError(Reason.JSON.value, f"not JSON: {exc}") from None
-    if not isinstance(obj, dict):
-        raise MessageError(Reason.TYPE.value, f"message is a JSON {type(obj).__name__}, "
-                                              "not an object")
-    v = obj.get("v")
-    if isinstance(v, bool) or v != SCHEMA_VERSION:
-        raise MessageError(Reason.SCHEMA.value, f"schema version {v!r} != {SCHEMA_VERSION}")
-    return obj
-
-
-def _expected_of(obj: Mapping[str, Any]) -> dict[str, int]:
-    raw = obj.get("expected")
-    if not isinstance(raw, dict):
-        raise MessageError(Reason.TYPE.value, "'ended' status without an 'expected' object")
-    out: dict[str, int] = {}
-    for key, last in raw.items():
-        if isinstance(last, bool) or not isinstance(last, int):
-            raise MessageError(Reason.TYPE.value, f"expected[{key!r}] is not an integer")
-        out[key] = last
-    return out
-
-
 @dataclass(frozen=True)
 class Accepted:
     """A message that passed validation.
 
     Attributes:
-        obj: the decoded JSON object.
+        kind: what its key carries.
         seq: its per-key sequence number (None for unsequenced keys).
-        t: its simulated time ``t``, s (None when absent or not a number).
+        t: its simulated time, s (None when it has none: inbox messages).
         expected: for the shim's "ended" status, the last seq per key it announced.
     """
 
-    obj: dict[str, Any]
+    kind: KeyKind
     seq: int | None
     t: float | None
     expected: dict[str, int] | None = None
 
 
-def validate(fleet: str, key: str, payload: bytes) -> Accepted:
-    """Validate one message received on ``key``; MessageError (with a reason) if bad.
+def validate(keys: Keys, key: str, payload: bytes) -> Accepted:
+    """Validate one message received on ``key`` with the decoder of its kind
+    (:mod:`cpf.messages`); MessageError (with a reason) if bad.
 
     Sequenced keys: ``vehicle/<i>/state`` and ``vehicle/<i>/chi`` (``seq``),
-    ``net/event`` (``seq``), ``topology`` (``version``).  Other keys (inbox,
-    status, control, rejects of the shim) carry no per-key sequence.
+    ``net/event`` (``seq``), ``topology`` (``version``).
     """
-    prefix = f"cpf/{fleet}/"
-    if not key.startswith(prefix):
-        raise MessageError(Reason.SENDER.value, f"key {key!r} is outside {prefix}**")
-    obj = parse_payload(payload)
-    kind = kind_of_topic(key)
-    parts = key.split("/")
-    vid: int | None = None
-    if len(parts) >= 3 and parts[2] == "vehicle":
-        vid = vehicle_id_from_key(key)
-        if "id" in obj:
-            ident = obj["id"]
-            if isinstance(ident, bool) or not isinstance(ident, int):
-                raise MessageError(Reason.TYPE.value, f"field 'id' {ident!r} is not an integer")
-            if ident != vid:
-                raise MessageError(
-                    Reason.SENDER.value, f"id {ident} does not match the key's id {vid}"
-                )
-        elif kind in (Kind.STATE, Kind.CHI):
-            raise MessageError(Reason.MISSING.value, "field 'id' missing")
+    info = keys.parse(key)
+    kind, vid = info.kind, info.vehicle
     seq: int | None = None
+    t: float | None = None
     expected: dict[str, int] | None = None
-    if kind is Kind.STATE:
-        seq = telemetry_from_wire(obj, key_id=vid).seq
-    elif kind is Kind.CHI:
-        seq = transmission_from_wire(obj, key_id=vid).seq
-    elif kind is Kind.NET_EVENT:
-        seq = net_event_from_wire(obj).seq
-    elif kind is Kind.TOPOLOGY:
-        seq = topology_from_wire(obj).version
-    elif kind is Kind.INBOX and obj.get("kind") == "delivery":
-        delivery_from_wire(obj)
-    elif key == key_status(fleet) and obj.get("state") == "ended":
-        expected = _expected_of(obj)
-    t_raw = obj.get("t")
-    t = None if isinstance(t_raw, bool) or not isinstance(t_raw, int | float) else float(t_raw)
+    if kind is KeyKind.STATE:
+        tm = decode_telemetry(payload, key_id=vid)
+        seq, t = tm.seq, tm.t
+    elif kind is KeyKind.CHI:
+        tx = decode_chi(payload, key_id=vid).tx
+        seq, t = tx.seq, tx.t
+    elif kind is KeyKind.NET_EVENT:
+        ev = decode_net_event(payload)
+        seq, t = ev.seq, ev.t_send
+    elif kind is KeyKind.TOPOLOGY:
+        ann = decode_topology(payload)
+        seq, t = ann.version, ann.t_effective
+    elif kind is KeyKind.INBOX:
+        decode_inbox(payload)
+    elif kind is KeyKind.NET_STATUS:
+        st = decode_status(payload)
+        t = st.t
+        if st.state is RunState.ENDED:
+            if st.expected is None:
+                raise MessageError(Reason.TYPE.value, "'ended' status without 'expected'")
+            expected = dict(st.expected)
+    elif kind in (KeyKind.NET_REJECT, KeyKind.LOGGER_REJECT):
+        t = decode_reject(payload).t
+    else:
+        raise MessageError(Reason.KEY.value, f"the logger does not record {key[:120]}")
     if t is not None and t * 1e9 >= _MCAP_TIME_LIMIT_NS:
-        raise MessageError(Reason.TYPE.value, f"field 't' = {t:g} s is beyond an MCAP timestamp")
+        raise MessageError(Reason.RANGE.value, f"t = {t:g} s is beyond an MCAP timestamp")
     if t is not None and t < 0.0:
-        raise MessageError(Reason.TYPE.value, f"field 't' = {t:g} s is negative (t0 >= 0)")
-    return Accepted(obj=obj, seq=seq, t=t, expected=expected)
+        raise MessageError(Reason.RANGE.value, f"t = {t:g} s is negative (t0 >= 0)")
+    return Accepted(kind=kind, seq=seq, t=t, expected=expected)
 
 
 # --------------------------------------------------------------------------- the sink
@@ -231,6 +174,7 @@ class LogSink:
         self, fleet: str, writer: TraceWriter, *, report: Callable[[str], None] | None = None
     ) -> None:
         self.fleet = fleet
+        self.keys = Keys(fleet)
         self.writer = writer
         self.tracker = SequenceTracker()
         self.received = 0
@@ -248,7 +192,7 @@ class LogSink:
         """Take one received message; None if written, else the reason it was rejected."""
         self.received += 1
         try:
-            acc = validate(self.fleet, key, payload)
+            acc = validate(self.keys, key, payload)
             if acc.seq is not None:
                 self.tracker.check(key, acc.seq)
         except MessageError as exc:
@@ -270,17 +214,12 @@ class LogSink:
     def _reject(self, key: str, reason: str, detail: str, payload: bytes, wall_ns: int) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
         self.rejected_by_key[key] = self.rejected_by_key.get(key, 0) + 1
-        record = {
-            "v": SCHEMA_VERSION,
-            "t": self.last_t if self.last_t is not None else 0.0,
-            "key": key,
-            "reason": reason,
-            "detail": detail,
-            "size": len(payload),
-            "payload": payload[:REJECT_PAYLOAD_BYTES].decode("utf-8", errors="replace"),
-        }
-        data = json.dumps(record, separators=(",", ":"), allow_nan=False).encode()
-        self.writer.write(key_logger_reject(self.fleet), self._log_time_ns(), data, wall_ns)
+        record = RejectRecord(
+            t=self.last_t if self.last_t is not None else 0.0, key=key[:256], reason=reason,
+            detail=detail, size=len(payload),
+            payload=payload[:REJECT_PAYLOAD_BYTES].decode("utf-8", errors="replace"))
+        self.writer.write(self.keys.logger_reject, self._log_time_ns(), encode_reject(record),
+                          wall_ns)
         total = sum(self.rejected.values())
         if self._report is not None and total <= REJECT_REPORT_LINES:
             more = " (further rejections are only counted)" if total == REJECT_REPORT_LINES else ""
@@ -448,8 +387,9 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
         except zenoh.ZError as exc:
             say(f"logger: error: cannot connect to {run.router_endpoint} as {user}: {exc}")
             return 1
-        sub = session.declare_subscriber(f"cpf/{run.fleet}/**", on_sample)
-        token = session.liveliness().declare_token(key_alive(run.fleet, "logger", 0))
+        keys = Keys(run.fleet)
+        sub = session.declare_subscriber(keys.everything, on_sample)
+        token = session.liveliness().declare_token(keys.alive(Role.LOGGER, 0))
         say(f"logger: recording cpf/{run.fleet}/** to {run.out}")
         end = pump(sink, rx, stop)
         sub.undeclare()

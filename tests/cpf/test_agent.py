@@ -103,7 +103,37 @@ def test_causality_and_unknown_senders() -> None:
         a.queue(Delivery(t_deliver=1.0, src=1, chi=0.0, t_send=1.0, seq=0))
     a.queue(Delivery(t_deliver=6.0, src=9, chi=0.0, t_send=6.0, seq=0))  # not a neighbour
     a.advance(7.0)
-    assert a.rejected_events == 2
+    # the two are counted apart: one causality reject, one non-neighbour delivery
+    assert a.causality_rejects == 1
+    assert a.non_neighbour_deliveries == 1
+
+
+def test_grant_is_applied_all_or_nothing() -> None:
+    a = _virtual(vid=2, neighbors=(1,))
+    a.advance(5.0)
+    good = Delivery(t_deliver=6.0, src=1, chi=3.0, t_send=6.0, seq=0)
+    late = Delivery(t_deliver=1.0, src=1, chi=9.0, t_send=1.0, seq=1)
+    with pytest.raises(CausalityError, match="not applied"):
+        a.queue_all([good, late])
+    a.advance(7.0)
+    # the valid delivery of the refused grant was not applied either: chi_hat_1 is still
+    # the agent's own initial chi extrapolated by v_L, not 3 + v_L * (7 - 6)
+    assert a.chi_hat(7.0)[1] != pytest.approx(3.0 + 1.0)
+    a.queue_all([Delivery(t_deliver=8.0, src=1, chi=3.0, t_send=8.0, seq=2)])
+    a.advance(9.0)
+    assert_allclose(a.chi_hat(9.0)[1], 4.0, atol=1e-12)  # reset to 3 at t = 8, + v_L * 1 s
+
+
+def test_update_instants_share_one_rounding_rule() -> None:
+    from cpf.agent import is_update_instant, next_update_instant
+
+    # t0 = 0.1, h = 0.1: 0.1 + 3 * 0.1 = 0.4000000000000001 is an update instant
+    assert is_update_instant(0.1, 0.1, 0.1 + 3 * 0.1)
+    assert next_update_instant(0.1, 0.1, 0.4, strict=True) == pytest.approx(0.5, abs=1e-15)
+    assert next_update_instant(0.1, 0.1, 0.4, strict=False) == pytest.approx(0.4, abs=1e-15)
+    assert next_update_instant(0.0, 10.0, 12.5, strict=False) == 20.0
+    assert next_update_instant(0.0, 10.0, -5.0, strict=True) == 0.0
+    assert not is_update_instant(0.0, 10.0, 5.0)
 
 
 def test_topology_switch_changes_neighbours_at_its_instant() -> None:
@@ -182,7 +212,8 @@ def test_switch_and_delivery_at_one_instant_in_any_order() -> None:
         for ev in ((sw, dl) if switch_first else (dl, sw)):
             a.queue(ev)
         a.advance(11.0)
-        assert a.rejected_events == 0
+        assert a.causality_rejects == 0
+        assert a.non_neighbour_deliveries == 0
         return a.chi_hat(11.0)
 
     assert run(True) == run(False)

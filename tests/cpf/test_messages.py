@@ -1,31 +1,60 @@
-"""Wire messages: round trips and every kind of rejection (pure, no Zenoh)."""
+"""The wire (cpf.messages): one round trip per message, every key built and parsed,
+and the strict decoder against hostile bytes (pure, no Zenoh)."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 
-from cpf.agent import Delivery, Telemetry, Transmission
+from cpf.agent import Delivery, Telemetry, TopologySwitch, Transmission
 from cpf.errors import MessageError
 from cpf.messages import (
+    LIMITS,
+    STATUS_REQUEST,
+    Ack,
+    ChiMessage,
+    Grant,
+    KeyKind,
+    Keys,
     NetEvent,
     Outcome,
+    RejectRecord,
+    Role,
+    RunState,
+    RunStatus,
     SequenceTracker,
+    Start,
     TopologyAnnouncement,
-    delivery_from_wire,
-    delivery_to_wire,
-    dumps,
-    loads,
-    net_event_from_wire,
-    net_event_to_wire,
-    telemetry_from_wire,
-    telemetry_to_wire,
-    topology_from_wire,
-    topology_to_wire,
-    transmission_from_wire,
-    transmission_to_wire,
-    vehicle_id_from_key,
+    TopologyReply,
+    TopologyRequest,
+    decode_ack,
+    decode_chi,
+    decode_grant,
+    decode_inbox,
+    decode_net_event,
+    decode_reject,
+    decode_status,
+    decode_telemetry,
+    decode_topology,
+    decode_topology_reply,
+    decode_topology_request,
+    encode_ack,
+    encode_chi,
+    encode_grant,
+    encode_inbox,
+    encode_net_event,
+    encode_reject,
+    encode_status,
+    encode_telemetry,
+    encode_topology,
+    encode_topology_reply,
+    encode_topology_request,
+    parse,
+    parse_key,
+    user_name,
 )
 
 TM = Telemetry(
@@ -38,110 +67,197 @@ VIRTUAL = Telemetry(
     vehicle_id=1, seq=1, t=0.0, update=False, xi=0.0, chi=0.0, phi=0.0, phi_dot=0.0,
     chi_hat=(), topology_version=1,
 )
+TX = Transmission(src=3, seq=4, t=40.0, chi=12.5)
+DL = Delivery(t_deliver=40.5, src=3, chi=12.5, t_send=40.0, seq=4)
+SW = TopologySwitch(t_effective=50.0, version=2, neighbors=(1, 3), kc=0.05)
+ANN = TopologyAnnouncement(version=2, t_effective=50.0, ids=(1, 2, 3),
+                           edges=((2, 1), (3, 2), (1, 3)), h=10.0, kc=0.6931,
+                           Kc=(0.0693, 0.0693, 0.0693), rho=0.5, requested_by="operator")
 
 
-def _wire(obj: dict) -> dict:  # type: ignore[type-arg]
-    """Through real JSON bytes, as on the network."""
-    return loads(dumps(obj))
+# --------------------------------------------------------------------------- round trips
+ROUND_TRIPS: list[tuple[str, Any, Callable[[Any], bytes], Callable[[bytes], Any]]] = [
+    ("telemetry", TM, encode_telemetry, lambda b: decode_telemetry(b, key_id=2)),
+    ("telemetry-virtual", VIRTUAL, encode_telemetry, decode_telemetry),
+    ("chi", ChiMessage(TX), encode_chi, lambda b: decode_chi(b, key_id=3)),
+    ("chi-realtime", ChiMessage(TX, wall_ns=1_700_000_000_000_000_000), encode_chi,
+     decode_chi),
+    ("delivery", DL, encode_inbox, decode_inbox),
+    ("switch", SW, encode_inbox, decode_inbox),
+    ("start", Start(wall0=1.7e9, t0=0.0, speed=30.0), encode_inbox, decode_inbox),
+    ("grant", Grant(n=3, T=30.0, final=False, deliveries=(DL,), switches=(SW,)),
+     encode_grant, decode_grant),
+    ("grant-empty", Grant(n=0, T=0.0, final=True), encode_grant, decode_grant),
+    ("ack", Ack(vid=3, n=5, t=40.0, next_send=50.0, state_seq=8, chi_seq=4,
+                transmissions=(TX,), p=(1.0, 2.0), p_send=(0.5, 1.5), non_neighbour=1,
+                stale=2, unapplied=3), encode_ack, lambda b: decode_ack(b, 3, 5)),
+    ("net-event", NetEvent(seq=0, src=2, dst=1, tx_seq=0, t_send=0.0,
+                           outcome=Outcome.DELIVERED, t_deliver=0.0, delay=0.0),
+     encode_net_event, decode_net_event),
+    ("net-event-dropped", NetEvent(seq=1, src=2, dst=1, tx_seq=1, t_send=10.0,
+                                   outcome=Outcome.DROPPED, reason="loss"),
+     encode_net_event, decode_net_event),
+    ("topology", ANN, encode_topology, decode_topology),
+    ("status", RunStatus(state=RunState.ENDED, t=300.0, mode="lockstep", fleet="paper",
+                         grants=31, delivered=90, dropped=3, dropped_by_reason={"loss": 3},
+                         topology_version=2, versions=(ANN,), alive=("cpf/p/alive/shim/0",),
+                         rejected={"json": 1}, lost=(2,), remaining_globally_reachable=False,
+                         remaining_detail="none", expected={"cpf/p/net/event": 92},
+                         faults=("vehicle 2 left",), vehicle=2),
+     encode_status, decode_status),
+    ("reject", RejectRecord(t=1.0, key="cpf/p/vehicle/1/chi", reason="json", detail="bad",
+                            size=10, count=4, payload="[["), encode_reject, decode_reject),
+    ("topology-request", TopologyRequest(family="random", leader=1, p=0.5, seed=3),
+     encode_topology_request, decode_topology_request),
+    ("topology-request-edges", TopologyRequest(edges="2->1,3->2"), encode_topology_request,
+     decode_topology_request),
+    ("topology-reply", TopologyReply(accepted=True, version=2, t_effective=50.0, rho=0.5,
+                                     Kc=(0.1, 0.2), edges="2->1"),
+     encode_topology_reply, decode_topology_reply),
+    ("topology-reply-refused", TopologyReply(accepted=False, reason="no root"),
+     encode_topology_reply, decode_topology_reply),
+]
 
 
-def test_round_trips() -> None:
-    assert telemetry_from_wire(_wire(telemetry_to_wire(TM)), key_id=2) == TM
-    assert telemetry_from_wire(_wire(telemetry_to_wire(VIRTUAL))) == VIRTUAL
-    tx = Transmission(src=3, seq=4, t=40.0, chi=12.5)
-    assert transmission_from_wire(_wire(transmission_to_wire(tx)), key_id=3) == tx
-    d = Delivery(t_deliver=40.5, src=3, chi=12.5, t_send=40.0, seq=4)
-    assert delivery_from_wire(_wire(delivery_to_wire(d))) == d
-    ev = NetEvent(seq=0, src=2, dst=1, tx_seq=0, t_send=0.0, outcome=Outcome.DELIVERED,
-                  t_deliver=0.0, delay=0.0)
-    assert net_event_from_wire(_wire(net_event_to_wire(ev))) == ev
-    dr = NetEvent(seq=1, src=2, dst=1, tx_seq=1, t_send=10.0, outcome=Outcome.DROPPED,
-                  reason="loss")
-    assert net_event_from_wire(_wire(net_event_to_wire(dr))) == dr
-    top = TopologyAnnouncement(version=2, t_effective=200.0, ids=(1, 2, 3),
-                               edges=((2, 1), (3, 2), (1, 3)), h=10.0, kc=0.69,
-                               Kc=(0.069, 0.069, 0.069), rho=0.5)
-    assert topology_from_wire(_wire(topology_to_wire(top))) == top
-    assert top.neighbors(1) == (2,) and top.switch_for(3).neighbors == (1,)
+@pytest.mark.parametrize(("name", "value", "enc", "dec"), ROUND_TRIPS,
+                         ids=[r[0] for r in ROUND_TRIPS])
+def test_round_trip(name: str, value: Any, enc: Callable[[Any], bytes],
+                    dec: Callable[[bytes], Any]) -> None:
+    data = enc(value)
+    assert isinstance(data, bytes)
+    assert dec(data) == value
+    assert enc(dec(data)) == data  # encoding is canonical
 
 
-@pytest.mark.parametrize(
-    ("payload", "reason"),
-    [
-        (b"{not json", "json"),
-        (b"[1, 2]", "type"),
-        (b'{"v": 2, "id": 1}', "schema"),
-        (b'{"id": 1}', "schema"),
-    ],
-)
-def test_loads_rejects(payload: bytes, reason: str) -> None:
-    with pytest.raises(MessageError) as ei:
-        loads(payload)
-    assert ei.value.reason == reason
+def test_status_request_is_a_schema_1_object() -> None:
+    assert parse(STATUS_REQUEST, max_bytes=100) == {"v": 1, "kind": "status-request"}
 
 
-def _tx(**over: object) -> dict:  # type: ignore[type-arg]
-    obj = {"v": 1, "id": 2, "seq": 0, "t": 0.0, "chi": 1.0}
-    obj.update(over)
-    return obj
+# --------------------------------------------------------------------------- keys
+def test_keys_build_and_parse_every_key() -> None:
+    k = Keys("paper-1a")
+    built = {
+        k.chi(3): (KeyKind.CHI, 3), k.state(3): (KeyKind.STATE, 3),
+        k.inbox(12): (KeyKind.INBOX, 12), k.net_event: (KeyKind.NET_EVENT, None),
+        k.net_status: (KeyKind.NET_STATUS, None), k.net_reject: (KeyKind.NET_REJECT, None),
+        k.logger_reject: (KeyKind.LOGGER_REJECT, None), k.topology: (KeyKind.TOPOLOGY, None),
+        k.control_topology: (KeyKind.CONTROL_TOPOLOGY, None),
+        k.control_status: (KeyKind.CONTROL_STATUS, None),
+    }
+    assert k.chi(3) == "cpf/paper-1a/vehicle/3/chi"
+    for key, (kind, vid) in built.items():
+        info = k.parse(key)
+        assert (info.kind, info.vehicle) == (kind, vid), key
+    alive = k.parse(k.alive(Role.VEHICLE, 4))
+    assert (alive.kind, alive.role, alive.ident) == (KeyKind.ALIVE, Role.VEHICLE, 4)
+    assert k.alive_of(Role.SHIM) == "cpf/paper-1a/alive/shim/**"
+    assert k.all_vehicles(KeyKind.CHI) == "cpf/paper-1a/vehicle/*/chi"
+    assert user_name(Role.VEHICLE, 4) == "vehicle-4" and user_name(Role.LOGGER) == "logger"
 
 
-@pytest.mark.parametrize(
-    ("obj", "key_id", "reason"),
-    [
-        (_tx(id=3), 2, "sender"),  # sender id differs from the key's id
-        (_tx(chi="1.0"), 2, "type"),
-        (_tx(chi=True), 2, "type"),  # a bool is not a number
-        (_tx(seq=-1), 2, "type"),
-        (_tx(seq=1.5), 2, "type"),
-        (_tx(t=float("nan")), 2, "nonfinite"),
-        (_tx(chi=float("inf")), 2, "nonfinite"),
-        ({"v": 1, "id": 2, "seq": 0, "t": 0.0}, 2, "missing"),
-    ],
-)
-def test_transmission_rejects(obj: dict, key_id: int, reason: str) -> None:  # type: ignore[type-arg]
-    with pytest.raises(MessageError) as ei:
-        transmission_from_wire(obj, key_id=key_id)
-    assert ei.value.reason == reason
+@pytest.mark.parametrize("bad", [
+    "cpf/F/vehicle/x/chi", "cpf/F/vehicle/1/other", "cpf/F/vehicle/01/chi",
+    "cpf/F/vehicle/1/chi/extra", "other/F/net/event", "cpf/F/net/nope", "cpf",
+    "cpf/F/alive/admin/0", "cpf/F/vehicle/99999999999/chi", "x" * 300,
+])
+def test_unknown_keys_are_refused(bad: str) -> None:
+    with pytest.raises(MessageError) as info:
+        parse_key(bad)
+    assert info.value.reason == "key"
 
 
-def test_non_finite_never_encoded() -> None:
-    with pytest.raises(ValueError):
-        dumps(_tx(chi=float("nan")))
-    # json.loads accepts NaN tokens; the field validators refuse them
-    obj = json.loads('{"v": 1, "id": 2, "seq": 0, "t": 0.0, "chi": NaN}')
-    with pytest.raises(MessageError, match="not finite"):
-        transmission_from_wire(obj)
-
-
-def test_telemetry_rejects_bad_vectors() -> None:
-    bad = telemetry_to_wire(TM)
-    bad["eta"] = [1.0, 2.0]
-    with pytest.raises(MessageError, match="eta"):
-        telemetry_from_wire(bad)
-    bad = telemetry_to_wire(TM)
-    bad["chi_hat"] = {"x": 1.0}
-    with pytest.raises(MessageError, match="chi_hat"):
-        telemetry_from_wire(bad)
-
-
-def test_vehicle_id_from_key() -> None:
-    assert vehicle_id_from_key("cpf/paper/vehicle/12/chi") == 12
-    for bad in ("cpf/paper/net/event", "cpf/paper/vehicle/x/chi", "other/paper/vehicle/1/chi"):
-        with pytest.raises(MessageError):
-            vehicle_id_from_key(bad)
-
-
-def test_sequence_tracker_accounts_gaps_and_rejects() -> None:
-    tr = SequenceTracker()
-    for s in (0, 1, 2, 5, 6, 9):
-        tr.check("a", s)
-    with pytest.raises(MessageError) as ei:
-        tr.check("a", 9)
-    assert ei.value.reason == "sequence"
+def test_keys_of_another_fleet_are_refused() -> None:
+    with pytest.raises(MessageError, match="outside"):
+        Keys("a").parse("cpf/b/net/event")
     with pytest.raises(MessageError):
-        tr.check("a", 3)
-    tr.check("b", 10)
-    acc = tr.account()
-    assert acc["a"] == {"received": 6, "last_seq": 9, "gaps": 2, "missing": 4, "rejected": 2}
-    assert acc["b"]["missing"] == 0
+        Keys("bad/name")
+
+
+# --------------------------------------------------------------------------- strict parser
+@pytest.mark.parametrize(("payload", "reason"), [
+    (b"[" * 100_000, "json"),                      # RecursionError inside json
+    (b'{"v":1,"a":' + b"[" * 7 + b"]" * 7 + b"}", "depth"),
+    (b'{"v":1,"t":' + b"9" * 401 + b"}", "range"),  # 401-digit integer
+    (b'{"v":1,"t":1e999}', "nonfinite"),
+    (b'{"v":1,"t":NaN}', "nonfinite"),
+    (b'{"v":1,"t":-Infinity}', "nonfinite"),
+    (b'{"v":true}', "schema"),                      # True == 1 in Python: refused
+    (b'{"v":1.0}', "schema"),
+    (b'{"v":2}', "schema"),
+    (b"[1,2]", "type"),
+    (b"\xff\xfe", "json"),
+    (b"", "json"),
+    (b"x" * (LIMITS.chi + 1), "size"),
+])
+def test_strict_parser_refuses_hostile_payloads(payload: bytes, reason: str) -> None:
+    with pytest.raises(MessageError) as info:
+        parse(payload, max_bytes=max(len(payload), 1) if reason != "size" else LIMITS.chi)
+    assert info.value.reason == reason
+
+
+def test_decoders_check_types_sender_and_kind() -> None:
+    good = json.loads(encode_chi(ChiMessage(TX)))
+    for mutation, reason in [
+        ({"id": 2}, "sender"), ({"seq": -1}, "range"), ({"seq": 1.5}, "type"),
+        ({"chi": "1"}, "type"), ({"t": None}, "type"), ({"id": True}, "type"),
+    ]:
+        with pytest.raises(MessageError) as info:
+            decode_chi(json.dumps({**good, **mutation}).encode(), key_id=3)
+        assert info.value.reason == reason, mutation
+    with pytest.raises(MessageError, match="missing"):
+        decode_chi(json.dumps({k: v for k, v in good.items() if k != "chi"}).encode())
+    with pytest.raises(MessageError, match="grant"):
+        decode_grant(encode_inbox(DL))
+    with pytest.raises(MessageError, match="not the ack"):
+        decode_ack(encode_ack(Ack(vid=3, n=5, t=0.0, next_send=1.0, state_seq=-1, chi_seq=-1,
+                                  transmissions=())), 3, 6)
+    with pytest.raises(MessageError):
+        TopologyRequest()  # neither edges nor family
+
+
+def test_decoders_raise_only_message_error_on_random_mutations() -> None:
+    """Seeded mutations of every valid message: nothing but MessageError escapes."""
+    import numpy as np
+
+    rng = np.random.default_rng(20261216)
+    seeds = [enc(val) for _n, val, enc, _d in ROUND_TRIPS]
+    decoders = [d for *_x, d in ROUND_TRIPS]
+    outcomes = {"ok": 0, "rejected": 0}
+    for _ in range(3000):
+        data = bytearray(seeds[int(rng.integers(len(seeds)))])
+        for _m in range(int(rng.integers(1, 4))):
+            pos = int(rng.integers(len(data)))
+            op = int(rng.integers(3))
+            if op == 0:
+                data[pos] = int(rng.integers(256))
+            elif op == 1:
+                del data[pos]
+            else:
+                data[pos:pos] = bytes(rng.choice(list(b'[]{}",:0123456789e-.tn'), 3))
+        dec = decoders[int(rng.integers(len(decoders)))]
+        try:
+            dec(bytes(data))
+            outcomes["ok"] += 1
+        except MessageError:
+            outcomes["rejected"] += 1
+    assert outcomes["rejected"] > 2000  # most mutations are invalid, and all were refused
+
+
+# --------------------------------------------------------------------------- sequences
+def test_sequence_tracker() -> None:
+    st = SequenceTracker()
+    for s in (0, 1, 2, 5):
+        st.check("a", s)
+    with pytest.raises(MessageError):
+        st.check("a", 5)
+    acc = st.account()["a"]
+    assert acc == {"received": 4, "last_seq": 5, "gaps": 1, "missing": 2, "rejected": 1}
+
+
+def test_sequence_window_refuses_far_jumps_without_adopting_them() -> None:
+    st = SequenceTracker(window=10)
+    st.check("a", 0)
+    with pytest.raises(MessageError, match="more than 10"):
+        st.check("a", 10**18)
+    st.check("a", 1)  # the forged number was not adopted
+    assert st.last["a"] == 1

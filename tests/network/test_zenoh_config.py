@@ -29,13 +29,13 @@ from typing import Any
 import pytest
 import zenoh
 
+from cpf.messages import Keys, Role, user_name
 from cpf.network.zenoh_config import (
     AclFlow,
     AclMessage,
     AclRule,
     ZenohConfigError,
     access_control_section,
-    alive_key,
     client_config_dict,
     credentials_text,
     fleet_acl,
@@ -44,12 +44,12 @@ from cpf.network.zenoh_config import (
     router_bound_port,
     router_config,
     router_config_dict,
-    vehicle_user,
     wait_for_liveliness,
     write_credentials_file,
 )
 
 F = "F"
+K = Keys(F)
 CLIENT = Path(__file__).with_name("_acl_client.py")
 WAIT_S = 10.0  # bound of every wait; well above the ~10 ms the events take on loopback
 
@@ -173,7 +173,8 @@ class Router:
 @pytest.fixture(params=[True, False], ids=["acl", "no-acl"])
 def router(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Router]:
     """The shim's router: ephemeral port, usrpwd, fleet ACL (or none)."""
-    creds = generate_credentials([vehicle_user(1), vehicle_user(2), "logger", "operator"])
+    creds = generate_credentials([user_name(Role.VEHICLE, 1), user_name(Role.VEHICLE, 2),
+                                  "logger", "operator"])
     cred_file = write_credentials_file(creds, tmp_path / "credentials.txt")
     acl = fleet_acl(F, [1, 2]) if request.param else None
     session = zenoh.open(router_config(0, credentials_file=cred_file, acl=acl, adminspace=True))
@@ -248,11 +249,11 @@ def test_vehicle_publishes_only_its_own_keys(router: Router) -> None:
         ["put", f"cpf/{F}/topology", "spoof-topology"],
         ["put", f"{v}/1/inbox", "spoof-inbox"],
         ["put", f"cpf/{F}/control/x", "spoof-control"],
-        ["token", alive_key(F, "vehicle", 2)],
+        ["token", K.alive(Role.VEHICLE, 2)],
     ]
     allowed = [
         ["put", f"{v}/1/state", "state"],
-        ["token", alive_key(F, "vehicle", 1)],
+        ["token", K.alive(Role.VEHICLE, 1)],
         ["pub", f"{v}/1/chi", "marker"],  # declared publisher: needs the egress rule
         ["hold"],
     ]
@@ -270,11 +271,11 @@ def test_vehicle_publishes_only_its_own_keys(router: Router) -> None:
         assert got == [*spoofs, (f"{v}/1/state", "state"), (f"{v}/1/chi", "marker")]
     # liveliness: the router's (single) liveliness subscriber saw the own token
     # after the spoofed one would have arrived
-    tokens = _until(router.alive, (alive_key(F, "vehicle", 1), "PUT"))
-    spoofed = (alive_key(F, "vehicle", 2), "PUT")
+    tokens = _until(router.alive, (K.alive(Role.VEHICLE, 1), "PUT"))
+    spoofed = (K.alive(Role.VEHICLE, 2), "PUT")
     assert (spoofed in tokens) is (not acl_on)
     # clean shutdown of the client removes its token
-    _until(router.alive, (alive_key(F, "vehicle", 1), "DELETE"))
+    _until(router.alive, (K.alive(Role.VEHICLE, 1), "DELETE"))
 
 
 @pytest.mark.integration
@@ -284,11 +285,11 @@ def test_vehicle_receives_only_its_inbox_and_topology(router: Router) -> None:
     v = f"cpf/{F}/vehicle"
     snoops = [f"{v}/2/inbox", f"{v}/2/chi", f"cpf/{F}/net/event", f"cpf/{F}/**"]
     actions = [["sub", k] for k in [*snoops, f"cpf/{F}/topology"]]
-    actions += [["marker", f"{v}/1/inbox"], ["token", alive_key(F, "vehicle", 1)], ["wait_marker"]]
+    actions += [["marker", f"{v}/1/inbox"], ["token", K.alive(Role.VEHICLE, 1)], ["wait_marker"]]
     proc = _spawn(router.port, "vehicle-1", router.creds["vehicle-1"], actions)
     try:
         # token declared after the subscribers: once seen, they are all in place
-        assert wait_for_liveliness(router.session, alive_key(F, "vehicle", 1), timeout=WAIT_S)
+        assert wait_for_liveliness(router.session, K.alive(Role.VEHICLE, 1), timeout=WAIT_S)
         for key in [f"{v}/2/inbox", f"{v}/2/chi", f"cpf/{F}/net/event", f"cpf/{F}/topology"]:
             router.session.put(key, f"to {key}", congestion_control=zenoh.CongestionControl.BLOCK)
         router.session.put(
@@ -320,9 +321,9 @@ def test_vehicle_receives_only_its_inbox_and_topology(router: Router) -> None:
 @pytest.mark.integration
 @pytest.mark.timeout(20)
 def test_vehicle_can_see_the_shim_token(router: Router) -> None:
-    shim = alive_key(F, "shim", 0)
+    shim = K.alive(Role.SHIM, 0)
     actions = [
-        ["token", alive_key(F, "vehicle", 1)],
+        ["token", K.alive(Role.VEHICLE, 1)],
         ["wait_line"],
         ["live_get", f"cpf/{F}/alive/shim/*"],  # get BEFORE any liveliness subscriber
         ["wait_token", shim],  # liveliness subscriber, history=True
@@ -330,7 +331,7 @@ def test_vehicle_can_see_the_shim_token(router: Router) -> None:
     proc = _spawn(router.port, "vehicle-1", router.creds["vehicle-1"], actions)
     token = None
     try:
-        assert wait_for_liveliness(router.session, alive_key(F, "vehicle", 1), timeout=WAIT_S)
+        assert wait_for_liveliness(router.session, K.alive(Role.VEHICLE, 1), timeout=WAIT_S)
         token = router.session.liveliness().declare_token(shim)
         assert proc.stdin is not None
         proc.stdin.write("go\n")
@@ -368,13 +369,13 @@ def test_operator_queries_and_commands(router: Router) -> None:
         ["get", f"cpf/{F}/control/topology"],
         ["put", f"cpf/{F}/vehicle/1/inbox", "spoof"],
         ["pub", f"cpf/{F}/control/cmd", "marker"],
-        ["token", alive_key(F, "operator", 7)],
+        ["token", K.alive(Role.OPERATOR, 7)],
         ["hold"],
     ]
     proc = _spawn(router.port, "operator", router.creds["operator"], actions)
     try:
         got = _until(router.data, (f"cpf/{F}/control/cmd", "marker"))
-        assert wait_for_liveliness(router.session, alive_key(F, "operator", 7), timeout=WAIT_S)
+        assert wait_for_liveliness(router.session, K.alive(Role.OPERATOR, 7), timeout=WAIT_S)
     finally:
         report = _report(proc)
     assert report["replies"] == {
@@ -392,12 +393,12 @@ def test_logger_receives_the_whole_fleet(router: Router) -> None:
     actions = [
         ["sub", f"cpf/{F}/**"],
         ["marker", f"cpf/{F}/net/event"],
-        ["token", alive_key(F, "logger", 0)],
+        ["token", K.alive(Role.LOGGER, 0)],
         ["wait_marker"],
     ]
     proc = _spawn(router.port, "logger", router.creds["logger"], actions)
     try:
-        assert wait_for_liveliness(router.session, alive_key(F, "logger", 0), timeout=WAIT_S)
+        assert wait_for_liveliness(router.session, K.alive(Role.LOGGER, 0), timeout=WAIT_S)
         for key in [*keys, f"cpf/{F}/net/event"]:
             router.session.put(key, key, congestion_control=zenoh.CongestionControl.BLOCK)
     finally:

@@ -14,35 +14,53 @@ import pytest
 
 from cpf.agent import Telemetry, Transmission
 from cpf.messages import (
+    ChiMessage,
+    Keys,
     NetEvent,
     Outcome,
     dumps,
-    key_chi,
-    key_net_event,
-    key_state,
-    net_event_to_wire,
-    telemetry_to_wire,
-    transmission_to_wire,
+    encode_chi,
+    encode_net_event,
+    encode_telemetry,
+    net_event_obj,
 )
 from cpf.recorder.logger import (
     EndReason,
     LogSink,
     drain,
-    key_logger_reject,
-    key_status,
     pump,
     validate,
 )
 from cpf.trace import TraceWriter, iter_messages, read_attachments, read_metadata
 
 F = "testfleet-0a1b2c"
+K = Keys(F)
+
+
+def key_chi(_f: str, vid: int) -> str:
+    return K.chi(vid)
+
+
+def key_state(_f: str, vid: int) -> str:
+    return K.state(vid)
+
+
+def key_net_event(_f: str) -> str:
+    return K.net_event
+
+
+def key_status(_f: str) -> str:
+    return K.net_status
+
+
+def key_logger_reject(_f: str) -> str:
+    return K.logger_reject
 WALL = 1_700_000_000_000_000_000  # ns, an arbitrary wall receive time
 
 
 def tm(vid: int, seq: int, t: float) -> bytes:
     """A telemetry sample of vehicle ``vid`` as the agent puts it on the wire."""
-    return dumps(
-        telemetry_to_wire(
+    return encode_telemetry(
             Telemetry(
                 vehicle_id=vid,
                 seq=seq,
@@ -60,16 +78,15 @@ def tm(vid: int, seq: int, t: float) -> bytes:
                 gamma=1.0,
                 pf_error=0.2,
             )
-        )
     )
 
 
 def tx(vid: int, seq: int, t: float) -> bytes:
-    return dumps(transmission_to_wire(Transmission(src=vid, seq=seq, t=t, chi=0.1 * seq)))
+    return encode_chi(ChiMessage(Transmission(src=vid, seq=seq, t=t, chi=0.1 * seq)))
 
 
 def status_ended(t: float, expected: dict[str, int]) -> bytes:
-    return dumps({"v": 1, "state": "ended", "t": t, "expected": expected})
+    return json.dumps({"v": 1, "state": "ended", "t": t, "expected": expected}).encode()
 
 
 def new_sink(path: Path) -> LogSink:
@@ -116,13 +133,13 @@ def rejects(path: Path) -> list[dict]:
         (f"cpf/{F}/net/status", b'{"v": 1, "state": "running", "x": [1, {"y": NaN}]}', "nonfinite"),
         (key_chi(F, 1), b'{"v": 1, "id": 1, "seq": "3", "t": 0.0, "chi": 0.0}', "type"),
         # t beyond a uint64 of ns (~584 years)
-        (key_chi(F, 1), b'{"v": 1, "id": 1, "seq": 0, "t": 2e10, "chi": 0.0}', "type"),
-        (key_status(F), b'{"v": 1, "state": "running", "t": 1e300}', "type"),
+        (key_chi(F, 1), b'{"v": 1, "id": 1, "seq": 0, "t": 2e10, "chi": 0.0}', "range"),
+        (key_status(F), b'{"v": 1, "state": "running", "t": 1e300}', "range"),
         (key_net_event(F), b'{"v": 1, "seq": 0, "src": 1}', "missing"),
         (key_status(F), b'{"v": 1, "state": "ended", "t": 1.0, "expected": [1]}', "type"),
         (key_status(F), b'{"v": 1, "state": "ended", "t": 1.0, "expected": {"k": 1.5}}', "type"),
-        ("cpf/otherfleet/vehicle/1/chi", tx(1, 0, 0.0), "sender"),
-        (f"cpf/{F}/vehicle/x/chi", tx(1, 0, 0.0), "sender"),
+        ("cpf/otherfleet/vehicle/1/chi", tx(1, 0, 0.0), "key"),
+        (f"cpf/{F}/vehicle/x/chi", tx(1, 0, 0.0), "key"),
     ],
 )
 def test_bad_messages_are_rejected_with_reason(
@@ -143,13 +160,13 @@ def test_bad_messages_are_rejected_with_reason(
 
 
 def test_valid_messages_of_every_kind_pass(tmp_path: Path) -> None:
-    ev = net_event_to_wire(
+    ev = encode_net_event(
         NetEvent(seq=0, src=1, dst=2, tx_seq=0, t_send=10.0, outcome=Outcome.DROPPED, reason="loss")
     )
     cases = [
         (key_state(F, 1), tm(1, 0, 0.0), 0),
         (key_chi(F, 2), tx(2, 4, 10.0), 4),
-        (key_net_event(F), dumps(ev), 0),
+        (key_net_event(F), ev, 0),
         (
             f"cpf/{F}/vehicle/2/inbox",
             dumps(
@@ -165,11 +182,11 @@ def test_valid_messages_of_every_kind_pass(tmp_path: Path) -> None:
             ),
             None,
         ),
-        (f"cpf/{F}/vehicle/2/inbox", dumps({"v": 1, "kind": "start", "wall0": 1.5}), None),
+        (f"cpf/{F}/vehicle/2/inbox", dumps({"v": 1, "kind": "start", "wall0": 1.5, "t0": 0.0, "speed": 1.0}), None),
         (key_status(F), status_ended(20.0, {key_state(F, 1): 0}), None),
     ]
     for key, payload, seq in cases:
-        acc = validate(F, key, payload)
+        acc = validate(K, key, payload)
         assert acc.seq == seq, key
 
 
@@ -405,7 +422,7 @@ def test_mutated_messages_never_crash_the_sink(tmp_path: Path) -> None:
     never an exception (the logger must survive any payload)."""
     import numpy as np
 
-    ev = net_event_to_wire(
+    ev = net_event_obj(
         NetEvent(
             seq=0,
             src=1,

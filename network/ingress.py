@@ -1,0 +1,232 @@
+"""What the shim accepts from a vehicle: bounded, validated, never trusted.
+
+Every vehicle process is treated as possibly hostile or broken.  A message on
+``vehicle/{i}/chi`` or ``vehicle/{i}/state`` passes, in order:
+
+1. the key: one of this fleet's vehicles, a leaf the shim consumes;
+2. the strict decoder of :mod:`cpf.messages` (size limit per kind, UTF-8 JSON
+   object, schema 1, finite numbers, integers of at most 19 digits, bounded depth,
+   every field typed, sender id equal to the key's id);
+3. semantic bounds derived from the scenario (:class:`Bounds`):
+
+   * a chi's send time ``t`` lies within one period h of the sender's own schedule
+     for its ``seq`` (TDMA offset and clock errors included), and not after the
+     shim's clock by more than h;
+   * ``|chi| <= chi_limit(t)`` (see :meth:`Bounds.chi_limit`);
+   * a telemetry sample's ``t`` lies in [t0 - h, now + h] and its position within
+     :data:`POSITION_LIMIT_M` of the origin;
+   * ``seq`` strictly increases per key and jumps at most :data:`SEQ_WINDOW` ahead.
+
+Only then is the sequence number adopted: a rejected message changes no state.
+Rejections are counted per (key, reason) and summarised by :class:`RejectLog` into
+at most one record per second per key and reason, each carrying its count, so a
+flood costs one record a second and nothing goes unaccounted.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+from cpf.agent import TIME_TOL, AgentConfig, AgentCore, Telemetry, Transmission
+from cpf.errors import CpfError, MessageError
+from cpf.messages import (
+    KeyKind,
+    Keys,
+    Reason,
+    RejectRecord,
+    SequenceTracker,
+    decode_chi,
+    decode_telemetry,
+)
+
+#: Largest accepted jump of a sequence number above the previous one.
+SEQ_WINDOW = 1000
+#: Largest accepted |x|, |y| of a telemetry position, m.
+POSITION_LIMIT_M = 1e7
+#: Safety factor of the chi bound (see Bounds.chi_limit).
+CHI_MARGIN = 10.0
+#: Wall seconds between two reject records of one (key, reason).
+REJECT_RECORD_PERIOD_S = 1.0
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """The scenario's limits on what a vehicle may say.
+
+    Attributes:
+        t0: initial time, s.  h: period, s.  v_L: leader speed, 1/s.
+        chi0_max: max_i |chi_i(t0)|, m of xi.
+        configs: each vehicle's schedule (its AgentConfig).
+    """
+
+    t0: float
+    h: float
+    v_L: float
+    chi0_max: float
+    configs: Mapping[int, AgentConfig]
+
+    @classmethod
+    def of(cls, configs: Mapping[int, AgentConfig]) -> Bounds:
+        any_cfg = next(iter(configs.values()))
+        chi0 = max(abs(AgentCore(c).chi) for c in configs.values())
+        return cls(t0=any_cfg.t0, h=any_cfg.h, v_L=any_cfg.v_L, chi0_max=chi0,
+                   configs=configs)
+
+    def chi_limit(self, t: float) -> float:
+        """|chi| allowed at time t (s): CHI_MARGIN x (1 + max_i |chi_i(t0)| + |v_L| (|t - t0|
+        + h)).  chi_i = xi_i - phi_i moves at about v_L (the coordination law steers xi_dot
+        around v_L), so a factor of ten over the furthest any vehicle can have gone is
+        far beyond any honest value and far below an overflow."""
+        return CHI_MARGIN * (1.0 + self.chi0_max + abs(self.v_L) * (abs(t - self.t0) + self.h))
+
+    def send_instant(self, vid: int, seq: int) -> float:
+        """The instant of vehicle ``vid``'s transmission number ``seq`` (s)."""
+        cfg = self.configs[vid]
+        return cfg.clock_instant(cfg.first_send_index() + seq)
+
+
+@dataclass
+class RejectLog:
+    """Counts rejections per (key, reason); at most one record per period per pair.
+
+    ``emit(record)`` receives each summarising :class:`RejectRecord` (its ``count`` is
+    the number of rejections since the previous record of that pair); :meth:`flush`
+    emits what is still pending (at the end of the run), so the records' counts sum
+    to :attr:`total`.
+    """
+
+    emit: Callable[[RejectRecord], None]
+    period_s: float = REJECT_RECORD_PERIOD_S
+    clock: Callable[[], float] = time.monotonic
+    by_reason: dict[str, int] = field(default_factory=dict)
+    by_key: dict[str, int] = field(default_factory=dict)
+    _pending: dict[tuple[str, str], tuple[int, RejectRecord]] = field(default_factory=dict)
+    _last: dict[tuple[str, str], float] = field(default_factory=dict)
+
+    @property
+    def total(self) -> int:
+        return sum(self.by_reason.values())
+
+    def reject(self, t: float, key: str, reason: str, detail: str, size: int) -> bool:
+        """Count one rejection; True when a record was emitted for it now."""
+        self.by_reason[reason] = self.by_reason.get(reason, 0) + 1
+        self.by_key[key] = self.by_key.get(key, 0) + 1
+        pair = (key, reason)
+        n, _ = self._pending.get(pair, (0, None))
+        rec = RejectRecord(t=t, key=key, reason=reason, detail=detail, size=size)
+        self._pending[pair] = (n + 1, rec)
+        now = self.clock()
+        last = self._last.get(pair)
+        if last is None or now - last >= self.period_s:
+            self._emit(pair, now)
+            return True
+        return False
+
+    def _emit(self, pair: tuple[str, str], now: float) -> None:
+        n, rec = self._pending.pop(pair)
+        self._last[pair] = now
+        self.emit(RejectRecord(t=rec.t, key=rec.key, reason=rec.reason, detail=rec.detail,
+                               size=rec.size, count=n))
+
+    def tick(self) -> None:
+        """Emit the pending summaries whose period has passed."""
+        now = self.clock()
+        for pair in [p for p in self._pending if now - self._last.get(p, -math.inf)
+                     >= self.period_s]:
+            self._emit(pair, now)
+
+    def flush(self) -> None:
+        now = self.clock()
+        for pair in list(self._pending):
+            self._emit(pair, now)
+
+
+Accepted = Transmission | Telemetry
+
+
+class Ingress:
+    """Validates what vehicles publish (see the module docstring).
+
+    Args:
+        keys: the fleet's key space.
+        bounds: the scenario's limits.
+        rejects: where rejections are counted and recorded.
+    """
+
+    def __init__(self, keys: Keys, bounds: Bounds, rejects: RejectLog) -> None:
+        self.keys = keys
+        self.bounds = bounds
+        self.rejects = rejects
+        self.tracker = SequenceTracker(window=SEQ_WINDOW)
+        #: last accepted sequence number per key
+        self.last: dict[str, int] = {}
+        self.accepted = 0
+
+    def accept(self, key: str, raw: bytes, now: float) -> Accepted | None:
+        """The validated transmission or telemetry sample of ``raw`` received on ``key``
+        when the shim's clock reads ``now`` (s); None when rejected (and recorded)."""
+        try:
+            info = self.keys.parse(key)
+            vid = info.vehicle
+            if vid is None or vid not in self.bounds.configs or info.kind not in (
+                KeyKind.CHI, KeyKind.STATE
+            ):
+                raise MessageError(Reason.KEY.value, f"the shim does not consume {key[:120]}")
+            out: Accepted
+            if info.kind is KeyKind.CHI:
+                tx = decode_chi(raw, key_id=vid).tx
+                self._check_chi(tx, now)
+                seq = tx.seq
+                out = tx
+            else:
+                tm = decode_telemetry(raw, key_id=vid)
+                self._check_telemetry(tm, now)
+                seq = tm.seq
+                out = tm
+            self.tracker.check(key, seq)
+        except MessageError as exc:
+            self.rejects.reject(now, key[:256], exc.reason, exc.detail, len(raw))
+            return None
+        except CpfError as exc:  # a bound computed from a bad value (never expected)
+            self.rejects.reject(now, key[:256], Reason.RANGE.value, str(exc)[:200], len(raw))
+            return None
+        self.last[key] = seq
+        self.accepted += 1
+        return out
+
+    def check_transmission(self, tx: Transmission, now: float) -> None:
+        """The bounds of a chi (a lockstep acknowledgement lists the vehicle's
+        transmissions); MessageError when one is violated."""
+        if tx.src not in self.bounds.configs:
+            raise MessageError(Reason.SENDER.value, f"unknown vehicle {tx.src}")
+        self._check_chi(tx, now)
+
+    def _check_chi(self, tx: Transmission, now: float) -> None:
+        b = self.bounds
+        expected = b.send_instant(tx.src, tx.seq)
+        if abs(tx.t - expected) > b.h + TIME_TOL:
+            raise MessageError(Reason.TIME.value,
+                               f"t = {tx.t:.6g} s is more than h from transmission {tx.seq}'s "
+                               f"instant {expected:.6g} s")
+        if tx.t > now + b.h + TIME_TOL:
+            raise MessageError(Reason.TIME.value,
+                               f"t = {tx.t:.6g} s is ahead of the shim's clock {now:.6g} s")
+        lim = b.chi_limit(tx.t)
+        if abs(tx.chi) > lim:
+            raise MessageError(Reason.RANGE.value, f"|chi| = {abs(tx.chi):.6g} exceeds {lim:.6g}")
+
+    def _check_telemetry(self, tm: Telemetry, now: float) -> None:
+        b = self.bounds
+        if not b.t0 - b.h - TIME_TOL <= tm.t <= now + b.h + TIME_TOL:
+            raise MessageError(Reason.TIME.value,
+                               f"t = {tm.t:.6g} s outside [{b.t0 - b.h:.6g}, {now + b.h:.6g}]")
+        if tm.eta is not None and (abs(tm.eta[0]) > POSITION_LIMIT_M
+                                   or abs(tm.eta[1]) > POSITION_LIMIT_M):
+            raise MessageError(Reason.RANGE.value,
+                               f"position beyond {POSITION_LIMIT_M:g} m of the origin")
+        lim = b.chi_limit(tm.t)
+        if abs(tm.chi) > lim:
+            raise MessageError(Reason.RANGE.value, f"|chi| = {abs(tm.chi):.6g} exceeds {lim:.6g}")
