@@ -43,6 +43,7 @@ from cpf.errors import CpfError, MessageError
 from cpf.messages import (
     LIMITS,
     ChiMessage,
+    End,
     Keys,
     Reason,
     Role,
@@ -63,6 +64,10 @@ from cpf.sim import ack_of, apply_grant
 POLL_S = 0.1
 #: Exit status of a vehicle whose shim disappeared mid-run.
 EXIT_SHIM_LOST = 3
+#: Exit status of a vehicle that finished but never heard the shim's End.
+EXIT_NO_END = 5
+#: Wall seconds a finished vehicle waits for the shim's End before it leaves anyway.
+END_WAIT_S = 30.0
 
 
 class StopRequested(Exception):
@@ -149,6 +154,15 @@ class Inbox:
         return item
 
 
+def on_inbox_sample(inbox: Inbox) -> Callable[[Any], None]:
+    """The inbox subscriber's callback: the payload (its size only, when over the limit)."""
+    def on_inbox(sample: Any) -> None:
+        size = len(sample.payload)
+        inbox.q.put(sample.payload.to_bytes() if size <= LIMITS.inbox else size)
+
+    return on_inbox
+
+
 def watch_shim(session: Any, keys: Keys, inbox: Inbox) -> Any:
     """A liveliness subscriber that tells ``inbox`` when the shim's token goes away."""
     import zenoh
@@ -161,6 +175,30 @@ def watch_shim(session: Any, keys: Keys, inbox: Inbox) -> Any:
                                                    history=True)
 
 
+def await_end(inbox: Inbox, stop: threading.Event, counters: Counters) -> int:
+    """After the vehicle's last output: wait until the shim confirms it received it all
+    (its :class:`End`), so closing the session loses nothing still queued.  0 once
+    confirmed, EXIT_NO_END after END_WAIT_S."""
+    deadline = time.monotonic() + END_WAIT_S
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            print(f"agent: error: no End from the shim within {END_WAIT_S:g} s of the end of "
+                  "the run", file=sys.stderr, flush=True)
+            return EXIT_NO_END
+        item = inbox.take(stop, min(POLL_S, left))
+        if item is None:
+            continue
+        if not isinstance(item, bytes):  # a late query (lockstep): nothing to grant
+            item.reply_err(dumps({"v": 1, "error": "the run has ended"}))
+            continue
+        try:
+            if isinstance(decode_inbox(item), End):
+                return 0
+        except MessageError as exc:
+            counters.reject(exc.reason, str(exc))
+
+
 def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Event,
                  counters: Counters) -> int:
     vid = core.vehicle_id
@@ -168,6 +206,7 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
     outputs = Outputs(session, keys, vid, counters, wall_stamp=False)
     inbox = Inbox()
     qable = session.declare_queryable(keys.inbox(vid), inbox.q.put)
+    sub = session.declare_subscriber(keys.inbox(vid), on_inbox_sample(inbox))
     shim = watch_shim(session, keys, inbox)
     token = session.liveliness().declare_token(keys.alive(Role.VEHICLE, vid))
     try:
@@ -175,6 +214,9 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         while True:
             query = inbox.take(stop, POLL_S)
             if query is None:
+                continue
+            if isinstance(query, bytes | int):  # a put on the inbox: only End, at the end
+                counters.reject(Reason.SEQUENCE.value, "an inbox message before the final grant")
                 continue
             try:
                 payload = query.payload
@@ -194,10 +236,11 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
             query.reply(query.key_expr, encode_ack(ack_of(core, grant.n, txs)))
             del query
             if grant.final:
-                return 0
+                return await_end(inbox, stop, counters)
     finally:
         token.undeclare()
         shim.undeclare()
+        sub.undeclare()
         qable.undeclare()
 
 
@@ -207,27 +250,28 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
     keys = Keys(run.fleet)
     outputs = Outputs(session, keys, vid, counters, wall_stamp=True)
     inbox = Inbox()
-
-    def on_inbox(sample: Any) -> None:
-        size = len(sample.payload)
-        inbox.q.put(sample.payload.to_bytes() if size <= LIMITS.inbox else size)
-
-    sub = session.declare_subscriber(keys.inbox(vid), on_inbox)
+    sub = session.declare_subscriber(keys.inbox(vid), on_inbox_sample(inbox))
     shim = watch_shim(session, keys, inbox)
     token = session.liveliness().declare_token(keys.alive(Role.VEHICLE, vid))
     t0 = core.t
     speed = run.speed
     wall0: float | None = None
+
+    def target() -> float:
+        """Now on the simulated clock, never past the end of the run (s)."""
+        assert wall0 is not None
+        now_sim = t0 + (time.time() - wall0) * speed
+        return now_sim if t_end is None else min(now_sim, t_end)
+
     try:
         while True:
             if wall0 is None:
                 timeout = POLL_S
             else:
-                now_sim = t0 + (time.time() - wall0) * speed
-                target = now_sim if t_end is None else min(now_sim, t_end)
-                outputs.publish(core.advance(target))
-                if t_end is not None and target >= t_end:
-                    return 0
+                tgt = target()
+                outputs.publish(core.advance(tgt))
+                if t_end is not None and tgt >= t_end:
+                    return await_end(inbox, stop, counters)
                 nxt = core.next_wake_time()
                 if t_end is not None:
                     nxt = min(nxt, t_end)
@@ -247,13 +291,14 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 if wall0 is None:
                     raise MessageError(Reason.SEQUENCE.value,
                                        f"{type(msg).__name__} before the start message")
-                outputs.publish(core.advance(t0 + (time.time() - wall0) * speed))
+                outputs.publish(core.advance(target()))
                 if isinstance(msg, TopologySwitch):
                     core.queue(msg, at=max(msg.t_effective, core.t))
-                else:
-                    assert isinstance(msg, Delivery)
+                elif isinstance(msg, Delivery):
                     core.queue(msg, at=max(msg.t_deliver, core.t))
                     counters.deliveries += 1
+                else:
+                    raise MessageError(Reason.SEQUENCE.value, "End before the end of the run")
             except (MessageError, CpfError) as exc:
                 counters.reject(getattr(exc, "reason", "invalid"), str(exc))
     finally:

@@ -169,6 +169,21 @@ class AgentConfig:
             k += 1
         return k
 
+    def telemetry_instants(self, t_end: float) -> list[float]:
+        """Every telemetry instant in [t0, t_end], s: the sample instants
+        t0 + q telemetry_period and the transmission instants, instants within TIME_TOL
+        being one (exactly where :meth:`AgentCore.advance` emits a sample)."""
+        samples = []
+        q = 0
+        while self.t0 + q * self.telemetry_period <= t_end + TIME_TOL:
+            samples.append(self.t0 + q * self.telemetry_period)
+            q += 1
+        out: list[float] = []
+        for t in sorted(samples + self.send_instants(t_end)):
+            if not out or t - out[-1] > TIME_TOL:
+                out.append(t)
+        return out
+
     def send_instants(self, t_end: float) -> list[float]:
         """Every transmission instant in [t0, t_end], s."""
         k = self.first_send_index()

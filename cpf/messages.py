@@ -18,6 +18,7 @@ Nothing here does I/O.  This module owns:
   delivery                ``vehicle/{i}/inbox``         :class:`cpf.agent.Delivery`
   topology switch         ``vehicle/{i}/inbox``         :class:`cpf.agent.TopologySwitch`
   start (realtime)        ``vehicle/{i}/inbox``         :class:`Start`
+  end                     ``vehicle/{i}/inbox``         :class:`End`
   grant (lockstep query)  ``vehicle/{i}/inbox``         :class:`Grant`
   ack (reply to a grant)  ``vehicle/{i}/inbox``         :class:`Ack`
   net event               ``net/event``                 :class:`NetEvent`
@@ -624,7 +625,15 @@ class Start:
     speed: float
 
 
-InboxMessage = Delivery | TopologySwitch | Start
+@dataclass(frozen=True)
+class End:
+    """The shim has received this vehicle's last transmission and telemetry sample: the
+    vehicle may close its session (closing earlier could lose what is still queued)."""
+
+    t: float
+
+
+InboxMessage = Delivery | TopologySwitch | Start | End
 
 
 def encode_inbox(msg: InboxMessage) -> bytes:
@@ -633,6 +642,8 @@ def encode_inbox(msg: InboxMessage) -> bytes:
         return dumps(_delivery_obj(msg))
     if isinstance(msg, TopologySwitch):
         return dumps(_switch_obj(msg))
+    if isinstance(msg, End):
+        return dumps({"v": SCHEMA_VERSION, "kind": "end", "t": msg.t})
     return dumps({"v": SCHEMA_VERSION, "kind": "start", "wall0": msg.wall0, "t0": msg.t0,
                   "speed": msg.speed})
 
@@ -649,6 +660,8 @@ def decode_inbox(raw: bytes | str) -> InboxMessage:
             if speed <= 0:
                 raise MessageError(Reason.RANGE.value, "field 'speed' is not positive")
             return Start(wall0=_num(obj, "wall0"), t0=_num(obj, "t0"), speed=speed)
+        if kind == "end":
+            return End(t=_num(obj, "t"))
         raise MessageError(Reason.TYPE.value, f"unknown inbox kind {str(kind)[:40]!r}")
 
     return _decode(raw, LIMITS.inbox, build)

@@ -3,9 +3,17 @@
 Registered into the ``cpf`` command by :func:`add_parsers` (called by the composition root
 :mod:`cpf.cli`); ``python -m cpf.deploy.cli ...`` runs the same commands alone.
 
-Exit codes: 0 success; 1 a failed run (or, for status, not everything RUNNING);
-2 bad input, including a scenario that does not load (one line on stderr);
-130 interrupted (SIGINT/SIGTERM).
+Exit codes: 0 success; 1 a failed run -- a program could not start, exited non-zero,
+died of a signal or had to be killed while stopping (for ``down``: a program of the run
+had failed or had to be killed; for ``status``: not everything RUNNING); 2 bad input,
+including a scenario that does not load (one line on stderr); 130 interrupted
+(SIGINT/SIGTERM stop the whole fleet, within about 3 s).
+
+Modules: :mod:`cpf.deploy.programs` (the programs, supervisord.conf),
+:mod:`cpf.deploy.supervision` (XML-RPC client, bounded stop, process hygiene),
+:mod:`cpf.deploy.report` (results, exit codes, result.json),
+:mod:`cpf.deploy.launcher` (``run``/``up``), :mod:`cpf.deploy.fleetctl`
+(``status``/``down``), :mod:`cpf.deploy.operator` (``topology``).
 """
 
 from __future__ import annotations
@@ -40,7 +48,7 @@ def _speed(cmd: str, text: str) -> float | None:
 
 
 def _launch(args: argparse.Namespace, cmd: str, *, forever: bool) -> int:
-    from cpf.deploy.launcher import LaunchError, launch, prepare_run
+    from cpf.deploy.launcher import LaunchError, launch, prepare
     from cpf.rundir import Mode
 
     speed = _speed(cmd, args.speed)
@@ -65,12 +73,12 @@ def _launch(args: argparse.Namespace, cmd: str, *, forever: bool) -> int:
     elif not forever:
         return _fail(cmd, "--out FILE.mcap is required (the trace the logger writes)")
     try:
-        info = prepare_run(args.scenario, out, mode, speed, forever, args.run_dir)
+        run = prepare(args.scenario, out, mode, speed, forever, args.run_dir)
     except ScenarioError as exc:
         return _fail(cmd, f"{args.scenario}: {exc}")
     except (LaunchError, CpfError, OSError) as exc:
         return _fail(cmd, str(exc))
-    return launch(info, detach=forever)
+    return launch(run.info, detach=forever, scenario=run.scenario)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -82,7 +90,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from cpf.deploy.launcher import status
+    from cpf.deploy.fleetctl import status
 
     try:
         return status(args.run_dir)
@@ -91,7 +99,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_down(args: argparse.Namespace) -> int:
-    from cpf.deploy.launcher import down
+    from cpf.deploy.fleetctl import down
 
     try:
         return down(args.run_dir)
@@ -111,7 +119,8 @@ def add_parsers(sub: Any) -> None:
             "Run SCENARIO as real OS processes under supervisord: the network shim (Zenoh "
             "router, topology, time authority), the logger and one process per vehicle. "
             "Waits until the run ends, prints each process's exit status, and exits "
-            "non-zero if any failed. Ctrl-C stops the whole fleet (exit 130)."
+            "non-zero if any failed. Ctrl-C or SIGTERM stops the whole fleet within about "
+            "3 s (exit 130)."
         ),
     )
     p.add_argument("scenario", help="scenario TOML file (see scenarios/paper.toml)")
@@ -149,7 +158,9 @@ def add_parsers(sub: Any) -> None:
 
     p = sub.add_parser("down", help="stop a fleet started by cpf up",
                        description="Stop every process of the run (vehicles, shim, logger), "
-                                   "shut supervisord down and check nothing of the run remains.")
+                                   "shut supervisord down and check nothing of the run remains. "
+                                   "Exits 1 if a program of the run had failed or had to be "
+                                   "killed.")
     p.add_argument("--run-dir", metavar="DIR", help=_RUN_DIR_HELP)
     p.set_defaults(func=cmd_down)
 

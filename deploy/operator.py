@@ -19,9 +19,21 @@ import sys
 from pathlib import Path
 from typing import IO, Any
 
-from cpf.errors import CpfError
-from cpf.messages import key_control
-from cpf.rundir import RUN_FILE, Role, RunDirError, RunInfo, read_secret, user_name
+from cpf.errors import CpfError, MessageError
+from cpf.messages import (
+    STATUS_REQUEST,
+    Keys,
+    Role,
+    RunStatus,
+    TopologyReply,
+    TopologyRequest,
+    decode_status,
+    decode_topology_reply,
+    encode_topology_request,
+    status_obj,
+    user_name,
+)
+from cpf.rundir import RUN_FILE, RunDirError, RunInfo, read_secret
 
 RUNS_DIR = "runs"
 #: Wall seconds to wait for the shim's answer.
@@ -58,8 +70,8 @@ def find_run(fleet: str | None, run_dir: str | None, root: Path) -> RunInfo:
     raise OperatorError(f"no run of fleet {fleet!r} under {root}")
 
 
-def request(info: RunInfo, leaf: str, payload: dict[str, Any]) -> dict[str, Any]:
-    """One query to ``cpf/F/control/<leaf>``; the shim's JSON answer."""
+def query(info: RunInfo, key: str, payload: bytes) -> bytes:
+    """One query to ``key`` of the run's shim; the payload of its first answer."""
     import zenoh
 
     from cpf.network.zenoh_config import client_config
@@ -72,70 +84,81 @@ def request(info: RunInfo, leaf: str, payload: dict[str, Any]) -> dict[str, Any]
         raise OperatorError(f"cannot reach the shim of {info.fleet} at "
                             f"{info.router_endpoint}: {exc}") from None
     try:
-        replies = list(session.get(key_control(info.fleet, leaf),
-                                   payload=json.dumps({"v": 1, **payload}).encode(),
-                                   timeout=REPLY_TIMEOUT_S))
+        replies = list(session.get(key, payload=payload, timeout=REPLY_TIMEOUT_S))
     finally:
         session.close()
     for r in replies:
         if r.ok is not None:
-            try:
-                obj = json.loads(r.ok.payload.to_bytes())
-            except ValueError:
-                raise OperatorError("the shim's answer is not JSON") from None
-            if isinstance(obj, dict):
-                return obj
+            return bytes(r.ok.payload.to_bytes())
     raise OperatorError(f"no answer from the shim of {info.fleet} "
                         f"({len(replies)} replies, none usable; is the fleet running?)")
+
+
+def request_topology(info: RunInfo, req: TopologyRequest) -> TopologyReply:
+    """Ask the shim of the run for a new topology; its (decoded) answer."""
+    raw = query(info, Keys(info.fleet).control_topology, encode_topology_request(req))
+    try:
+        return decode_topology_reply(raw)
+    except MessageError as exc:
+        raise OperatorError(f"the shim's answer is not a topology reply: {exc}") from None
+
+
+def request_status(info: RunInfo) -> RunStatus:
+    """The shim's status (its answer to ``control/status``)."""
+    raw = query(info, Keys(info.fleet).control_status, STATUS_REQUEST)
+    try:
+        return decode_status(raw)
+    except MessageError as exc:
+        raise OperatorError(f"the shim's answer is not a status: {exc}") from None
 
 
 def topology_set(args: argparse.Namespace, out: IO[str], err: IO[str]) -> int:
     if (args.edges is None) == (args.family is None):
         print("cpf topology set: error: give exactly one of --edges or --family", file=err)
         return EXIT_BAD_INPUT
-    payload: dict[str, Any] = {}
     if args.edges is not None:
-        payload["edges"] = args.edges
+        req = TopologyRequest(edges=args.edges)
     else:
-        payload["family"] = args.family
-        if args.leader is not None:
-            payload["leader"] = args.leader
-        if args.p is not None:
-            payload["p"] = args.p
-        if args.seed is not None:
-            payload["seed"] = args.seed
+        req = TopologyRequest(family=args.family, leader=args.leader, p=args.p, seed=args.seed)
     try:
         info = find_run(args.fleet, args.run_dir, Path(args.root))
-    except (OperatorError, RunDirError) as exc:
+    except (OperatorError, RunDirError, MessageError) as exc:
         print(f"cpf topology set: error: {exc}", file=err)
         return EXIT_BAD_INPUT
     try:
-        ans = request(info, "topology", payload)
+        ans = request_topology(info, req)
     except (OperatorError, RunDirError) as exc:
         print(f"cpf topology set: error: {exc}", file=err)
         return EXIT_UNREACHABLE
-    if ans.get("accepted") is True:
-        print(f"accepted: topology version {ans.get('version')} ({ans.get('edges')}) holds from "
-              f"t = {ans.get('t_effective')} s; rho(E11) = {ans.get('rho')}", file=out)
+    if ans.accepted:
+        print(f"accepted: topology version {ans.version} ({ans.edges}) holds from "
+              f"t = {ans.t_effective} s; rho(E11) = {ans.rho}", file=out)
         if args.json:
-            print(json.dumps(ans, sort_keys=True), file=out)
+            print(json.dumps(reply_obj(ans), sort_keys=True), file=out)
         return EXIT_OK
-    print(f"cpf topology set: rejected: {ans.get('reason', 'no reason given')}", file=err)
+    print(f"cpf topology set: rejected: {ans.reason or 'no reason given'}", file=err)
     return EXIT_REJECTED
+
+
+def reply_obj(ans: TopologyReply) -> dict[str, Any]:
+    """The answer as the JSON object ``--json`` prints."""
+    return {"accepted": ans.accepted, "reason": ans.reason, "version": ans.version,
+            "t_effective": ans.t_effective, "rho": ans.rho, "Kc": list(ans.Kc),
+            "edges": ans.edges}
 
 
 def topology_show(args: argparse.Namespace, out: IO[str], err: IO[str]) -> int:
     try:
         info = find_run(args.fleet, args.run_dir, Path(args.root))
-    except (OperatorError, RunDirError) as exc:
+    except (OperatorError, RunDirError, MessageError) as exc:
         print(f"cpf topology show: error: {exc}", file=err)
         return EXIT_BAD_INPUT
     try:
-        ans = request(info, "status", {})
+        st = request_status(info)
     except (OperatorError, RunDirError) as exc:
         print(f"cpf topology show: error: {exc}", file=err)
         return EXIT_UNREACHABLE
-    print(json.dumps(ans, indent=2, sort_keys=True), file=out)
+    print(json.dumps(status_obj(st), indent=2, sort_keys=True), file=out)
     return EXIT_OK
 
 

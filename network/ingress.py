@@ -10,8 +10,8 @@ Every vehicle process is treated as possibly hostile or broken.  A message on
 3. semantic bounds derived from the scenario (:class:`Bounds`):
 
    * a chi's send time ``t`` lies within one period h of the sender's own schedule
-     for its ``seq`` (TDMA offset and clock errors included), and not after the
-     shim's clock by more than h;
+     for its ``seq`` (TDMA offset and clock errors included), not after the shim's
+     clock by more than h, and not after the end of the run;
    * ``|chi| <= chi_limit(t)`` (see :meth:`Bounds.chi_limit`);
    * a telemetry sample's ``t`` lies in [t0 - h, now + h] and its position within
      :data:`POSITION_LIMIT_M` of the origin;
@@ -67,13 +67,16 @@ class Bounds:
     v_L: float
     chi0_max: float
     configs: Mapping[int, AgentConfig]
+    t_end: float = math.inf
 
     @classmethod
-    def of(cls, configs: Mapping[int, AgentConfig]) -> Bounds:
+    def of(cls, configs: Mapping[int, AgentConfig], t_end: float = math.inf) -> Bounds:
+        """The bounds of a run of these vehicles ending at ``t_end`` (s; inf: until
+        stopped)."""
         any_cfg = next(iter(configs.values()))
         chi0 = max(abs(AgentCore(c).chi) for c in configs.values())
         return cls(t0=any_cfg.t0, h=any_cfg.h, v_L=any_cfg.v_L, chi0_max=chi0,
-                   configs=configs)
+                   configs=configs, t_end=t_end)
 
     def chi_limit(self, t: float) -> float:
         """|chi| allowed at time t (s): CHI_MARGIN x (1 + max_i |chi_i(t0)| + |v_L| (|t - t0|
@@ -214,9 +217,18 @@ class Ingress:
         if tx.t > now + b.h + TIME_TOL:
             raise MessageError(Reason.TIME.value,
                                f"t = {tx.t:.6g} s is ahead of the shim's clock {now:.6g} s")
+        if tx.t > b.t_end + TIME_TOL:
+            raise MessageError(Reason.TIME.value,
+                               f"t = {tx.t:.6g} s is after the end of the run {b.t_end:.6g} s")
         lim = b.chi_limit(tx.t)
         if abs(tx.chi) > lim:
             raise MessageError(Reason.RANGE.value, f"|chi| = {abs(tx.chi):.6g} exceeds {lim:.6g}")
+
+    def check_telemetry(self, tm: Telemetry, now: float) -> None:
+        """The bounds of a telemetry sample; MessageError when one is violated."""
+        if tm.vehicle_id not in self.bounds.configs:
+            raise MessageError(Reason.SENDER.value, f"unknown vehicle {tm.vehicle_id}")
+        self._check_telemetry(tm, now)
 
     def _check_telemetry(self, tm: Telemetry, now: float) -> None:
         b = self.bounds

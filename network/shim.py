@@ -54,6 +54,7 @@ from cpf.fleet import Fleet, build_fleet
 from cpf.messages import (
     LIMITS,
     Ack,
+    End,
     Grant,
     KeyKind,
     Keys,
@@ -88,6 +89,11 @@ END_TIMEOUT_S = 30.0
 INBOUND_MAX = 200_000
 #: Wall seconds the main loop blocks before it checks its flags.
 POLL_S = 0.1
+#: Exit status: the run failed (a vehicle stopped answering, the logger left, ...).
+EXIT_FAULT = 1
+#: Exit status: the run completed, but messages were rejected (a broken or hostile
+#: vehicle); each is recorded on ``net/reject``.
+EXIT_REJECTED = 4
 
 
 class ShimError(CpfError):
@@ -221,7 +227,8 @@ class Shim:
         )
         self.control = ControlPlane(fleet, self.core)
         self.rejects = RejectLog(self._record_reject)
-        self.ingress = Ingress(self.keys, Bounds.of(fleet.configs), self.rejects)
+        self.ingress = Ingress(self.keys, Bounds.of(fleet.configs, self.core.t_end),
+                               self.rejects)
         self.liveness = Liveness()
         self.t = fleet.scenario.time.t0
         self.grants = 0
@@ -332,7 +339,7 @@ class Shim:
             if out.eta is not None:
                 self.core.set_position(out.vehicle_id, (out.eta[0], out.eta[1]))
             return None
-        if out is not None and self.run.mode is Mode.REALTIME and not self.ending:
+        if out is not None and self.run.mode is Mode.REALTIME:
             for _dst, _dl, nev in self.core.route(out, self.core.position(out.src)):
                 self.ports.put(self.keys.net_event, encode_net_event(nev))
             self.dispatch(self.now_sim())
@@ -349,13 +356,22 @@ class Shim:
         if info.role is not Role.VEHICLE or info.ident is None or self.ending:
             return
         vid = info.ident
-        if vid in self._lost or vid not in self.ids or self.core.is_final(self.t):
+        if vid in self._lost or vid not in self.ids or self._near_end():
             return
         self._lost.add(vid)
         st = self.status(RunState.VEHICLE_LOST, vehicle=vid)
         self.faults.append(f"vehicle {vid} left at t = {self.t:.3f} s")
         self.log(f"shim: vehicle {vid} left at t = {self.t:.3f} s; {st.remaining_detail}")
         self.ports.put(self.keys.net_status, encode_status(st))
+
+    def _near_end(self) -> bool:
+        """Whether a vehicle leaving now has simply finished: lockstep after the final
+        grant; realtime within a period (or a wall second) of the end, since each
+        vehicle ends on its own clock."""
+        if self.run.mode is Mode.LOCKSTEP:
+            return self.core.is_final(self.t)
+        slack = max(self.fleet.scenario.time.h, self.run.speed * 1.0)
+        return self.t >= self.core.t_end - slack
 
     def handle_control(self, now: float) -> None:
         """Answer the topology requests received so far (main thread, round boundary)."""
@@ -458,14 +474,13 @@ class Shim:
         start = encode_inbox(Start(wall0=self._wall0, t0=self._t0, speed=speed))
         for i in self.ids:
             self.ports.put(self.keys.inbox(i), start)
-        vehicles = {self.keys.alive(Role.VEHICLE, i) for i in self.ids}
         while True:
             now = self.now_sim()
             self.t = now
             self.handle_control(now)
             self.dispatch(now)
             self.rejects.tick()
-            if t_end is not None and now >= t_end and not (vehicles & self.liveness.alive):
+            if t_end is not None and now >= t_end:
                 return
             nxt = core.next_due()
             wait = POLL_S if nxt is None else min(POLL_S, max(0.0, (nxt - now) / speed))
@@ -474,42 +489,64 @@ class Shim:
                     pass
 
     # ------------------------------------------------------------------ end
-    def final_chi_seq(self, vid: int) -> int:
-        """Sequence number of vehicle ``vid``'s last transmission at or before t_end
-        (its own schedule: TDMA offset, clock offset and drift included)."""
-        return len(self.fleet.configs[vid].send_instants(self.fleet.t_end)) - 1
+    def final_seqs(self, vid: int) -> dict[str, int]:
+        """The sequence numbers of vehicle ``vid``'s last transmission and last telemetry
+        sample at or before t_end (its own schedule: TDMA offset, clock offset and drift
+        included), by key."""
+        cfg = self.fleet.configs[vid]
+        t_end = self.fleet.t_end
+        return {self.keys.chi(vid): len(cfg.send_instants(t_end)) - 1,
+                self.keys.state(vid): len(cfg.telemetry_instants(t_end)) - 1}
 
-    def _wait(self, done: Callable[[], bool], what: str) -> None:
+    def _wait(self, done: Callable[[], bool], what: Callable[[], str]) -> None:
         deadline = time.monotonic() + END_TIMEOUT_S
         while not done():
             left = deadline - time.monotonic()
             if left <= 0:
-                raise ShimError(f"{what} after {END_TIMEOUT_S:g} s")
+                raise ShimError(f"{what()} after {END_TIMEOUT_S:g} s")
             self.pump(min(left, POLL_S))
 
     def finish(self) -> None:
-        """Wait for the vehicles to leave and their last messages, announce the end,
-        wait for the logger.  Raises ShimError when a bounded wait runs out."""
+        """Close the books: wait for every vehicle's last transmission and telemetry
+        sample, tell each vehicle it may leave (:class:`End`), wait for them to leave,
+        announce the end with the expected sequence numbers, wait for the logger.
+
+        Raises ShimError when a bounded wait runs out.
+        """
         self.ending = True
+        want = {vid: self.final_seqs(vid) for vid in self.ids if vid not in self._lost}
+        told: set[int] = set()
+
+        def have(vid: int) -> bool:  # the samples themselves, not only their acks
+            return all(self.ingress.last.get(k, -1) >= v for k, v in want[vid].items())
+
+        def tell() -> bool:
+            for vid in want:
+                if vid not in told and have(vid):
+                    self.ports.put(self.keys.inbox(vid), encode_inbox(End(t=self.t)))
+                    told.add(vid)
+            return len(told) == len(want)
+
+        self._wait(tell, lambda: "last messages missing from " + ", ".join(
+            f"{k} (have {self._seen(k)}, want {v})" for vid in want if vid not in told
+            for k, v in want[vid].items() if self._seen(k) < v))
         vehicles = {self.keys.alive(Role.VEHICLE, i) for i in self.ids}
         self._wait(lambda: not (vehicles & self.liveness.alive),
-                   "vehicles still alive after the end: "
+                   lambda: "vehicles still alive after the end: "
                    + ", ".join(sorted(vehicles & self.liveness.alive)))
-        want = {self.keys.chi(i): self.final_chi_seq(i) for i in self.ids
-                if i not in self._lost}
-        self._wait(lambda: all(self.ingress.last.get(k, -1) >= v for k, v in want.items()),
-                   "final transmissions missing from "
-                   + ", ".join(k for k, v in want.items() if self.ingress.last.get(k, -1) < v))
         self.rejects.flush()
-        expected = dict(self.ingress.last)
-        for k, v in self._ack_seqs.items():
-            expected[k] = max(v, expected.get(k, -1))
+        expected = {k: self._seen(k) for k in {*self.ingress.last, *self._ack_seqs}}
         expected[self.keys.net_event] = self.core.last_event_seq
         self.ports.put(self.keys.net_status,
                        encode_status(self.status(RunState.ENDED, expected=expected)))
         self.log(f"shim: run ended at t = {self.t:.3f} s; waiting for the logger to finish")
         logger = self.keys.alive(Role.LOGGER, 0)
-        self._wait(lambda: logger not in self.liveness.alive, "the logger did not finish")
+        self._wait(lambda: logger not in self.liveness.alive,
+                   lambda: "the logger did not finish")
+
+    def _seen(self, key: str) -> int:
+        """The last sequence number received on ``key`` (-1: none)."""
+        return max(self.ingress.last.get(key, -1), self._ack_seqs.get(key, -1))
 
 
 class ZenohTransport:
@@ -637,6 +674,10 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
                 f"{shim.core.dropped} dropped in {time.perf_counter() - t_wall:.2f} s wall; "
                 f"rejected {shim.rejects.total} {shim.rejects.by_reason or ''}")
             shim.finish()
+            if shim.rejects.total:
+                say(f"shim: {shim.rejects.total} vehicle messages were rejected "
+                    f"{shim.rejects.by_reason} (recorded on {keys.net_reject})")
+                return EXIT_REJECTED
         except StopRequested:
             say(f"shim: stop requested at t = {shim.t:.3f} s")
         except ShimError as exc:
@@ -647,7 +688,7 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
                 ports.put(keys.net_status, encode_status(shim.status(RunState.FAULT)))
             except (CpfError, zenoh.ZError) as pub_exc:  # best effort on the way out
                 say(f"shim: could not publish the fault status: {pub_exc}")
-            return 1
+            return EXIT_FAULT
         finally:
             token.undeclare()
             for ent in inputs:

@@ -15,7 +15,8 @@ Every message is validated (:func:`validate`): its key is parsed by
 :class:`cpf.messages.Keys` and its payload goes through the decoder of that key's
 message kind (the one strict decoder of :mod:`cpf.messages`: size limit, schema 1,
 finite numbers, bounded integers and depth, typed fields, for ``vehicle/<i>/...``
-keys an ``id`` equal to ``i``), then per-key increasing sequence numbers (``seq`` of state/chi/net-event, ``version`` of the
+keys an ``id`` equal to ``i``), then per-key increasing sequence numbers (``seq`` of
+state/chi/net-event, ``version`` of the
 topology).  A rejected message is not written to its data channel; it is counted
 by reason and recorded on the topic ``cpf/F/logger/reject`` (key, reason, detail,
 the start of the payload), so nothing is dropped silently.
@@ -38,6 +39,7 @@ from __future__ import annotations
 import argparse
 import enum
 import json
+import math
 import queue
 import signal
 import sys
@@ -69,6 +71,7 @@ from cpf.messages import (
     encode_reject,
     user_name,
 )
+from cpf.network.ingress import SEQ_WINDOW, Bounds, Ingress, RejectLog
 from cpf.rundir import RunInfo, load_run_fleet, read_processes, read_secret
 from cpf.trace import METADATA_RUN, TraceWriter, seconds_to_ns
 
@@ -84,6 +87,11 @@ REJECT_PAYLOAD_BYTES = 512
 REJECT_REPORT_LINES = 20
 
 _MCAP_TIME_LIMIT_NS = 2**64  # MCAP log_time is a uint64 of ns
+
+#: Exit status: the run ended but expected messages never arrived.
+EXIT_INCOMPLETE = 3
+#: Exit status: the trace is complete but some received messages were rejected.
+EXIT_REJECTED = 4
 
 METADATA_SEQUENCE = "cpf.sequence"
 METADATA_LOGGER = "cpf.logger"
@@ -116,9 +124,14 @@ class Accepted:
     expected: dict[str, int] | None = None
 
 
-def validate(keys: Keys, key: str, payload: bytes) -> Accepted:
+def validate(keys: Keys, key: str, payload: bytes, ingress: Ingress | None = None) -> Accepted:
     """Validate one message received on ``key`` with the decoder of its kind
     (:mod:`cpf.messages`); MessageError (with a reason) if bad.
+
+    With ``ingress`` (the run's bounds, :mod:`cpf.network.ingress`), a vehicle's chi and
+    telemetry must also be within the bounds the shim applies, so the trace keeps only
+    what the shim could have accepted (a forged ``seq`` or ``t`` cannot shadow the real
+    messages).
 
     Sequenced keys: ``vehicle/<i>/state`` and ``vehicle/<i>/chi`` (``seq``),
     ``net/event`` (``seq``), ``topology`` (``version``).
@@ -130,9 +143,13 @@ def validate(keys: Keys, key: str, payload: bytes) -> Accepted:
     expected: dict[str, int] | None = None
     if kind is KeyKind.STATE:
         tm = decode_telemetry(payload, key_id=vid)
+        if ingress is not None:
+            ingress.check_telemetry(tm, math.inf)
         seq, t = tm.seq, tm.t
     elif kind is KeyKind.CHI:
         tx = decode_chi(payload, key_id=vid).tx
+        if ingress is not None:
+            ingress.check_transmission(tx, math.inf)
         seq, t = tx.seq, tx.t
     elif kind is KeyKind.NET_EVENT:
         ev = decode_net_event(payload)
@@ -171,12 +188,14 @@ class LogSink:
     """
 
     def __init__(
-        self, fleet: str, writer: TraceWriter, *, report: Callable[[str], None] | None = None
+        self, fleet: str, writer: TraceWriter, *, report: Callable[[str], None] | None = None,
+        ingress: Ingress | None = None,
     ) -> None:
         self.fleet = fleet
         self.keys = Keys(fleet)
         self.writer = writer
-        self.tracker = SequenceTracker()
+        self.ingress = ingress
+        self.tracker = SequenceTracker(window=SEQ_WINDOW)
         self.received = 0
         self.written = 0
         self.rejected: dict[str, int] = {}
@@ -192,7 +211,7 @@ class LogSink:
         """Take one received message; None if written, else the reason it was rejected."""
         self.received += 1
         try:
-            acc = validate(self.keys, key, payload)
+            acc = validate(self.keys, key, payload, self.ingress)
             if acc.seq is not None:
                 self.tracker.check(key, acc.seq)
         except MessageError as exc:
@@ -375,7 +394,11 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
         rx.put((str(sample.key_expr), payload.to_bytes() if payload is not None else b"",
                 time.time_ns()))
 
-    sink = LogSink(run.fleet, TraceWriter(run.out, flush_interval=FLUSH_S), report=say)
+    keys = Keys(run.fleet)
+    bounds = Bounds.of(fleet.configs, math.inf if run.forever else fleet.t_end)
+    ingress = Ingress(keys, bounds, RejectLog(lambda _rec: None))
+    sink = LogSink(run.fleet, TraceWriter(run.out, flush_interval=FLUSH_S), report=say,
+                   ingress=ingress)
     end = EndReason.ERROR
     session: Any = None
     sub: Any = None
@@ -387,7 +410,6 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
         except zenoh.ZError as exc:
             say(f"logger: error: cannot connect to {run.router_endpoint} as {user}: {exc}")
             return 1
-        keys = Keys(run.fleet)
         sub = session.declare_subscriber(keys.everything, on_sample)
         token = session.liveliness().declare_token(keys.alive(Role.LOGGER, 0))
         say(f"logger: recording cpf/{run.fleet}/** to {run.out}")
@@ -401,8 +423,17 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
                 f"{END_WAIT_S:g} s: " + ", ".join(
                     f"{k} (last seq {v['last_seq']}, expected {v['expected_last_seq']})"
                     for k, v in missing.items()))
-        # an incomplete trace is a failed run: the launcher reports this exit status
-        rc = 3 if end is EndReason.INCOMPLETE else 0
+        # an incomplete trace is a failed run, and so is one in which messages were
+        # rejected (a broken or hostile sender): the launcher reports the exit status
+        if end is EndReason.INCOMPLETE:
+            rc = EXIT_INCOMPLETE
+        elif sink.rejected_total:
+            say(f"logger: {sink.rejected_total} messages were rejected "
+                f"({json.dumps(dict(sorted(sink.rejected.items())))}); see the topic "
+                f"{sink.keys.logger_reject}")
+            rc = EXIT_REJECTED
+        else:
+            rc = 0
     finally:
         try:
             meta: dict[str, str] | None = None

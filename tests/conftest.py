@@ -2,8 +2,18 @@
 
 from __future__ import annotations
 
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
+import psutil
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,3 +36,105 @@ def paper_trace(tmp_path_factory: pytest.TempPathFactory, paper_scenario_path: P
     fleet = build_fleet(load_scenario(paper_scenario_path))
     simulate(fleet, out, progress=None, summary=Summary())
     return out
+
+
+# --------------------------------------------------------------------------- real fleets
+CPF = [sys.executable, "-m", "cpf.cli"]
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def leftovers(path: Path) -> list[psutil.Process]:
+    """Live processes whose command line mentions ``path`` (zombies count as gone)."""
+    needle = str(path.resolve())
+    out = []
+    for p in psutil.process_iter(["cmdline", "status"]):
+        if p.pid == os.getpid() or p.info["status"] == psutil.STATUS_ZOMBIE:
+            continue
+        if any(needle in part for part in (p.info["cmdline"] or ())):
+            out.append(p)
+    return out
+
+
+@pytest.fixture
+def fleet_dir(tmp_path: Path) -> Iterator[Path]:
+    """``tmp_path`` for a real fleet; afterwards nothing started under it may still run
+    (killed if so, and the test fails)."""
+    yield tmp_path
+    left = leftovers(tmp_path)
+    for p in left:
+        p.kill()
+    psutil.wait_procs(left, timeout=10)
+    assert not left, f"processes left behind: {[p.pid for p in left]}"
+
+
+class Cpf:
+    """The ``cpf`` command as a child process in its own session (process group);
+    its stderr lines are streamed to a queue so a test can wait on progress lines."""
+
+    def __init__(self, args: list[str], cwd: Path) -> None:
+        self.stdout_path = cwd / f"cpf-{os.getpid()}-{id(self)}.out"
+        self._out = open(self.stdout_path, "w")  # closed in wait()
+        self.proc = subprocess.Popen(
+            [*CPF, *args], cwd=cwd, env=ENV, stdout=self._out, stderr=subprocess.PIPE,
+            text=True, start_new_session=True,
+        )
+        self.lines: queue.Queue[str | None] = queue.Queue()
+        self.err: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.err.append(line)
+            self.lines.put(line)
+        self.lines.put(None)
+
+    def wait_line(self, pattern: str, timeout: float) -> str:
+        """Block until a stderr line matches ``pattern`` (AssertionError after timeout)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise AssertionError(
+                    f"no line /{pattern}/ within {timeout} s: {self.err}") from None
+            if line is None:
+                raise AssertionError(f"cpf ended before /{pattern}/: {self.err}")
+            if re.search(pattern, line):
+                return line
+
+    def wait(self, timeout: float) -> tuple[int, str]:
+        """Its exit status and stdout (SIGTERM to its group if it outlives ``timeout``)."""
+        try:
+            rc = self.proc.wait(timeout=timeout)
+        finally:
+            if self.proc.poll() is None:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+                self.proc.wait(timeout=60)
+            self._out.close()
+        return rc, self.stdout_path.read_text()
+
+
+def run_cpf(args: list[str], cwd: Path, timeout: float) -> subprocess.CompletedProcess[str]:
+    """``cpf ARGS`` to completion (TimeoutExpired after ``timeout`` s)."""
+    return subprocess.run([*CPF, *args], cwd=cwd, env=ENV, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+class CpfCli:
+    """Runs ``cpf`` commands in one test's fleet directory."""
+
+    def __init__(self, cwd: Path) -> None:
+        self.cwd = cwd
+
+    def run(self, *args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+        return run_cpf(list(args), self.cwd, timeout)
+
+    def start(self, *args: str) -> Cpf:
+        return Cpf(list(args), self.cwd)
+
+
+@pytest.fixture
+def cpf(fleet_dir: Path) -> CpfCli:
+    """``cpf`` in ``fleet_dir`` (which is checked for leftover processes afterwards)."""
+    return CpfCli(fleet_dir)

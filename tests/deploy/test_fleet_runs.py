@@ -230,8 +230,11 @@ def test_lost_vehicle_is_reported_with_reachability(guard: Path) -> None:  # noq
         assert status["remaining_globally_reachable"] is False
         assert "NO globally reachable vertex" in status["remaining_detail"]
     finally:
-        run_cpf(["down", "--run-dir", str(rd)], guard, 120)
+        dn = run_cpf(["down", "--run-dir", str(rd)], guard, 120)
     assert leftovers(guard) == []
+    # a program of the run had failed (vehicle 1 was killed): `cpf down` says so
+    assert dn.returncode == 1, dn.stderr
+    assert "vehicle-1 had failed (terminated by SIGKILL" in dn.stderr
     lost = [m.data for m in iter_messages(Path(info.out), [f"cpf/{info.fleet}/net/status"])
             if m.data.get("state") == "vehicle-lost"]
     # the first report is the killed leader (cpf down then stops the others, which the shim

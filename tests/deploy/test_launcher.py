@@ -25,17 +25,10 @@ import psutil
 import pytest
 
 from cpf.deploy import cli
-from cpf.deploy.launcher import (
-    CONF_FILE,
-    Launcher,
-    LaunchError,
-    down,
-    fleet_programs,
-    prepare_run,
-    run_processes,
-    socket_path,
-    status,
-)
+from cpf.deploy.fleetctl import down, status
+from cpf.deploy.launcher import Launcher, prepare_run
+from cpf.deploy.programs import CONF_FILE, STOP_WAIT_S, LaunchError, fleet_programs, socket_path
+from cpf.deploy.supervision import run_processes
 from cpf.rundir import Mode, RunInfo, read_secret
 from cpf.trace import iter_messages, read_metadata
 
@@ -130,7 +123,7 @@ def test_supervisord_config_is_what_supervisord_reads(tmp_path: Path) -> None:
     for name, p in progs.items():
         assert (p.autostart, p.autorestart, p.startsecs) == (False, False, 0)
         assert (p.stopasgroup, p.killasgroup, p.stopsignal) == (True, True, signal.SIGTERM)
-        assert (p.stopwaitsecs, p.redirect_stderr) == (10, True)
+        assert (p.stopwaitsecs, p.redirect_stderr) == (STOP_WAIT_S, True) == (2, True)
         assert p.stdout_logfile == str(info.logs_dir / f"{name}.log")
         assert p.environment["PYTHONUNBUFFERED"] == "1"
         assert p.environment["PYTHONPATH"] == str(ROOT)
@@ -406,15 +399,44 @@ def test_ctrl_c_stops_the_fleet_and_leaves_nothing(guard: Path) -> None:
     run = Launched(["run", str(scn), "--out", str(guard / "t.mcap"), "--mode", "realtime",
                     "--run-dir", str(rd)], guard)
     run.wait_line(r"all 5 processes alive", START_S)
+    t0 = time.monotonic()
     os.killpg(run.proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
     rc, out = run.wait(120)
     assert rc == 130, "".join(run.err) + out
+    assert time.monotonic() - t0 < 5.0
     result = json.loads((rd / "result.json").read_text())
     assert result["interrupted"] is True
     assert {p["state"] for p in result["programs"]} == {"STOPPED"}
     assert not any(p["failed"] for p in result["programs"])
     assert leftovers(guard) == []
     assert read_metadata(guard / "t.mcap")["cpf.logger"]["end"] == "signal"
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_sigterm_stops_a_lockstep_run_within_seconds(guard: Path) -> None:
+    """SIGTERM to `cpf run` alone (what a service manager or `kill` sends) stops the run like
+    Ctrl-C: the whole fleet is down within a few seconds, nothing of the run is left."""
+    rd = guard / "run"
+    run = Launched(["run", str(PAPER), "--out", str(guard / "t.mcap"), "--mode", "lockstep",
+                    "--run-dir", str(rd)], guard)
+    run.wait_line(r"running \(lockstep\)", START_S)
+    assert (rd / "processes.json").is_file()  # written once every program was RUNNING
+    fleet = [p for p in run_processes(rd) if p.pid != run.proc.pid]
+    assert len(fleet) == 6  # supervisord + shim + logger + 3 vehicles
+    t0 = time.monotonic()
+    run.proc.send_signal(signal.SIGTERM)
+    rc, out = run.wait(30)
+    elapsed = time.monotonic() - t0
+    assert rc in (130, 1), "".join(run.err) + out
+    assert elapsed < 5.0, elapsed
+    _, alive = psutil.wait_procs(fleet, timeout=0)
+    assert alive == []
+    assert leftovers(rd) == []
+    result = json.loads((rd / "result.json").read_text())
+    assert result["interrupted"] is True and result["rc"] == rc
+    assert "interrupted: stopping the fleet" in "".join(run.err)
+    assert out.splitlines()[-1].startswith("run run: interrupted")
 
 
 @pytest.mark.integration

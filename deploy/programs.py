@@ -1,0 +1,156 @@
+"""The programs of a fleet run and the supervisord configuration that runs them.
+
+:func:`fleet_programs` lists the processes of a run in start order (shim, logger,
+one vehicle per id); :func:`render_config` renders ``supervisord.conf`` from
+``deploy/supervisord.conf.tmpl`` with one ``[program:x]`` section per program
+(``deploy/program.conf.tmpl``).  Nothing here starts anything.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shlex
+import string
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from cpf.errors import CpfError
+from cpf.messages import Keys, Role
+from cpf.rundir import RunInfo
+
+CONF_FILE = "supervisord.conf"
+PID_FILE = "supervisord.pid"
+SOCKET_FILE = "supervisor.sock"
+SUPERVISORD_OUT = "supervisord.out"
+SUPERVISORD_LOG = "supervisord.log"
+RUNS_DIR = "runs"
+DEFAULT_TRACE = "trace.mcap"
+#: Wall seconds a program may take to exit after SIGTERM before it is killed (SIGKILL to
+#: its process group): supervisord's ``stopwaitsecs`` and the launcher's own deadline.
+STOP_WAIT_S = 2
+
+#: Longest unix socket path we bind (sun_path is 108 bytes with its NUL).
+_SUN_PATH_MAX = 100
+_TEMPLATES = Path(__file__).resolve().parent
+_UNSAFE_IN_CONF = re.compile(r"[\n\r;#\"]")
+
+
+class LaunchError(CpfError):
+    """A fleet run cannot be prepared, started or stopped; the message says what and where."""
+
+
+@dataclass(frozen=True)
+class Program:
+    """One supervisord program of a run.
+
+    Attributes:
+        name: supervisord program name (``shim``, ``logger``, ``vehicle-<i>``).
+        role: its role in the key space (``cpf/F/alive/<role>/<ident>``).
+        ident: its id (vehicle id; 0 for shim and logger).
+        module: the Python module it runs (``python -m module``).
+        args: its command-line arguments.
+        priority: supervisord priority (supervisord's own shutdown stops high first).
+    """
+
+    name: str
+    role: Role
+    ident: int
+    module: str
+    args: tuple[str, ...]
+    priority: int
+
+    def argv(self, python: str) -> list[str]:
+        return [python, "-m", self.module, *self.args]
+
+    def alive_key(self, fleet: str) -> str:
+        return Keys(fleet).alive(self.role, self.ident)
+
+    def log_file(self, info: RunInfo) -> Path:
+        return info.logs_dir / f"{self.name}.log"
+
+
+def fleet_programs(info: RunInfo, vehicle_ids: Sequence[int]) -> tuple[Program, ...]:
+    """The programs of a run in start order: shim, logger, one vehicle per id."""
+    rd = ("--run-dir", info.run_dir)
+    progs = [
+        Program("shim", Role.SHIM, 0, "cpf.network.shim", rd, 200),
+        Program("logger", Role.LOGGER, 0, "cpf.recorder.logger", rd, 100),
+    ]
+    progs += [
+        Program(f"vehicle-{i}", Role.VEHICLE, i, "cpf.agents.process",
+                (*rd, "--vehicle", str(i)), 300)
+        for i in sorted(vehicle_ids)
+    ]
+    return tuple(progs)
+
+
+def stop_order(programs: Sequence[Program]) -> list[list[Program]]:
+    """The phases in which a run is stopped: every vehicle at once, the shim, the logger
+    last (so it records everything the others said before they left)."""
+    vehicles = [p for p in programs if p.role is Role.VEHICLE]
+    return [ph for ph in (vehicles, [p for p in programs if p.role is Role.SHIM],
+                          [p for p in programs if p.role is Role.LOGGER]) if ph]
+
+
+def socket_path(run_dir: str | Path) -> Path:
+    """The supervisord XML-RPC socket of a run: ``RUN/supervisor.sock`` if short enough.
+
+    A unix socket path is limited to 107 bytes; for a deeper run directory the
+    socket goes to the temp directory under a name derived from the run directory,
+    so every command finds it again from the run directory alone.
+    """
+    rd = Path(run_dir).resolve()
+    p = rd / SOCKET_FILE
+    if len(os.fsencode(p)) <= _SUN_PATH_MAX:
+        return p
+    digest = hashlib.sha256(os.fsencode(rd)).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / f"cpf-{digest}.sock"
+
+
+def _conf_value(value: str, what: str) -> str:
+    """``value`` for a supervisord ini value: no line breaks/comments, ``%`` escaped."""
+    if _UNSAFE_IN_CONF.search(value):
+        raise LaunchError(f"{what} {value!r} contains a character supervisord cannot take "
+                          "(newline, ';', '#' or '\"')")
+    return value.replace("%", "%%")
+
+
+def import_root() -> Path:
+    """The directory the ``cpf`` package (fleet processes included) is imported from."""
+    import cpf
+
+    return Path(cpf.__file__).parent.parent
+
+
+def render_config(
+    info: RunInfo, programs: Sequence[Program], *, python: str, pythonpath: str
+) -> str:
+    """The text of ``supervisord.conf`` for ``programs`` of the run ``info``."""
+    main = string.Template((_TEMPLATES / "supervisord.conf.tmpl").read_text())
+    section = string.Template((_TEMPLATES / "program.conf.tmpl").read_text())
+    rd = _conf_value(info.run_dir, "run directory")
+    blocks = []
+    for prog in programs:
+        cmd = " ".join(shlex.quote(a) for a in prog.argv(python))
+        blocks.append(section.substitute(
+            name=prog.name,
+            role=prog.role.value,
+            ident=prog.ident,
+            command=_conf_value(cmd, "command"),
+            run_dir=rd,
+            priority=prog.priority,
+            stopwaitsecs=STOP_WAIT_S,
+            log=_conf_value(str(prog.log_file(info)), "log file"),
+            pythonpath=_conf_value(pythonpath, "PYTHONPATH"),
+        ))
+    return main.substitute(
+        run_dir=rd,
+        run_id=_conf_value(info.run_id, "run id"),
+        fleet=info.fleet,
+        socket=_conf_value(str(socket_path(info.run_dir)), "socket path"),
+        programs="\n".join(blocks),
+    )

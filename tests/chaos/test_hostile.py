@@ -1,0 +1,123 @@
+"""Chaos on a real fleet: ordinary traffic that once deadlocked the shim, and hostile
+messages sent with a vehicle's own credentials.  The fleet must carry on, every honest
+vehicle exit 0, and every rejection be counted and recorded."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, CpfCli
+
+from cpf.rundir import RunInfo, read_secret
+from cpf.trace import iter_messages, read_metadata
+
+
+def _line_fleet(tmp: Path, n: int, **kw: object) -> Path:
+    import sys
+
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.scenarios import line_fleet_toml
+
+    p = tmp / "fleet.toml"
+    p.write_text(line_fleet_toml(n, **kw))  # type: ignore[arg-type]
+    return p
+
+
+def _results(rd: Path) -> dict[str, dict]:  # type: ignore[type-arg]
+    return {p["program"]: p for p in json.loads((rd / "result.json").read_text())["programs"]}
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_complete_graph_of_10_at_speed_60_does_not_hang(cpf: CpfCli) -> None:
+    """10 vehicles, complete graph, h = 1 s, realtime at 60 x: this hung the shim (a
+    callback holding the shim's lock while its own subscriber's queue filled).  Every
+    transmission must be routed and recorded: 121 per vehicle x 9 receivers."""
+    scn = _line_fleet(cpf.cwd, 10, duration=120.0, h=1.0, topology="complete",
+                      mode="realtime")
+    rd, out = cpf.cwd / "run", cpf.cwd / "rt.mcap"
+    res = cpf.run("run", str(scn), "--out", str(out), "--run-dir", str(rd), "--mode",
+                  "realtime", "--speed", "60", timeout=200)
+    assert res.returncode == 0, res.stderr + res.stdout
+    info = RunInfo.load(rd)
+    events = [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/net/event"])]
+    assert len(events) == 121 * 10 * 9
+    assert all(e["outcome"] == "delivered" for e in events)
+    meta = read_metadata(out)["cpf.logger"]
+    assert meta["end"] == "ended" and json.loads(meta["missing_at_end"]) == {}
+    assert meta["rejected_total"] == "0"
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_hostile_messages_are_refused_counted_and_survived(cpf: CpfCli) -> None:
+    """With vehicle 1's credentials (the ACL lets it use only its own chi and state keys):
+    deep nesting, a 401-digit t, chi = 1e300, seq = 10**18, t = -50 and t = 1e12, three
+    10 MB state messages, "v": true, and a flood of 20,000 junk puts.  The shim and the
+    logger survive, vehicles 2 and 3 exit 0 and do not diverge, vehicle 1's real
+    transmissions are all routed, and every refusal is counted; the run's exit status says
+    that messages were rejected."""
+    import zenoh
+
+    from cpf.network.zenoh_config import client_config
+
+    rd, out = cpf.cwd / "run", cpf.cwd / "paper.mcap"
+    run = cpf.start("run", str(ROOT / "scenarios" / "paper.toml"), "--out", str(out),
+                    "--run-dir", str(rd), "--mode", "realtime", "--speed", "20")
+    run.wait_line(r"all \d+ processes alive", 120)
+    info = RunInfo.load(rd)
+    chi, state = f"cpf/{info.fleet}/vehicle/1/chi", f"cpf/{info.fleet}/vehicle/1/state"
+    big = b'{"v":1,"id":1,"pad":"' + b"x" * (10 * 1024 * 1024) + b'"}'
+    hostile = [
+        (state, b"[" * 100_000),
+        (state, b'{"v":1,"id":1,"seq":1,"t":' + b"1" * 401 + b"}"),
+        (chi, b'{"v":1,"id":1,"seq":1,"t":10.0,"chi":1e300}'),
+        (chi, b'{"v":1,"id":1,"seq":1000000000000000000,"t":10.0,"chi":0.0}'),
+        (chi, b'{"v":1,"id":1,"seq":1,"t":-50.0,"chi":0.0}'),
+        (chi, b'{"v":1,"id":1,"seq":2,"t":1000000000000.0,"chi":0.0}'),
+        (chi, b'{"v":true,"id":1,"seq":3,"t":30.0,"chi":0.0}'),
+        (state, big), (state, big), (state, big),
+    ]
+    flood = 20_000
+    cfg = client_config(info.router_port, user="vehicle-1",
+                        password=read_secret(info, "vehicle-1"))
+    block = zenoh.CongestionControl.BLOCK  # the sender drops nothing: all must be counted
+    with zenoh.open(cfg) as session:
+        for key, payload in hostile:
+            session.put(key, payload, congestion_control=block)
+        for n in range(flood):
+            session.put(chi, b"junk %d" % n, congestion_control=block)
+    rc, stdout = run.wait(240)
+    progs = _results(rd)
+    assert {progs[f"vehicle-{i}"]["exitstatus"] for i in (1, 2, 3)} == {0}, stdout
+    assert progs["shim"]["exitstatus"] == 4, stdout  # completed, messages rejected
+    assert progs["logger"]["exitstatus"] == 4, stdout
+    assert rc != 0, stdout  # the run reports the rejections as not clean
+
+    recs = [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/net/reject"])]
+    counted = Counter()
+    for r in recs:
+        assert r["key"] in (chi, state)
+        counted[r["reason"]] += r["count"]
+    # every hostile message was refused by the shim and accounted in its records
+    assert sum(counted.values()) == len(hostile) + flood, counted
+    assert counted["size"] == 4 and counted["schema"] == 1  # 3 x 10 MB, 100 kB of "["
+    # vehicle 1's 31 real transmissions were all routed (nothing poisoned its sequence)
+    events = [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/net/event"])]
+    assert len([e for e in events if e["src"] == 1]) == 31
+    # nobody diverged: every vehicle's chi stays within a few path lengths
+    for vid in (2, 3):
+        topic = f"cpf/{info.fleet}/vehicle/{vid}/state"
+        chis = [m.data["chi"] for m in iter_messages(out, [topic])]
+        assert chis and max(abs(c) for c in chis) < 1e3
+    # the logger kept vehicle 1's real transmissions and only them
+    real = [m.data for m in iter_messages(out, [chi])]
+    assert [d["seq"] for d in real] == list(range(31))
+    meta = read_metadata(out)["cpf.logger"]
+    assert meta["end"] == "ended" and json.loads(meta["missing_at_end"]) == {}
+    # no lost vehicle: they all finished
+    statuses = [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/net/status"])]
+    assert [s["state"] for s in statuses] == ["ended"] and statuses[-1]["lost"] == []
