@@ -430,8 +430,9 @@ class Observer:
     def _open(self) -> None:
         import zenoh
 
+        from cpf.messages import Role, user_name
         from cpf.network.zenoh_config import client_config
-        from cpf.rundir import Role, RunInfo, read_secret, user_name
+        from cpf.rundir import RunInfo, read_secret
 
         run = RunInfo.load(self.run_dir)
         user = user_name(Role.LOGGER)

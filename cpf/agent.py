@@ -235,7 +235,8 @@ class Transmission:
 
 @dataclass(frozen=True)
 class Telemetry:
-    """One telemetry sample (DESIGN.md ``state``); plant fields are None for a virtual vehicle.
+    """One telemetry sample (the ``state`` message of docs/protocol.md); plant fields are
+    None for a virtual vehicle.
 
     Units: t s; eta (m, m, rad); nu (m/s, m/s, rad/s); tau (N, N, N m); gamma m;
     xi, chi, phi m of xi; phi_dot m/s; pf_error m; zeta, v_d m/s; z1 (m, m, rad)

@@ -1,8 +1,8 @@
 """The ``cpf`` command line.
 
 This is the composition root: it registers every subcommand from the module that
-implements it (the core's ``simulate``/``gains``, the fleet's ``run``/``up``/``status``/
-``down``, the operator's ``topology``, the analysis's ``analyze``/``recover``).
+implements it (the core's ``simulate``/``gains``/``check``, the fleet's ``run``/``up``/
+``status``/``down``, the operator's ``topology``, the analysis's ``analyze``/``recover``).
 
 Every subcommand returns an exit code: 0 success, 1 a failed
 run (or a rejected request), 2 bad input (one line on stderr naming the bad field or
@@ -24,7 +24,6 @@ def build_parser() -> argparse.ArgumentParser:
     from cpf.analysis import cli as analysis_cli
     from cpf.deploy import cli as fleet_cli
     from cpf.deploy import operator
-    from cpf.gains import add_gains_parser
 
     parser = argparse.ArgumentParser(
         prog="cpf",
@@ -38,7 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     commands.add_simulate_parser(sub)
-    add_gains_parser(sub)
+    commands.add_gains_parser(sub)
+    commands.add_check_parser(sub)
     fleet_cli.add_parsers(sub)
     operator.add_parsers(sub)
     analysis_cli.add_parsers(sub)

@@ -237,8 +237,8 @@ def add_simulate_parser(sub: Any) -> None:
         description=(
             "Run the whole fleet of SCENARIO in one process with the same per-vehicle step code "
             "as the agent processes, over the paper's ideal network (instantaneous, lossless "
-            "updates every h seconds). Writes the DESIGN.md topics to an MCAP file and prints a "
-            "summary."
+            "updates every h seconds). Writes the fleet's topics (docs/protocol.md) to an MCAP "
+            "file and prints a summary."
         ),
     )
     p.add_argument("scenario", help="scenario TOML file (see scenarios/paper.toml)")

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from cpf.agent import AgentConfig, AgentCore, PlantConfig
-from cpf.errors import ScenarioError
+from cpf.errors import CoordinationParameterError, ScenarioError
 from cpf.formation import FormationSchedule, Transition
 from cpf.graphs import EXPLICIT, Digraph, TopologyError, topology_graph
 from cpf.messages import TopologyAnnouncement
@@ -231,7 +231,10 @@ def compute_gains(scn: Scenario, graph: Digraph) -> Gains:
     if coord.Kc is None:
         raise ScenarioError("coordination.Kc", "required when gains = 'explicit'")
     Kc = tuple(coord.Kc)
-    rho = coordination_rho(graph, Kc, h)
+    try:
+        rho = coordination_rho(graph, Kc, h)
+    except CoordinationParameterError as exc:  # a zero gain on a vehicle with neighbours
+        raise ScenarioError("coordination.Kc", exc.message) from None
     if not rho < 1.0 - 1e-12:
         raise ScenarioError(
             "coordination.Kc", f"rho(E11) = {rho:.6g} >= 1: the coordination does not converge "

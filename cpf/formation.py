@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 from cpf.errors import CpfError
@@ -110,10 +109,6 @@ class FormationSchedule:
             tuple(c[2] for c in comps),
         )
 
-    def change_times(self) -> tuple[float, ...]:
-        """Start instants of the transitions, s."""
-        return tuple(tr.t_start for tr in self.transitions)
-
 
 @dataclass(frozen=True)
 class FormationComponent:
@@ -139,15 +134,3 @@ class FormationComponent:
         delta = target - prev
         return prev + delta * s, delta * ds / dur, delta * dds / (dur * dur)
 
-
-def schedule_from_lists(
-    initial: Sequence[float], changes: Sequence[tuple[float, Sequence[float], float]]
-) -> FormationSchedule:
-    """Build a schedule from plain lists: ``changes`` holds (t_start, phi, duration)."""
-    return FormationSchedule(
-        initial=tuple(float(v) for v in initial),
-        transitions=tuple(
-            Transition(t_start=float(t), phi=tuple(float(v) for v in phi), duration=float(d))
-            for t, phi, d in changes
-        ),
-    )

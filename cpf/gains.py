@@ -19,14 +19,13 @@ with cvxpy (CLARABEL, falling back to SCS). ``k_c* = min(-ln(1 - y*), k_max)``.
 The unrestricted problem (13), ``min_{k_c > 0} rho(E11(k_c))`` over the whole gain vector, is
 non-convex and non-Lipschitz; :func:`per_vehicle_search` attacks it numerically (Nelder-Mead on
 ``log k_ci`` from the restricted optimum plus seeded random restarts).
+
+This module is pure computation; the ``cpf gains`` command is :mod:`cpf.commands`.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -34,27 +33,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cpf.errors import (
-    CoordinationParameterError,
-    CpfError,
-    GainDesignError,
-    GraphError,
-    NoGloballyReachableVertex,
-)
-from cpf.graphs import Digraph, Family
+from cpf.errors import CoordinationParameterError, GainDesignError
+from cpf.graphs import Digraph
 from cpf.theory import GraphMatrices, e11_spectrum, mu_eigenvalues
 
 __all__ = [
     "DEFAULT_K_MAX",
     "GainDesign",
     "PerVehicleResult",
-    "add_gains_parser",
     "design_gains",
-    "gains_from_graph",
-    "graph_from_args",
     "per_vehicle_search",
     "restricted_gains",
-    "run_gains",
     "socp_objective",
 ]
 
@@ -351,156 +340,3 @@ def per_vehicle_search(
         evaluations=evaluations,
         exponent_bounds=(lo, hi),
     )
-
-
-# --------------------------------------------------------------------------- CLI piece
-EXIT_OK = 0
-EXIT_SOLVER = 1
-EXIT_BAD_INPUT = 2
-EXIT_NO_GLOBALLY_REACHABLE = 3
-
-
-def gains_from_graph(
-    graph: Digraph,
-    h: float,
-    k_max: float,
-    per_vehicle: bool,
-    rng: np.random.Generator | None,
-) -> dict[str, Any]:
-    """The ``cpf gains`` result as a JSON-ready dict (seam for ``--scenario``).
-
-    Keys of :meth:`GainDesign.to_json_dict`, plus ``"per_vehicle"``
-    (:meth:`PerVehicleResult.to_json_dict`) when ``per_vehicle`` is true (then ``rng`` is
-    required).
-    """
-    out = design_gains(graph, h, k_max).to_json_dict()
-    if per_vehicle:
-        if rng is None:
-            raise CoordinationParameterError("rng", "the per-vehicle search needs a generator")
-        out["per_vehicle"] = per_vehicle_search(graph, h, rng, k_max=k_max).to_json_dict()
-    return out
-
-
-def add_gains_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Register the ``gains`` subcommand (sets ``func=run_gains``)."""
-    parser = subparsers.add_parser(
-        "gains",
-        help="coordination gains by the SOCP (15) of the paper",
-        description=(
-            "Restricted optimal coordination gains K_c = k_c h^-1 D^+ (paper Sec. VI-C) for a "
-            "communication graph, with rho(E11) and sigma(E11). Exit codes: 0 ok, 1 solver "
-            "failure, 2 bad input, 3 graph without a globally reachable vertex."
-        ),
-    )
-    graph = parser.add_mutually_exclusive_group()
-    graph.add_argument(
-        "--topology",
-        metavar="FAMILY",
-        help="graph family: " + ", ".join(f.value for f in Family) + " (needs --vehicles)",
-    )
-    graph.add_argument(
-        "--edges",
-        metavar="EDGES",
-        help='edges "j->i,..." (i receives from j), e.g. "2->1,3->2,1->3"',
-    )
-    graph.add_argument(
-        "--scenario",
-        metavar="FILE",
-        help="take the graph, h and k_max from a scenario TOML (--period overrides h)",
-    )
-    parser.add_argument("--vehicles", type=int, metavar="N", help="number of vehicles (ids 1..N)")
-    parser.add_argument("--leader", type=int, help="leader id for --topology star")
-    parser.add_argument("--period", type=float, metavar="H", help="update period h, s")
-    parser.add_argument(
-        "--k-max", type=float, default=DEFAULT_K_MAX, help=f"cap on k_c (default {DEFAULT_K_MAX})"
-    )
-    parser.add_argument(
-        "--per-vehicle", action="store_true", help="also search per-vehicle gains for (13)"
-    )
-    parser.add_argument(
-        "--seed", type=int, default=0, help="seed for --topology random and --per-vehicle"
-    )
-    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    parser.set_defaults(func=run_gains)
-
-
-def graph_from_args(args: argparse.Namespace, rng: np.random.Generator) -> Digraph:
-    """The graph named by ``--topology/--vehicles/--leader`` or ``--edges [--vehicles]``.
-
-    Raises:
-        GraphError: missing or inconsistent options, bad edge text, unknown family.
-    """
-    vehicles: int | None = args.vehicles
-    if vehicles is not None and vehicles < 1:
-        raise GraphError(f"--vehicles must be >= 1, got {vehicles}")
-    if args.edges is not None:
-        ids = None if vehicles is None else range(1, vehicles + 1)
-        return Digraph.from_text(ids, args.edges)
-    if args.topology is None:
-        raise GraphError("give a graph: --topology FAMILY --vehicles N, or --edges")
-    family = Family.parse(args.topology)
-    if vehicles is None:
-        raise GraphError("--topology needs --vehicles N")
-    return Digraph.family(family, range(1, vehicles + 1), leader=args.leader, rng=rng)
-
-
-def _format_table(result: dict[str, Any]) -> str:
-    def eig(pair: Sequence[float]) -> str:
-        return f"{pair[0]:.6f}{pair[1]:+.6f}i"
-
-    lines = [
-        f"graph        {result['edges'] or '(no edges)'}   (ids {result['ids']})",
-        f"period h     {result['h']:g} s",
-        f"k_c*         {result['kc']:.6f}   (y* = {result['y']:.6f}, k_max = {result['k_max']:g})",
-        f"rho(E11*)    {result['rho']:.6f}",
-        f"sigma(E11*)  {', '.join(eig(p) for p in result['eigenvalues'])}",
-        "K_c*         "
-        + ", ".join(f"{i}: {k:.6g}" for i, k in zip(result["ids"], result["Kc"], strict=True))
-        + "  (1/s)",
-    ]
-    pv = result.get("per_vehicle")
-    if pv is not None:
-        lines += [
-            f"per-vehicle  rho = {pv['rho_per_vehicle']:.6f}"
-            f" (restricted {pv['rho_restricted']:.6f},"
-            f" improved: {'yes' if pv['improved'] else 'no'})",
-            "  k_ci       "
-            + ", ".join(f"{i}: {k:.6g}" for i, k in zip(pv["ids"], pv["kc"], strict=True))
-            + "  (1/s)",
-        ]
-    return "\n".join(lines)
-
-
-def run_gains(args: argparse.Namespace) -> int:
-    """Run ``cpf gains``: print JSON (``--json``) or a table; return the exit code.
-
-    Errors print one line ``cpf gains: error: ...`` on stderr and return 2 (bad input),
-    3 (no globally reachable vertex) or 1 (solver failure).
-    """
-    try:
-        rng = np.random.default_rng(args.seed)
-        if getattr(args, "scenario", None) is not None:
-            from cpf.scenario import load_scenario
-
-            scn = load_scenario(args.scenario)
-            graph = Digraph(ids=scn.topology.ids, edges=frozenset(scn.topology.edges))
-            if args.period is None:
-                args.period = scn.time.h
-            if scn.coordination.k_max is not None and args.k_max == DEFAULT_K_MAX:
-                args.k_max = scn.coordination.k_max
-        else:
-            graph = graph_from_args(args, rng)
-        if args.period is None:
-            raise CoordinationParameterError("--period", "the update period h (s) is required")
-        result = gains_from_graph(graph, args.period, args.k_max, args.per_vehicle, rng)
-    except NoGloballyReachableVertex as exc:
-        print(f"cpf gains: error: {exc}", file=sys.stderr)
-        return EXIT_NO_GLOBALLY_REACHABLE
-    except GainDesignError as exc:
-        print(f"cpf gains: error: {exc}", file=sys.stderr)
-        return EXIT_SOLVER
-    except CpfError as exc:
-        print(f"cpf gains: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    print(json.dumps(result, indent=2) if args.json else _format_table(result))
-    return EXIT_OK

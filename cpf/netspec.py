@@ -98,17 +98,19 @@ t_k), no acoustic channel, no windows.
 from __future__ import annotations
 
 import enum
-import re
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from cpf.errors import ScenarioError
+from cpf.errors import GraphError, ScenarioError
+from cpf.graphs import MAX_VEHICLE_ID, parse_edge, parse_edges
+from cpf.tomlcheck import at_most as _at_most
 from cpf.tomlcheck import found as _found
 from cpf.tomlcheck import integer as _int
 from cpf.tomlcheck import nonneg as _nonneg
 from cpf.tomlcheck import number as _float
 from cpf.tomlcheck import positive as _positive
+from cpf.tomlcheck import show as _show
 from cpf.tomlcheck import table as _table
 
 #: Two instants (s) closer than this are equal when checking that TDMA slots fit in h
@@ -120,7 +122,11 @@ FIT_TOL = 1e-9
 #: over any sensible range).
 MAX_CHI_BITS = 32
 
-_EDGE_RE = re.compile(r"\s*(-?\d+)\s*->\s*(-?\d+)\s*")
+#: Largest frame (bits) and queue (frames) of a modem: far beyond any acoustic modem, and
+#: small enough that frame_bits / bitrate is an exact float division.
+MAX_FRAME_BITS = 2**32
+MAX_QUEUE_LIMIT = 2**32
+
 _E = TypeVar("_E", bound=enum.Enum)
 
 
@@ -495,19 +501,13 @@ def _check_tdma(tdma: TdmaSpec, ids: tuple[int, ...], h: float) -> None:
 # --------------------------------------------------------------------------- primitives
 
 
-
-
-
-
-
-
 def _keys(tbl: Mapping[str, Any], where: str, allowed: Iterable[str], why: str = "") -> None:
     allowed_t = tuple(allowed)
     for key in tbl:
         if key not in allowed_t:
             raise ScenarioError(
                 f"{where}.{key}",
-                f"unknown key {key!r}{why}; allowed keys: {', '.join(allowed_t)}",
+                f"unknown key {_show(key)}{why}; allowed keys: {', '.join(allowed_t)}",
             )
 
 
@@ -517,19 +517,11 @@ def _require(tbl: Mapping[str, Any], where: str, key: str, why: str = "") -> Any
     return tbl[key]
 
 
-
-
-
-
-
-
 def _prob(value: object, where: str) -> float:
     x = _float(value, where)
     if not 0.0 <= x <= 1.0:
         raise ScenarioError(where, f"expected a probability in [0, 1], found {x!r}")
     return x
-
-
 
 
 def _opt(
@@ -539,7 +531,7 @@ def _opt(
 
 
 def _id(value: object, where: str, ids: Sequence[int]) -> int:
-    vid = _int(value, where, minimum=1)
+    vid = _at_most(_int(value, where, minimum=1), where, MAX_VEHICLE_ID)
     if vid not in ids:
         raise ScenarioError(
             where, f"unknown vehicle id {vid}; vehicle ids: {', '.join(map(str, ids))}"
@@ -548,34 +540,23 @@ def _id(value: object, where: str, ids: Sequence[int]) -> int:
 
 
 def _edge(text: str, where: str, ids: Sequence[int]) -> tuple[int, int]:
-    m = _EDGE_RE.fullmatch(text)
-    if m is None:
-        raise ScenarioError(where, f'expected an edge like "2->1", found {text!r}')
-    j, i = int(m.group(1)), int(m.group(2))
-    for v in (j, i):
-        if v not in ids:
-            raise ScenarioError(
-                where,
-                f"unknown vehicle id {v} in edge {j}->{i}; vehicle ids: "
-                f"{', '.join(map(str, ids))}",
-            )
-    if i == j:
-        raise ScenarioError(where, f"self-loop {j}->{i} is not an edge")
-    return (j, i)
+    """One edge ``"j->i"`` (a ``[network.edges]`` key), parsed by :func:`cpf.graphs.parse_edge`."""
+    try:
+        return parse_edge(text, ids)
+    except GraphError as exc:
+        raise ScenarioError(where, str(exc)) from None
 
 
 def _edge_list(value: object, where: str, ids: Sequence[int]) -> tuple[tuple[int, int], ...]:
+    """Edges ``"j->i,..."`` (at least one), parsed by :func:`cpf.graphs.parse_edges`."""
     if not isinstance(value, str):
         raise ScenarioError(where, f'expected a string like "2->1,3->2", found {_found(value)}')
     if not value.strip():
         raise ScenarioError(where, "expected at least one edge, found an empty string")
-    edges: list[tuple[int, int]] = []
-    for item in value.split(","):
-        e = _edge(item, where, ids)
-        if e in edges:
-            raise ScenarioError(where, f"duplicate edge {e[0]}->{e[1]}")
-        edges.append(e)
-    return tuple(sorted(edges))
+    try:
+        return tuple(sorted(parse_edges(value, ids)))
+    except GraphError as exc:
+        raise ScenarioError(where, str(exc)) from None
 
 
 # --------------------------------------------------------------------------- tables
@@ -601,7 +582,7 @@ def _enum_value(cls: type[_E], value: object, where: str) -> _E:
         if member.value == value:
             return member
     valid = ", ".join(repr(m.value) for m in cls)
-    raise ScenarioError(where, f"expected one of {valid}, found {value!r}")
+    raise ScenarioError(where, f"expected one of {valid}, found {_show(value)}")
 
 
 def _parse_delay(raw: object, where: str) -> DelaySpec:
@@ -663,7 +644,10 @@ def _parse_capacity(raw: object, where: str) -> CapacitySpec:
     _keys(tbl, where, keys)
     bitrate = _opt(tbl, where, "bitrate", _positive)
     frame_bits = (
-        _int(tbl["frame_bits"], f"{where}.frame_bits", minimum=1) if "frame_bits" in tbl else None
+        _at_most(_int(tbl["frame_bits"], f"{where}.frame_bits", minimum=1),
+                 f"{where}.frame_bits", MAX_FRAME_BITS)
+        if "frame_bits" in tbl
+        else None
     )
     if bitrate is not None and frame_bits is None:
         raise ScenarioError(f"{where}.frame_bits", "required key is missing (with bitrate)")
@@ -673,7 +657,10 @@ def _parse_capacity(raw: object, where: str) -> CapacitySpec:
     if "queue_limit" in tbl:
         if bitrate is None:
             raise ScenarioError(f"{where}.queue_limit", "only allowed with bitrate")
-        queue_limit = _int(tbl["queue_limit"], f"{where}.queue_limit", minimum=0)
+        queue_limit = _at_most(
+            _int(tbl["queue_limit"], f"{where}.queue_limit", minimum=0),
+            f"{where}.queue_limit", MAX_QUEUE_LIMIT,
+        )
     chi_bits: int | None = None
     chi_range: tuple[float, float] | None = None
     chi_resolution = _opt(tbl, where, "chi_resolution", _positive)

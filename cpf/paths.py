@@ -522,7 +522,7 @@ class Reparam:
 def u_path(
     i: int, *, line_start_x: float = -200.0, exit_length: float = 400.0
 ) -> tuple[CompositePath, Reparam]:
-    """The paper's "U" path for vehicle ``i`` (Sec. VII, as reconstructed in DESIGN.md).
+    """The paper's "U" path for vehicle ``i`` (Sec. VII, as reconstructed in docs/paper-example.md).
 
     Line ``y = -25 + 20 i`` with heading 0 from ``x = line_start_x`` up to ``x = 55``
     (``gamma = x`` on it), a clockwise half circle of radius ``20 i`` m centred on (55, -25),

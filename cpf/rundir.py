@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 from cpf.errors import CpfError
-from cpf.messages import Role, user_name
 
 RUN_FILE = "run.json"
 PROCESSES_FILE = "processes.json"

@@ -5,12 +5,20 @@ name (used in the Zenoh keys ``cpf/<fleet>/...``), the time grid, the coordinati
 law (Sec. VI), the path-following gains (Sec. V), the communication digraph, the
 formation pattern phi(t) (Sec. III), the named paths and the vehicles.
 
-The loader produces pure data only (floats, ints, strings, tuples, enums); it does
-not import the modules that turn the data into objects (paths, graphs, vehicle
-models), so it validates everything that can be checked on the data itself:
-types (a boolean is not a number), finiteness (TOML allows ``inf`` and ``nan``),
-signs, lengths, references between tables, continuity of path segments and
-Theorem 2's premise (the digraph has a globally reachable vertex).
+The loader produces pure data only (floats, ints, strings, tuples, enums) and
+validates everything that can be checked on the data itself: types (a boolean is
+not a number), finiteness (TOML allows ``inf`` and ``nan``), sizes (TOML's 64-bit
+integers; a 400-digit integer is refused, not converted), signs, lengths,
+references between tables, continuity of path segments and Theorem 2's premise
+(the digraph has a globally reachable vertex). Topologies are not expanded here:
+the ``[topology]`` table (and each event's) is handed to :mod:`cpf.graphs`
+(:class:`cpf.graphs.GraphSpec`), the same code that validates a live topology
+request, and its refusals come back as field-named errors (``topology.edges: ...``).
+It does not import the modules that turn the data into objects (paths, vehicle
+models).
+
+No input, however malformed (bad TOML, non-UTF-8 bytes, a directory, deep nesting,
+huge numbers), makes :func:`load_scenario` raise anything but ScenarioError.
 
 Every refusal raises :class:`cpf.errors.ScenarioError` with ``field`` set to the
 dotted path of the offending entry (``time.dt``, ``vehicles[2].heading_deg``,
@@ -41,21 +49,22 @@ import enum
 import math
 import re
 import tomllib
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-import numpy as np
-
 from cpf.agent import Compensation
 from cpf.errors import ScenarioError
+from cpf.graphs import MAX_VEHICLE_ID, Digraph, Family, GraphSpec, TopologyError
 from cpf.netspec import NetworkSpec, parse_network
+from cpf.tomlcheck import at_most as _at_most
 from cpf.tomlcheck import found as _found
 from cpf.tomlcheck import integer as _int
 from cpf.tomlcheck import nonneg as _nonneg
 from cpf.tomlcheck import number as _float
 from cpf.tomlcheck import positive as _positive
+from cpf.tomlcheck import show as _show
 from cpf.tomlcheck import table as _table
 
 SCHEMA_VERSION = 1
@@ -64,9 +73,23 @@ SCHEMA_VERSION = 1
 VIRTUAL_PRESET = "virtual"
 """Vehicle preset name of a virtual leader (no plant, no path)."""
 
+MAX_FILE_BYTES = 16 * 2**20
+"""Largest scenario file :func:`load_scenario` reads (a scenario is a few kB)."""
+
+MAX_TIME = 1.8e10
+"""Latest instant of a run, s: traces store times as uint64 ns (``cpf.trace``)."""
+
+MAX_PATH_INDEX = 10**6
+"""Largest ``index`` of a preset path (the U path of vehicle i has radius 20 i m)."""
+
+MAX_DEPTH = 32
+"""Deepest nesting of tables and arrays accepted inside ``[network]``."""
+
+MAX_VEHICLES = 1000
+"""Most vehicles in a scenario (bounds the cost of a complete graph: n (n - 1) edges)."""
+
 _NAME_RE = re.compile(r"[a-z0-9_-]+")
 _PATH_NAME_RE = re.compile(r"[A-Za-z0-9_-]+")
-_EDGE_RE = re.compile(r"\s*(-?\d+)\s*->\s*(-?\d+)\s*")
 _E = TypeVar("_E", bound=enum.Enum)
 _CONTINUITY_TOL = 1e-6  # m, relative to max(1, |coordinate|): gap allowed between segments
 
@@ -75,7 +98,7 @@ _CONTINUITY_TOL = 1e-6  # m, relative to max(1, |coordinate|): gap allowed betwe
 
 
 class TimeMode(enum.Enum):
-    """How the fleet advances time (DESIGN.md: lockstep grants or wall clock)."""
+    """How the fleet advances time (docs/design.md: lockstep grants or wall clock)."""
 
     LOCKSTEP = "lockstep"
     REALTIME = "realtime"
@@ -96,20 +119,9 @@ class SegmentType(enum.Enum):
     ARC = "arc"
 
 
-class TopologyFamily(enum.Enum):
-    """Named digraph families, expanded into explicit edges by the loader."""
-
-    RING = "ring"
-    BIRING = "biring"
-    CHAIN = "chain"
-    STAR = "star"
-    COMPLETE = "complete"
-    RANDOM = "random"
-    EDGES = "edges"
-
-
 class PathPreset(enum.Enum):
-    """Built-in paths: ``u`` is the paper's reconstructed U path (DESIGN.md, Sec. VII)."""
+    """Built-in paths: ``u`` is the paper's reconstructed U path (Sec. VII; see
+    docs/paper-example.md)."""
 
     U = "u"
 
@@ -174,24 +186,34 @@ class ControllerSpec:
 
 @dataclass(frozen=True)
 class TopologySpec:
-    """Communication digraph.
+    """Communication digraph: the spec as written and the graph :mod:`cpf.graphs` made of it.
 
     Attributes:
-        family: the family named in the file.
+        family: the family named in the file (aliases resolved), None for an explicit
+            edge list (``family = "edges"``).
         ids: vertex ids (sorted vehicle ids).
-        edges: expanded edges ``(j, i)`` = ``j->i`` (i receives from j), sorted, no
-            duplicates, no self-loops.
-        leader: the star's centre (star only).
+        edges: the graph's edges ``(j, i)`` = ``j->i`` (i receives from j), sorted, no
+            duplicates, no self-loops (expanded by :meth:`cpf.graphs.GraphSpec.build`).
+        leader: the star's centre (star only; the smallest id when not given).
         p: edge probability (random only).
-        seed: seed of the random expansion (random only).
+        seed: seed of the random expansion (random only; default the scenario's seed).
     """
 
-    family: TopologyFamily
+    family: Family | None
     ids: tuple[int, ...]
     edges: tuple[tuple[int, int], ...]
     leader: int | None = None
     p: float | None = None
     seed: int | None = None
+
+    @property
+    def family_name(self) -> str:
+        """The family's name as in the file's schema (``"edges"`` for explicit edges)."""
+        return "edges" if self.family is None else self.family.value
+
+    def graph(self) -> Digraph:
+        """The digraph (``ids``, ``edges``)."""
+        return Digraph(self.ids, frozenset(self.edges))
 
 
 @dataclass(frozen=True)
@@ -423,7 +445,7 @@ def _check_keys(
         if key not in allowed_t:
             raise ScenarioError(
                 _join(where, key),
-                f"unknown key {key!r}; allowed keys: {', '.join(allowed_t)}",
+                f"unknown key {_show(key)}; allowed keys: {', '.join(allowed_t)}",
             )
     for key in required:
         if key not in table:
@@ -452,7 +474,7 @@ def _enum(cls: type[_E], value: object, where: str) -> _E:
         if member.value == text:
             return member
     valid = ", ".join(repr(m.value) for m in cls)
-    raise ScenarioError(where, f"expected one of {valid}, found {text!r}")
+    raise ScenarioError(where, f"expected one of {valid}, found {_show(text)}")
 
 
 def _vector(
@@ -480,12 +502,14 @@ def _vec3(
     return (a, b, c)
 
 
-def _raw(value: object, where: str) -> Any:
-    """A raw TOML value made JSON-safe: refuses non-finite floats and datetimes."""
+def _raw(value: object, where: str, depth: int = 0) -> Any:
+    """A raw TOML value made JSON-safe: refuses non-finite floats, datetimes, deep nesting."""
+    if isinstance(value, dict | list) and depth >= MAX_DEPTH:
+        raise ScenarioError(where, f"nested more than {MAX_DEPTH} tables or arrays deep")
     if isinstance(value, dict):
-        return {k: _raw(v, _join(where, k)) for k, v in value.items()}
+        return {k: _raw(v, _join(where, k), depth + 1) for k, v in value.items()}
     if isinstance(value, list):
-        return [_raw(v, f"{where}[{k}]") for k, v in enumerate(value)]
+        return [_raw(v, f"{where}[{k}]", depth + 1) for k, v in enumerate(value)]
     if isinstance(value, float) and not math.isfinite(value):
         raise ScenarioError(where, f"expected a finite number, found {value!r}")
     if isinstance(value, datetime.datetime | datetime.date | datetime.time):
@@ -509,6 +533,11 @@ def _parse_time(raw: object) -> TimeSpec:
     telemetry = _positive(tbl["telemetry_period"], "time.telemetry_period")
     if dt > h:
         raise ScenarioError("time.dt", f"expected dt <= h = {h!r}, found {dt!r}")
+    if not t0 + duration < MAX_TIME:
+        raise ScenarioError(
+            "time.duration", f"expected t0 + duration < {MAX_TIME:g} s (the range of trace "
+            f"timestamps), found t0 + duration = {t0 + duration!r} s"
+        )
     mode = _enum(TimeMode, tbl.get("mode", TimeMode.LOCKSTEP.value), "time.mode")
     return TimeSpec(t0=t0, duration=duration, dt=dt, h=h, telemetry_period=telemetry, mode=mode)
 
@@ -588,15 +617,14 @@ def _segment(raw: object, where: str) -> SegmentSpec:
 
 
 def u_path_spec(name: str, index: int) -> PathSpec:
-    """The paper's reconstructed U path of vehicle ``index`` (DESIGN.md, Sec. VII).
+    """The paper's reconstructed U path of vehicle ``index`` (docs/paper-example.md, Sec. VII).
 
     Line y = -25 + 20 i heading 0 from x = -200 to x = 55 (R = 1, gamma = x there,
     xi = gamma on it); clockwise half circle of radius 20 i centred on (55, -25)
     from polar angle 90 deg (R = i, so it spans 20 pi in xi); line y = -25 - 20 i
     heading -180 deg of length 400 m (R = 1).
     """
-    if isinstance(index, bool) or not isinstance(index, int) or index < 1:
-        raise ScenarioError(f"paths.{name}.index", f"expected an integer >= 1, found {index!r}")
+    _at_most(_int(index, f"paths.{name}.index", minimum=1), f"paths.{name}.index", MAX_PATH_INDEX)
     i = float(index)
     return PathSpec(
         name=name,
@@ -624,12 +652,17 @@ def u_path_spec(name: str, index: int) -> PathSpec:
 def _parse_path(name: str, raw: object) -> PathSpec:
     where = f"paths.{name}"
     if not _PATH_NAME_RE.fullmatch(name):
-        raise ScenarioError(where, f"expected a path name matching [A-Za-z0-9_-]+, found {name!r}")
+        raise ScenarioError(
+            where, f"expected a path name matching [A-Za-z0-9_-]+, found {_show(name)}"
+        )
     tbl = _table(raw, where)
     if "preset" in tbl:
         _check_keys(tbl, where, ("preset", "index"), required=("index",))
         preset = _enum(PathPreset, tbl["preset"], _join(where, "preset"))
-        index = _int(tbl["index"], _join(where, "index"), minimum=1)
+        index = _at_most(
+            _int(tbl["index"], _join(where, "index"), minimum=1), _join(where, "index"),
+            MAX_PATH_INDEX,
+        )
         if preset is PathPreset.U:
             return u_path_spec(name, index)
         raise AssertionError(preset)  # pragma: no cover - every preset handled above
@@ -644,6 +677,13 @@ def _parse_path(name: str, raw: object) -> PathSpec:
             f"expected a non-empty array of segment tables, found {_found(raw_segments)}",
         )
     segments = tuple(_segment(s, f"{where}.segments[{k}]") for k, s in enumerate(raw_segments))
+    for k, seg in enumerate(segments):
+        if not all(math.isfinite(c) for c in (*seg.end_point(), seg.length)):
+            raise ScenarioError(
+                f"{where}.segments[{k}]",
+                f"expected a segment of finite length ending at a finite point, found length "
+                f"{seg.length!r} ending at {seg.end_point()!r}",
+            )
     for k in range(1, len(segments)):
         prev_end = segments[k - 1].end_point()
         start = segments[k].start_point()
@@ -656,13 +696,19 @@ def _parse_path(name: str, raw: object) -> PathSpec:
                 f"({prev_end[0]:.6g}, {prev_end[1]:.6g}), found a start at "
                 f"({start[0]:.6g}, {start[1]:.6g}) (gap {gap:.3g} m)",
             )
-    return PathSpec(
+    spec = PathSpec(
         name=name,
         gamma_start=_float(tbl.get("gamma_start", 0.0), _join(where, "gamma_start")),
         segments=segments,
         xi_ref=_float(tbl.get("xi_ref", 0.0), _join(where, "xi_ref")),
         gamma_ref=_float(tbl.get("gamma_ref", 0.0), _join(where, "gamma_ref")),
     )
+    if not math.isfinite(spec.gamma_end):
+        raise ScenarioError(
+            _join(where, "segments"),
+            f"expected a path of finite length, found gamma_start + length = {spec.gamma_end!r}",
+        )
+    return spec
 
 
 _REAL_KEYS = (
@@ -686,11 +732,12 @@ def _parse_vehicle(raw: object, where: str, paths: Mapping[str, PathSpec]) -> Ve
     for key in ("id", "preset"):
         if key not in tbl:
             raise ScenarioError(_join(where, key), "required key is missing")
-    vid = _int(tbl["id"], _join(where, "id"), minimum=1)
+    vid = _at_most(_int(tbl["id"], _join(where, "id"), minimum=1), _join(where, "id"),
+                   MAX_VEHICLE_ID)
     preset = _str(tbl["preset"], _join(where, "preset"))
     if not _NAME_RE.fullmatch(preset):
         raise ScenarioError(
-            _join(where, "preset"), f"expected a name matching [a-z0-9_-]+, found {preset!r}"
+            _join(where, "preset"), f"expected a name matching [a-z0-9_-]+, found {_show(preset)}"
         )
     clock_offset = _float(tbl.get("clock_offset", 0.0), _join(where, "clock_offset"))
     clock_drift = _float(tbl.get("clock_drift", 0.0), _join(where, "clock_drift"))
@@ -699,7 +746,8 @@ def _parse_vehicle(raw: object, where: str, paths: Mapping[str, PathSpec]) -> Ve
             if key in _REAL_KEYS and key not in _VIRTUAL_KEYS:
                 raise ScenarioError(
                     _join(where, key),
-                    f"not allowed for a virtual vehicle (no plant, no path), found key {key!r}",
+                    "not allowed for a virtual vehicle (no plant, no path), found key "
+                    f"{_show(key)}",
                 )
         _check_keys(tbl, where, _VIRTUAL_KEYS)
         return VehicleSpec(
@@ -723,7 +771,7 @@ def _parse_vehicle(raw: object, where: str, paths: Mapping[str, PathSpec]) -> Ve
     if path_name not in paths:
         known = ", ".join(sorted(paths)) or "(none)"
         raise ScenarioError(
-            _join(where, "path"), f"unknown path {path_name!r}; paths defined: {known}"
+            _join(where, "path"), f"unknown path {_show(path_name)}; paths defined: {known}"
         )
     x, y = _vec2(tbl["position"], _join(where, "position"))
     psi = math.radians(_float(tbl["heading_deg"], _join(where, "heading_deg")))
@@ -733,7 +781,7 @@ def _parse_vehicle(raw: object, where: str, paths: Mapping[str, PathSpec]) -> Ve
     if isinstance(raw_gamma0, str):
         if raw_gamma0 != "closest":
             raise ScenarioError(
-                _join(where, "gamma0"), f'expected "closest" or a number, found {raw_gamma0!r}'
+                _join(where, "gamma0"), f'expected "closest" or a number, found {_show(raw_gamma0)}'
             )
     else:
         gamma0 = _float(raw_gamma0, _join(where, "gamma0"))
@@ -798,86 +846,6 @@ def _parse_formation(raw: object, n: int, t0: float) -> FormationSpec:
 # --------------------------------------------------------------------------- topology
 
 
-def _reachable_from(root: int, edges: Iterable[tuple[int, int]]) -> set[int]:
-    """Vertices reachable from ``root`` following arcs j->i (information flow)."""
-    out: dict[int, list[int]] = {}
-    for j, i in edges:
-        out.setdefault(j, []).append(i)
-    seen = {root}
-    stack = [root]
-    while stack:
-        j = stack.pop()
-        for i in out.get(j, ()):
-            if i not in seen:
-                seen.add(i)
-                stack.append(i)
-    return seen
-
-
-def _globally_reachable(ids: Sequence[int], edges: Iterable[tuple[int, int]]) -> tuple[int, ...]:
-    """Vertices from which every vertex can be reached (Theorem 2's premise)."""
-    edge_list = list(edges)
-    every = set(ids)
-    return tuple(r for r in ids if _reachable_from(r, edge_list) >= every)
-
-
-def _parse_edges(text: str, ids: Sequence[int], where: str) -> list[tuple[int, int]]:
-    known = set(ids)
-    edges: list[tuple[int, int]] = []
-    if not text.strip():
-        return edges
-    for item in text.split(","):
-        m = _EDGE_RE.fullmatch(item)
-        if m is None:
-            raise ScenarioError(where, f'expected edges like "2->1,3->2", found item {item!r}')
-        j, i = int(m.group(1)), int(m.group(2))
-        for v in (j, i):
-            if v not in known:
-                raise ScenarioError(
-                    where,
-                    f"unknown vehicle id {v} in edge {j}->{i}; vehicle ids: "
-                    f"{', '.join(map(str, ids))}",
-                )
-        if i == j:
-            raise ScenarioError(where, f"self-loop {j}->{i} is not allowed")
-        if (j, i) in edges:
-            raise ScenarioError(where, f"duplicate edge {j}->{i}")
-        edges.append((j, i))
-    return edges
-
-
-def _random_edges(
-    ids: Sequence[int], p: float, rng: np.random.Generator, virtual: Sequence[int]
-) -> set[tuple[int, int]]:
-    """Random digraph, the same draws as ``cpf.graphs.Digraph.family(RANDOM)``.
-
-    Each arc ``ids[j] -> ids[i]`` is kept when ``draws[i, j] < p`` with
-    ``draws = rng.random((n, n))``; then a root r is drawn uniformly and, while some
-    vertex is not reached from r, an arc from a uniformly drawn reached vertex to a
-    uniformly drawn unreached vertex is added. With a virtual vehicle (which must not
-    receive) the root is that vehicle and no arc into it is kept or added.
-    """
-    n = len(ids)
-    draws = rng.random((n, n))
-    no_input = set(virtual)
-    edges = {
-        (ids[j], ids[i])
-        for i in range(n)
-        for j in range(n)
-        if i != j and ids[i] not in no_input and draws[i, j] < p
-    }
-    root = virtual[0] if virtual else ids[int(rng.integers(n))]
-    while True:
-        reached = _reachable_from(root, edges)
-        unreached = [k for k in ids if k not in reached and k not in no_input]
-        if not unreached:
-            return edges
-        sources = [k for k in ids if k in reached]
-        sender = sources[int(rng.integers(len(sources)))]
-        receiver = unreached[int(rng.integers(len(unreached)))]
-        edges.add((sender, receiver))
-
-
 def _parse_topology(
     raw: object,
     ids: tuple[int, ...],
@@ -885,72 +853,26 @@ def _parse_topology(
     seed: int,
     prefix: str = "topology",
 ) -> TopologySpec:
+    """Validate and expand a topology table with :class:`cpf.graphs.GraphSpec`.
+
+    The graph module's refusals become ScenarioError on ``<prefix>.<key>``.
+    """
     tbl = _table(raw, prefix)
-    if "family" not in tbl:
-        raise ScenarioError(f"{prefix}.family", "required key is missing")
-    family = _enum(TopologyFamily, tbl["family"], f"{prefix}.family")
-    extra = {
-        TopologyFamily.EDGES: ("edges",),
-        TopologyFamily.STAR: ("leader",),
-        TopologyFamily.RANDOM: ("p", "seed"),
-    }.get(family, ())
-    for key in ("edges", "leader", "p", "seed"):
-        if key in tbl and key not in extra:
-            raise ScenarioError(f"{prefix}.{key}", f"not allowed with family = {family.value!r}")
-    _check_keys(tbl, prefix, ("family", *extra))
-    n = len(ids)
-    leader: int | None = None
-    p: float | None = None
-    rseed: int | None = None
-    edges: set[tuple[int, int]] | list[tuple[int, int]]
-    if family is TopologyFamily.RING:
-        edges = {(ids[(k + 1) % n], ids[k]) for k in range(n)} if n > 1 else set()
-    elif family is TopologyFamily.BIRING:
-        ring = {(ids[(k + 1) % n], ids[k]) for k in range(n)} if n > 1 else set()
-        edges = ring | {(i, j) for j, i in ring}
-    elif family is TopologyFamily.CHAIN:
-        edges = {(ids[k], ids[k + 1]) for k in range(n - 1)}
-    elif family is TopologyFamily.STAR:
-        leader = _int(tbl.get("leader", ids[0]), f"{prefix}.leader")
-        if leader not in ids:
-            raise ScenarioError(
-                f"{prefix}.leader",
-                f"unknown vehicle id {leader}; vehicle ids: {', '.join(map(str, ids))}",
-            )
-        edges = {(leader, i) for i in ids if i != leader}
-    elif family is TopologyFamily.COMPLETE:
-        edges = {(j, i) for j in ids for i in ids if i != j}
-    elif family is TopologyFamily.EDGES:
-        if "edges" not in tbl:
-            raise ScenarioError(f"{prefix}.edges", 'required when family = "edges"')
-        edges = _parse_edges(_str(tbl["edges"], f"{prefix}.edges"), ids, f"{prefix}.edges")
-    else:  # RANDOM
-        if "p" not in tbl:
-            raise ScenarioError(f"{prefix}.p", 'required when family = "random"')
-        p = _float(tbl["p"], f"{prefix}.p")
-        if not 0.0 <= p <= 1.0:
-            raise ScenarioError(f"{prefix}.p", f"expected a probability in [0, 1], found {p!r}")
-        rseed = _int(tbl.get("seed", seed), f"{prefix}.seed", minimum=0)
-        if len(virtual) > 1:
-            raise ScenarioError(
-                f"{prefix}.family",
-                f"no globally reachable vertex is possible with {len(virtual)} virtual "
-                "vehicles (none of them receives)",
-            )
-        edges = _random_edges(ids, p, np.random.default_rng(rseed), virtual)
-    where = f"{prefix}.edges" if family is TopologyFamily.EDGES else f"{prefix}.family"
-    for j, i in sorted(edges):
-        if i in virtual:
-            raise ScenarioError(
-                where,
-                f"virtual vehicle {i} cannot receive (it has no coordination input), "
-                f"found edge {j}->{i}",
-            )
-    if not _globally_reachable(ids, edges):
-        shown = ",".join(f"{j}->{i}" for j, i in sorted(edges)) or "(no edges)"
-        raise ScenarioError(where, f"no globally reachable vertex (Theorem 2 premise) in {shown}")
+    try:
+        spec = GraphSpec.parse(tbl, default_seed=seed)
+        graph = spec.build(ids, no_input=virtual)
+    except TopologyError as exc:
+        raise ScenarioError(_join(prefix, exc.key), exc.message) from None
+    leader = spec.leader
+    if spec.family is Family.STAR and leader is None:
+        leader = graph.ids[0]
     return TopologySpec(
-        family=family, ids=ids, edges=tuple(sorted(edges)), leader=leader, p=p, seed=rseed
+        family=spec.family,
+        ids=graph.ids,
+        edges=tuple(sorted(graph.edges)),
+        leader=leader,
+        p=spec.p,
+        seed=spec.seed,
     )
 
 
@@ -1000,16 +922,23 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError("<toml>", f"invalid TOML in {source}: {exc}") from exc
+        raise ScenarioError("<toml>", f"invalid TOML in {source}: {exc}") from None
+    except ValueError as exc:  # an integer of more than 4300 digits
+        why = str(exc).split(":")[0][:100]
+        raise ScenarioError("<toml>", f"invalid TOML in {source}: {why}") from None
+    except RecursionError:
+        raise ScenarioError(
+            "<toml>", f"invalid TOML in {source}: arrays or inline tables nested too deeply"
+        ) from None
 
     if "schema" in doc:
         schema = _int(doc["schema"], "schema")
         if schema != SCHEMA_VERSION:
-            raise ScenarioError("schema", f"expected {SCHEMA_VERSION}, found {schema}")
+            raise ScenarioError("schema", f"expected {SCHEMA_VERSION}, found {_show(schema)}")
     _check_keys(doc, "", _TOP_KEYS, required=_TOP_REQUIRED)
     fleet = _str(doc["fleet"], "fleet")
     if not _NAME_RE.fullmatch(fleet):
-        raise ScenarioError("fleet", f"expected a name matching [a-z0-9_-]+, found {fleet!r}")
+        raise ScenarioError("fleet", f"expected a name matching [a-z0-9_-]+, found {_show(fleet)}")
     seed = _int(doc["seed"], "seed", minimum=0)
     description = _str(doc.get("description", ""), "description")
 
@@ -1022,6 +951,10 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
     if not isinstance(raw_vehicles, list) or not raw_vehicles:
         raise ScenarioError(
             "vehicles", f"expected a non-empty array of tables, found {_found(raw_vehicles)}"
+        )
+    if len(raw_vehicles) > MAX_VEHICLES:
+        raise ScenarioError(
+            "vehicles", f"expected at most {MAX_VEHICLES} vehicles, found {len(raw_vehicles)}"
         )
     vehicles: list[VehicleSpec] = []
     seen: dict[int, int] = {}
@@ -1062,7 +995,7 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
             raise ScenarioError(f"{where}.t", f"events must be in increasing t, found {t!r}")
         kind = _str(et["kind"], f"{where}.kind")
         if kind != "topology":
-            raise ScenarioError(f"{where}.kind", f"expected one of: topology; found {kind!r}")
+            raise ScenarioError(f"{where}.kind", f"expected one of: topology; found {_show(kind)}")
         top = _parse_topology(et["topology"], ids, virtual, seed, prefix=f"{where}.topology")
         events.append(TopologyEvent(t=t, topology=top))
 
@@ -1094,9 +1027,21 @@ def load_scenario(path: str | Path) -> Scenario:
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError("<file>", f"cannot read scenario {str(p)!r}: {exc}") from exc
+        with p.open("rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
+    except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the path
+        raise ScenarioError("<file>", f"cannot read scenario {str(p)!r}: {exc}") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise ScenarioError(
+            "<file>", f"cannot read scenario {str(p)!r}: larger than {MAX_FILE_BYTES} bytes"
+        )
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(
+            "<file>", f"cannot read scenario {str(p)!r}: not UTF-8 text ({exc.reason} at byte "
+            f"{exc.start})"
+        ) from None
     return parse_scenario(text, source=str(p))
 
 
@@ -1120,6 +1065,9 @@ def scenario_to_dict(scn: Scenario, *, include_source: bool = True) -> dict[str,
     raw TOML) is left out when ``include_source`` is False.
     """
     out: dict[str, Any] = _to_jsonable(scn)
+    out["topology"]["family"] = scn.topology.family_name
+    for ev, ev_out in zip(scn.events, out["events"], strict=True):
+        ev_out["topology"]["family"] = ev.topology.family_name
     if not include_source:
         out.pop("source_text")
     return out

@@ -1,4 +1,4 @@
-"""MCAP traces (DESIGN.md "MCAP trace"): one channel per key, JSON with JSON-schema schemas.
+"""MCAP traces (docs/design.md, "MCAP trace"): one channel per key, JSON with JSON-schema schemas.
 
 Writer layer: :class:`TraceWriter` registers one schema per message kind and one
 channel per key expression (topic = the key), writes zstd chunks and flushes the

@@ -1,6 +1,6 @@
 """Launch one fleet run under supervisord (``cpf run``, ``cpf up``).
 
-The contract between the processes is ``notes/fleet_contract.md``; in short:
+The contract between the processes is in ``docs/design.md`` and ``docs/protocol.md``; in short:
 
 1. :func:`prepare` creates the run directory: ``run.json`` (a fresh fleet name
    ``<scenario fleet>-<6 hex>`` and a free loopback port), one Zenoh password per

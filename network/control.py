@@ -64,55 +64,30 @@ def topology_request(
 ) -> TopologyAnnouncement:
     """Validate a topology request and build its announcement (gains by the scenario's rule).
 
-    ``req``: {"edges": "j->i,..."} or {"family": NAME, "leader": ID, "p": P, "seed": S}.
-    The change holds from the first update instant after now + h/2 (so every agent
-    hears of it before it takes effect).
+    ``req``: {"edges": "j->i,..."} or {"family": NAME, "leader": ID, "p": P, "seed": S},
+    checked by exactly the rules of a scenario's ``[topology]``
+    (:func:`cpf.fleet.graph_for_request`).  The change holds from the first update
+    instant after now + h/2 (so every agent hears of it before it takes effect).
 
     Raises:
-        TopologyRejected: unknown vehicle, bad syntax, no globally reachable vertex, ...
+        TopologyRejected: unknown vehicle, bad syntax, no globally reachable vertex, the
+            run ends first, gains too fast for the integration step, ...
     """
-    import numpy as np
+    from cpf.errors import GraphError, ScenarioError
+    from cpf.fleet import graph_announcement, graph_for_request
 
-    from cpf.errors import GraphError, NoGloballyReachableVertex
-    from cpf.fleet import announcement, compute_gains
-    from cpf.graphs import Digraph, Family
-
-    ids = fleet.graph.ids
     try:
-        if "edges" in req:
-            if not isinstance(req["edges"], str):
-                raise TopologyRejected("'edges' must be a string like \"2->1,3->2\"")
-            graph = Digraph.from_text(ids, req["edges"])
-        elif "family" in req:
-            if not isinstance(req["family"], str):
-                raise TopologyRejected("'family' must be a string")
-            seed = req.get("seed", fleet.scenario.seed)
-            if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-                raise TopologyRejected("'seed' must be a non-negative integer")
-            leader = req.get("leader")
-            if leader is not None and (not isinstance(leader, int) or isinstance(leader, bool)):
-                raise TopologyRejected("'leader' must be a vehicle id")
-            p = req.get("p", 0.3)
-            if isinstance(p, bool) or not isinstance(p, int | float) or not 0 <= p <= 1:
-                raise TopologyRejected("'p' must be a probability")
-            graph = Digraph.family(Family.parse(req["family"]), ids, leader=leader,
-                                   rng=np.random.default_rng(seed), p=float(p))
-        else:
-            raise TopologyRejected("give 'edges' or 'family'")
-        for spec in fleet.scenario.vehicles:
-            if spec.is_virtual and graph.neighbors(spec.id):
-                raise TopologyRejected(f"virtual vehicle {spec.id} cannot receive")
-        graph.require_globally_reachable()
-    except NoGloballyReachableVertex as exc:
-        raise TopologyRejected(str(exc)) from None
+        graph = graph_for_request(fleet, req)
     except GraphError as exc:
         raise TopologyRejected(str(exc)) from None
     t_eff = core.next_update_instant(now + 0.5 * fleet.scenario.time.h)
     if t_eff >= core.t_end:
         raise TopologyRejected(f"the run ends at {core.t_end:g} s, before the next update "
                                f"instant {t_eff:g} s")
-    gains = compute_gains(fleet.scenario, graph)
-    ann = announcement(fleet.scenario, graph, gains, core.latest.version + 1, t_eff)
+    try:
+        ann = graph_announcement(fleet.scenario, graph, core.latest.version + 1, t_eff)
+    except ScenarioError as exc:
+        raise TopologyRejected(f"gains of this topology: {exc.message}") from None
     return dataclasses.replace(ann, requested_by=requested_by)
 
 

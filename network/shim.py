@@ -43,7 +43,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any, Protocol
@@ -75,6 +75,7 @@ from cpf.messages import (
 )
 from cpf.network.control import ControlPlane, remaining_graph_report
 from cpf.network.ingress import Bounds, Ingress, RejectLog
+from cpf.network.liveness import Liveness
 from cpf.rundir import DESIGN_FILE, Mode, RunInfo, load_run_fleet, write_run_design
 from cpf.scenario import load_scenario
 from cpf.sim import NetworkCore, Record, RecordKind, drive_lockstep
@@ -184,23 +185,6 @@ class Ports(Protocol):
 
 
 # =========================================================================== the shim
-@dataclass
-class Liveness:
-    """Liveliness keys alive / ever seen / departed, owned by the main thread."""
-
-    alive: set[str] = field(default_factory=set)
-    ever: set[str] = field(default_factory=set)
-    departed: list[str] = field(default_factory=list)
-
-    def apply(self, ev: AliveChange) -> None:
-        if ev.alive:
-            self.alive.add(ev.key)
-            self.ever.add(ev.key)
-        else:
-            self.alive.discard(ev.key)
-            self.departed.append(ev.key)
-
-
 class Shim:
     """The shim's logic over injected ports, fed by an :class:`Inbound` queue.
 
@@ -229,7 +213,7 @@ class Shim:
         self.rejects = RejectLog(self._record_reject)
         self.ingress = Ingress(self.keys, Bounds.of(fleet.configs, self.core.t_end),
                                self.rejects)
-        self.liveness = Liveness()
+        self.liveness = Liveness(self.keys)
         self.t = fleet.scenario.time.t0
         self.grants = 0
         self.ending = False
@@ -317,9 +301,11 @@ class Shim:
         elif isinstance(ev, ReplyDone):
             self._done.add((ev.vid, ev.n))
         elif isinstance(ev, AliveChange):
-            self.liveness.apply(ev)
-            if not ev.alive:
-                self.on_departure(ev.key)
+            # the tracker is fed here, by the thread that owns the shim, so the shim's view
+            # of who is alive changes only between its own steps
+            self.liveness.update(ev.key, ev.alive)
+            for dep in self.liveness.departures():
+                self.on_departure(dep.key)
         elif ev.kind is KeyKind.CONTROL_STATUS:
             ev.query.reply(ev.query.key_expr, encode_status(self.status(RunState.RUNNING)))
         else:
@@ -401,7 +387,7 @@ class Shim:
                 missing = sorted(want - self.liveness.alive)
                 raise ShimError(f"not alive after {READY_TIMEOUT_S:g} s: {', '.join(missing)}")
             self.pump(min(left, POLL_S))
-        self.liveness.departed.clear()
+        self.liveness.departures()  # a token that came and went before the start
         self.log("shim: every process is alive")
 
     # ------------------------------------------------------------------ lockstep

@@ -116,7 +116,7 @@ lives; ``liveliness().declare_subscriber(k, cb, history=True)`` gets a
 transport is lost (a reconnecting client re-declares its tokens: PUT again).
 Declarations of one client are processed in order, so a client that declares
 its subscribers and THEN its token is fully subscribed once the token is seen
-(:func:`wait_for_liveliness`, used both by the router and by clients).
+(:func:`cpf.network.liveness.wait_for`, used both by the router and by clients).
 ``liveliness().get(k, timeout=...)`` returns the alive tokens; it is reliable
 from the router's own session, but from a CLIENT session that has (or had) a
 liveliness subscriber intersecting ``k`` it returned no token in about half of
@@ -163,7 +163,6 @@ import os
 import re
 import secrets
 import socket
-import threading
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -542,25 +541,6 @@ def router_bound_port(session: zenoh.Session, *, timeout: float = 5.0) -> int:
             if m:
                 return int(m.group(1))
     raise ZenohConfigError("router admin space gave no tcp locator (adminspace disabled?)")
-
-
-def wait_for_liveliness(session: zenoh.Session, key_expr: str, *, timeout: float) -> bool:
-    """Block until a liveliness token matching ``key_expr`` is alive (or timeout, False).
-
-    Uses a liveliness subscriber with ``history=True``, so a token declared
-    before the call counts too; no polling, no sleep.
-    """
-    alive = threading.Event()
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            alive.set()
-
-    sub = session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
-    try:
-        return alive.wait(timeout)
-    finally:
-        sub.undeclare()
 
 
 # --------------------------------------------------------------------------- checks

@@ -1,7 +1,7 @@
 """A run read from its MCAP trace: typed, columnar tables per topic kind.
 
 :func:`load_run` scans the file (:func:`cpf.analysis.reader.scan_mcap`), classifies
-the topics of the DESIGN.md key space (``cpf/F/vehicle/{i}/state`` ...) and decodes
+the topics of the key space (docs/protocol.md) (``cpf/F/vehicle/{i}/state`` ...) and decodes
 columns on demand (:mod:`cpf.analysis.decode`).  The simulator and a fleet write the
 same topics, so one analysis serves both; fleet traces add ``vehicle/{i}/inbox``
 and ``net/status``.  Metadata written by a logger at finish may be absent from a

@@ -71,3 +71,71 @@ def test_missing_file_and_bad_arguments(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-m", "cpf.cli", "simulate"],
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert proc.returncode == 2 and "usage" in proc.stderr
+
+
+# --------------------------------------------------------------------------- cpf check
+
+
+def test_check_reports_each_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    good = [ROOT / "scenarios" / name for name in ("paper.toml", "leader6.toml")]
+    bad = _write(tmp_path, "dt = 0.05", "dt = -0.05")
+    huge = tmp_path / "huge.toml"
+    huge.write_text((ROOT / "scenarios" / "paper.toml").read_text().replace(
+        "heading_deg = 120.0", "heading_deg = 1" + "0" * 400))
+    missing = tmp_path / "missing.toml"
+    rc = main(["check", str(good[0]), str(bad), str(huge), str(missing), str(good[1])])
+    out, err = capsys.readouterr()
+    assert rc == 2
+    assert out.splitlines() == [f"{good[0]}: ok", f"{good[1]}: ok"]
+    lines = err.splitlines()
+    assert len(lines) == 3
+    assert lines[0] == f"cpf check: {bad}: time.dt: expected a number > 0, found -0.05"
+    assert lines[1].startswith(f"cpf check: {huge}: vehicles[2].heading_deg: expected a finite")
+    assert lines[2].startswith(f"cpf check: {missing}: <file>: cannot read scenario")
+
+
+def test_check_all_valid_and_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    files = [str(p) for p in sorted((ROOT / "scenarios").glob("*.toml"))]
+    assert main(["check", *files]) == 0
+    out, err = capsys.readouterr()
+    assert out.splitlines() == [f"{f}: ok" for f in files] and err == ""
+    assert main(["check", "--quiet", "--no-design", *files]) == 0
+    assert capsys.readouterr().out == ""
+
+
+def test_check_runs_the_fleet_design(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Refusals found only when the fleet is built name their field too."""
+    preset = _write(tmp_path, 'id = 2\npreset = "paper-vessel"', 'id = 2\npreset = "submarine"')
+    assert main(["check", "--no-design", str(preset)]) == 0  # the loader knows no models
+    capsys.readouterr()
+    assert main(["check", str(preset)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"cpf check: {preset}: vehicles[1].preset: unknown vehicle preset")
+    text = (ROOT / "scenarios" / "paper.toml").read_text()
+    gains = next(ln for ln in text.splitlines() if ln.startswith("gains = "))
+    kc = tmp_path / "kc.toml"
+    kc.write_text(text.replace(gains, 'gains = "explicit"\nKc = [0.0693, 0.0, 0.0693]'))
+    assert main(["check", str(kc)]) == 2
+    assert f"cpf check: {kc}: coordination.Kc: k_c2 = 0.0 must be > 0" in capsys.readouterr().err
+    kc.write_text(text.replace(gains, 'gains = "explicit"\nKc = [1e3, 1e3, 1e3]'))
+    assert main(["check", str(kc)]) == 2
+    assert f"cpf check: {kc}: coordination.Kc: rho(E11)" in capsys.readouterr().err
+
+
+def test_check_command_line(tmp_path: Path) -> None:
+    bad = _write(tmp_path, 'family = "ring"', 'edges = "2->1,3->2,1->3"')
+    proc = subprocess.run(
+        [sys.executable, "-m", "cpf.cli", "check", str(ROOT / "scenarios" / "paper.toml"),
+         str(bad)], capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stdout == f"{ROOT / 'scenarios' / 'paper.toml'}: ok\n"
+    assert proc.stderr == (f'cpf check: {bad}: topology.family: required key is missing: add '
+                           'family = "edges" to use the edges given here\n')
+    proc = subprocess.run([sys.executable, "-m", "cpf.cli", "check", "--help"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 0
+    assert "FILE" in proc.stdout and "Exit codes" in proc.stdout and "--no-design" in proc.stdout
+    proc = subprocess.run([sys.executable, "-m", "cpf.cli", "check"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 2 and "usage" in proc.stderr

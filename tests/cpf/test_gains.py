@@ -1,4 +1,5 @@
-"""Tests for cpf.gains: the paper's gains (Sec. VII), SOCP (15), per-vehicle search, CLI."""
+"""Tests for cpf.gains (the paper's gains, Sec. VII; SOCP (15); per-vehicle search) and the
+``cpf gains`` command (cpf.commands)."""
 
 from __future__ import annotations
 
@@ -10,15 +11,13 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from cpf.commands import add_gains_parser, gains_from_graph, run_gains
 from cpf.errors import CoordinationParameterError, NoGloballyReachableVertex
 from cpf.gains import (
     DEFAULT_K_MAX,
-    add_gains_parser,
     design_gains,
-    gains_from_graph,
     per_vehicle_search,
     restricted_gains,
-    run_gains,
     socp_objective,
 )
 from cpf.graphs import Digraph, Family
@@ -283,3 +282,12 @@ def test_cli_bad_input(argv: list[str], needle: str, capsys: pytest.CaptureFixtu
     assert rc == 2
     assert err.startswith("cpf gains: error: ") and err.count("\n") == 1
     assert needle in err
+
+
+def test_gains_module_is_pure() -> None:
+    """The SOCP and the search only: the command line lives in cpf.commands."""
+    import cpf.gains
+
+    for name in ("add_gains_parser", "run_gains", "graph_from_args", "gains_from_graph"):
+        assert not hasattr(cpf.gains, name)
+    assert "argparse" not in vars(cpf.gains)

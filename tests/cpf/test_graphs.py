@@ -63,7 +63,7 @@ def test_family_parse_aliases_and_error() -> None:
 def test_digraph_validation() -> None:
     with pytest.raises(GraphError, match="unknown vehicle id 4"):
         Digraph((1, 2, 3), frozenset({(4, 1)}))
-    with pytest.raises(GraphError, match="self loop"):
+    with pytest.raises(GraphError, match="self-loop"):
         Digraph((1, 2), frozenset({(2, 2)}))
     with pytest.raises(GraphError, match="duplicate"):
         Digraph((1, 1, 2), frozenset())
@@ -256,3 +256,155 @@ def test_factor_laplacian_refuses() -> None:
         factor_laplacian(np.eye(3))
     with pytest.raises(GraphError, match="square"):
         factor_laplacian(np.zeros((2, 3)))
+
+
+# ----------------------------------------------------------------------------- one edge parser
+
+
+def test_parse_edge_and_known_ids() -> None:
+    from cpf.graphs import MAX_VEHICLE_ID, parse_edge
+
+    assert parse_edge(" 12 -> 3 ") == (12, 3)
+    assert parse_edge("2->1", (1, 2)) == (2, 1)
+    with pytest.raises(GraphError, match=r"unknown vehicle id 9 in edge 9->1; vehicle ids: 1, 2"):
+        parse_edge("9->1", (1, 2))
+    with pytest.raises(GraphError, match="self-loop 1->1"):
+        parse_edge("1->1")
+    with pytest.raises(GraphError, match="an edge like"):
+        parse_edge("2->1,3->2")
+    with pytest.raises(GraphError, match="bad edge token '-1->2'"):
+        parse_edge("-1->2")
+    with pytest.raises(GraphError, match="positive"):
+        parse_edge("0->2")
+    with pytest.raises(GraphError, match="expected an edge"):
+        parse_edge(21)  # type: ignore[arg-type]
+    assert parse_edge(f"{MAX_VEHICLE_ID}->1") == (MAX_VEHICLE_ID, 1)
+    with pytest.raises(GraphError, match="at most"):
+        parse_edge(f"{MAX_VEHICLE_ID + 1}->1")
+    assert parse_edges("0002->1") == ((2, 1),)  # leading zeros are not digits of size
+
+
+def test_parse_edges_bounded_cost_and_message() -> None:
+    # 5000 digits: int() would refuse the string (and would cost); the message stays short
+    with pytest.raises(GraphError, match="at most") as info:
+        parse_edges("2->1," + "9" * 5000 + "->1")
+    assert len(str(info.value)) < 200
+    with pytest.raises(GraphError, match="expected a string"):
+        parse_edges(None)  # type: ignore[arg-type]
+    with pytest.raises(GraphError, match=r"unknown vehicle id 4 in edge 4->3"):
+        parse_edges("2->1,4->3", range(1, 4))
+    with pytest.raises(GraphError, match="duplicate edge 2->1"):
+        parse_edges("2->1, 2 -> 1")
+    many = ",".join(f"{k + 1}->{k}" for k in range(1, 20_000))
+    assert len(parse_edges(many)) == 19_999
+
+
+# ----------------------------------------------------------------------------- linear reachability
+
+
+def test_reachability_is_linear_on_large_graphs() -> None:
+    import time
+
+    t = time.perf_counter()
+    n = 20_000
+    chain = Digraph.family(Family.CHAIN, range(1, n + 1))
+    ring = Digraph.family(Family.RING, range(1, n + 1))
+    assert chain.globally_reachable_vertices() == (1,)
+    assert len(ring.globally_reachable_vertices()) == n
+    cut = frozenset((k, k + 1) for k in range(1, n) if k != n // 2)
+    split = Digraph(tuple(range(1, n + 1)), cut)
+    assert split.root_groups() == ((1,), (n // 2 + 1,))
+    rnd = Digraph.family(Family.RANDOM, range(1, 2001), rng=np.random.default_rng(1), p=0.0)
+    assert len(rnd.edges) == 1999 and rnd.has_globally_reachable_vertex()
+    assert time.perf_counter() - t < 10.0  # quadratic algorithms take minutes here
+
+
+# ----------------------------------------------------------------------------- random, no input
+
+
+def test_random_family_with_a_vertex_that_cannot_receive() -> None:
+    for seed in range(30):
+        g = Digraph.family(Family.RANDOM, range(1, 7), rng=np.random.default_rng(seed), p=0.3,
+                           no_input=(4,))
+        assert all(i != 4 for _, i in g.edges)
+        assert 4 in g.globally_reachable_vertices()
+    with pytest.raises(NoGloballyReachableVertex):
+        Digraph.family(Family.RANDOM, (1, 2, 3), rng=np.random.default_rng(0), no_input=(1, 2))
+    with pytest.raises(GraphError, match="only applies to the random family"):
+        Digraph.family(Family.STAR, (1, 2, 3), no_input=(1,))
+    with pytest.raises(GraphError, match="not one of the ids"):
+        Digraph.family(Family.RANDOM, (1, 2, 3), rng=np.random.default_rng(0), no_input=(7,))
+
+
+# ----------------------------------------------------------------------------- topology specs
+
+
+def test_graph_spec_families_and_defaults() -> None:
+    from cpf.graphs import GraphSpec, topology_graph
+
+    ids = (1, 2, 3)
+    assert topology_graph({"family": "ring"}, ids) == Digraph.family(Family.RING, ids)
+    assert topology_graph({"family": "Bidirectional Ring"}, ids) == Digraph.family(
+        Family.BIRING, ids)
+    assert topology_graph({"family": "star", "leader": 2}, ids).edges == {(2, 1), (2, 3)}
+    spec = GraphSpec.parse({"family": "edges", "edges": "2->1, 3->2,1->3"})
+    assert spec.family is None and spec.name == "edges" and spec.edges == ((2, 1), (3, 2), (1, 3))
+    assert spec.build(ids) == Digraph.family(Family.RING, ids)
+    rnd = GraphSpec.parse({"family": "random", "p": 0.25}, default_seed=9)
+    assert (rnd.p, rnd.seed) == (0.25, 9)
+    assert rnd.build(ids) == Digraph.family(Family.RANDOM, ids, rng=np.random.default_rng(9),
+                                            p=0.25)
+    # one vehicle: every family is the empty graph (the vehicle is trivially a root)
+    assert topology_graph({"family": "complete"}, (5,)).edges == frozenset()
+
+
+@pytest.mark.parametrize(
+    ("raw", "key", "fragment"),
+    [
+        ({}, "family", "required key is missing; expected one of 'ring'"),
+        ({"edges": "2->1"}, "family", 'add family = "edges"'),
+        ({"family": 3}, "family", "expected a string, found integer 3"),
+        ({"family": "tree"}, "family", "'random', 'edges' (aliases:"),
+        ({"family": "ring", "edges": "2->1"}, "edges", "not allowed with family = 'ring'"),
+        ({"family": "star", "p": 0.5}, "p", "not allowed with family = 'star'"),
+        ({"family": "ring", "colour": 1}, "colour", "unknown key 'colour'; allowed keys: family"),
+        ({"family": "edges"}, "edges", "required"),
+        ({"family": "edges", "edges": 5}, "edges", "expected a string"),
+        ({"family": "edges", "edges": "2>1"}, "edges", "bad edge token '2>1'"),
+        ({"family": "edges", "edges": "2->1,4->3"}, "edges", "unknown vehicle id 4"),
+        ({"family": "edges", "edges": "2->1,1->2"}, "edges", "no globally reachable vertex"),
+        ({"family": "edges", "edges": ""}, "edges", "(no edges)"),
+        ({"family": "star", "leader": 9}, "leader", "unknown vehicle id 9; vehicle ids: 1, 2, 3"),
+        ({"family": "star", "leader": True}, "leader", "expected an integer, found boolean"),
+        ({"family": "star", "leader": 10**400}, "leader", "<= 2147483647"),
+        ({"family": "random"}, "p", "required"),
+        ({"family": "random", "p": float("nan")}, "p", "probability"),
+        ({"family": "random", "p": 10**400}, "p", "probability"),
+        ({"family": "random", "p": "0.5"}, "p", "expected a number"),
+        ({"family": "random", "p": 0.5, "seed": -1}, "seed", ">= 0"),
+        ({"family": "random", "p": 0.5, "seed": 2**64}, "seed", "<= 18446744073709551615"),
+        ({"family": "complete"}, "family", "virtual vehicle 1 cannot receive"),
+        ({"family": "edges", "edges": "2->1,1->3"}, "edges", "virtual vehicle 1 cannot receive"),
+    ],
+)
+def test_graph_spec_refusals(raw: dict[str, object], key: str, fragment: str) -> None:
+    from cpf.graphs import TopologyError, topology_graph
+
+    virtual = (1,) if "virtual" in fragment else ()
+    with pytest.raises(TopologyError) as info:
+        topology_graph(raw, (1, 2, 3), no_input=virtual)
+    assert info.value.key == key, str(info.value)
+    assert fragment in info.value.message, info.value.message
+    assert str(info.value) == f"{key}: {info.value.message}"
+    assert "\n" not in str(info.value)
+
+
+def test_unreachable_spec_is_a_no_globally_reachable_vertex_error() -> None:
+    from cpf.graphs import TopologyUnreachable, topology_graph
+
+    with pytest.raises(NoGloballyReachableVertex) as info:
+        topology_graph({"family": "edges", "edges": "2->1,3->1"}, (1, 2, 3))
+    assert isinstance(info.value, TopologyUnreachable)
+    assert "{2}; {3}" in str(info.value)  # the groups nobody informs
+    with pytest.raises(TopologyUnreachable, match="2 virtual vehicles"):
+        topology_graph({"family": "random", "p": 0.5}, (1, 2, 3), no_input=(1, 2))

@@ -287,3 +287,52 @@ def test_loss_spec_properties() -> None:
     assert ge.stationary_bad == 0.1 / 0.4 and ge.loss_rate == 0.1 / 0.4
     assert ge.mean_burst_length == 1 / 0.3
     assert LossSpec(LossModel.BERNOULLI, p=0.3).mean_burst_length == 0.0  # no bad state
+
+
+CAP64 = {"bitrate": 80.0, "frame_bits": 64}
+HUGE = 10**400
+
+SIZES: list[tuple[str, dict[str, Any], str, str]] = [
+    ("frame-bits-huge", {"capacity": {"bitrate": 80.0, "frame_bits": HUGE}},
+     "network.capacity.frame_bits", "64-bit"),
+    ("frame-bits-over-limit", {"capacity": {"bitrate": 80.0, "frame_bits": 2**33}},
+     "network.capacity.frame_bits", f"<= {netspec.MAX_FRAME_BITS}"),
+    ("queue-limit-huge", {"capacity": {**CAP64, "queue_limit": 2**40}},
+     "network.capacity.queue_limit", f"<= {netspec.MAX_QUEUE_LIMIT}"),
+    ("delay-mean-huge", {"delay": {"model": "constant", "mean": HUGE}}, "network.delay.mean",
+     "finite number, found integer <integer of about 401 digits>"),
+    ("seed-huge", {"seed": HUGE}, "network.seed", "in [0, 18446744073709551615]"),
+    ("tdma-order-huge-id", {"tdma": {"slot": 1.0, "order": [1, 2, HUGE]}},
+     "network.tdma.order[2]", "64-bit"),
+    ("edge-key-huge-id", {"edges": {"9" * 5000 + "->1": {}}},
+     'network.edges["' + "9" * 5000 + '->1"]', "at most 2147483647"),
+    ("edge-key-list", {"edges": {"2->1,3->2": {}}}, 'network.edges["2->1,3->2"]',
+     'expected an edge like "2->1"'),
+    ("window-edges-huge-id", {"windows": [{"kind": "link-down", "t_start": 0.0, "t_end": 1.0,
+                                           "edges": "2->1," + "7" * 50 + "->2"}]},
+     "network.windows[0].edges", "at most 2147483647"),
+    ("window-edges-unknown", {"windows": [{"kind": "link-down", "t_start": 0.0, "t_end": 1.0,
+                                           "edges": "2->1,4->2"}]},
+     "network.windows[0].edges", "unknown vehicle id 4 in edge 4->2; vehicle ids: 1, 2, 3"),
+    ("delay-model-long", {"delay": {"model": "x" * 10_000}}, "network.delay.model", "..."),
+]
+
+
+@pytest.mark.parametrize(
+    ("raw", "field", "fragment"), [c[1:] for c in SIZES], ids=[c[0] for c in SIZES]
+)
+def test_refused_sizes(raw: dict[str, Any], field: str, fragment: str) -> None:
+    with pytest.raises(ScenarioError) as info:
+        parse(raw)
+    err = info.value
+    assert err.field == field, str(err)[:300]
+    assert fragment in err.message, err.message[:300]
+    assert "\n" not in str(err) and len(err.message) < 300
+
+
+def test_edges_share_the_graph_parser() -> None:
+    spec = parse({"edges": {" 3 -> 1 ": {"loss": {"model": "bernoulli", "p": 0.5}}},
+                  "windows": [{"kind": "link-down", "t_start": 0.0, "t_end": 1.0,
+                               "edges": "3->2, 2->1"}]})
+    assert spec.link(3, 1).loss.p == 0.5
+    assert spec.windows[0].edges == ((2, 1), (3, 2))  # sorted, as before

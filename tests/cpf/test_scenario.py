@@ -11,6 +11,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from cpf.errors import ScenarioError
+from cpf.graphs import Family
 from cpf.scenario import (
     ArcSpec,
     Compensation,
@@ -20,7 +21,6 @@ from cpf.scenario import (
     Scenario,
     SegmentType,
     TimeMode,
-    TopologyFamily,
     load_scenario,
     parse_scenario,
     scenario_to_dict,
@@ -59,7 +59,7 @@ def test_paper_scenario_values() -> None:
     assert scn.seed == 1
     assert scn.source_path == str(PAPER_PATH)
     assert scn.source_text == PAPER
-    # Sec. VII: h = 10 s; DESIGN.md: dt, duration, telemetry.
+    # Sec. VII: h = 10 s; docs/paper-example.md: dt, duration, telemetry.
     assert (scn.time.t0, scn.time.duration, scn.time.dt, scn.time.h) == (0.0, 300.0, 0.05, 10.0)
     assert scn.time.telemetry_period == 1.0
     assert scn.time.t_end == 300.0
@@ -71,7 +71,7 @@ def test_paper_scenario_values() -> None:
     assert scn.controller.K1 == (0.15, 0.15, 0.15)
     assert scn.controller.K2 == (200.0, 200.0, 200.0)
     # Directed circular graph: 2->1, 3->2, 1->3.
-    assert scn.topology.family is TopologyFamily.RING
+    assert scn.topology.family is Family.RING
     assert scn.topology.ids == (1, 2, 3)
     assert set(scn.topology.edges) == {(2, 1), (3, 2), (1, 3)}
     assert scn.vehicle_ids == (1, 2, 3)
@@ -117,7 +117,7 @@ def test_paper_paths_are_the_u_preset(i: int) -> None:
     assert line1.length == 255.0
     assert arc.radius == 20.0 * i
     assert_allclose((arc.start_angle, arc.sweep), (math.pi / 2, -math.pi), rtol=0, atol=TOL)
-    # Half circle of radius 20 i with R = i spans 20 pi of xi (DESIGN.md).
+    # Half circle of radius 20 i with R = i spans 20 pi of xi (docs/paper-example.md).
     assert arc.length / arc.R == pytest.approx(20.0 * math.pi, abs=1e-9)
     assert line2.start == (55.0, -25.0 - 20.0 * i)
     assert line2.length == 400.0
@@ -211,7 +211,7 @@ def test_leader6_loads() -> None:
         assert isinstance(seg, LineSpec)
         assert seg.start[1] == 20.0 * k and seg.heading == 0.0 and seg.R == 1.0
     assert scn.time.duration == 100.0 and scn.time.h == 5.0
-    assert scn.topology.family in (TopologyFamily.STAR, TopologyFamily.CHAIN)
+    assert scn.topology.family in (Family.STAR, Family.CHAIN)
     # The leader receives from nobody and reaches everyone.
     assert all(i != 1 for _, i in scn.topology.edges)
     assert len(scn.formation.initial) == 6
@@ -702,3 +702,95 @@ def test_per_vehicle_overrides() -> None:
     assert scn.controller_for(1) == scn.controller
     assert scn.vehicle(2).gamma0 == 12.5
     assert scn.vehicle(3).gamma0 is None
+
+
+# --------------------------------------------------------------------------- sizes and nesting
+
+HUGE: list[tuple[str, str, str, str, str]] = [
+    # The reported bug: a 400-digit integer gave an OverflowError traceback.
+    ("huge-int-heading", "heading_deg = 120.0", "heading_deg = 1" + "0" * 400,
+     "vehicles[2].heading_deg", "expected a finite number, found integer <integer of about"),
+    ("huge-int-dt", "dt = 0.05 ", "dt = -" + "9" * 400 + " ", "time.dt", "finite number"),
+    ("huge-int-vector", "K1 = [0.15, 0.15, 0.15]", "K1 = [0.15, 1" + "0" * 400 + ", 0.15]",
+     "controller.K1[1]", "finite number"),
+    ("huge-seed", "seed = 1\n", "seed = 1" + "0" * 30 + "\n", "seed", "(a 64-bit TOML integer)"),
+    ("huge-hex-seed", "seed = 1\n", "seed = 0x" + "f" * 20_000 + "\n", "seed", "digits>"),
+    ("huge-schema", "schema = 1\n", "schema = 0x" + "f" * 20_000 + "\n", "schema", "digits>"),
+    ("huge-id", "id = 3\n", "id = 99999999999\n", "vehicles[2].id", "<= 2147483647"),
+    ("huge-topology-seed", _RING, 'family = "random"\np = 0.5\nseed = 1' + "0" * 400,
+     "topology.seed", "<= 18446744073709551615"),
+    ("huge-random-seed", _RING, 'family = "random"\np = 0.5\nseed = 18446744073709551616',
+     "topology.seed", "<= 18446744073709551615, found 18446744073709551616"),
+    ("huge-p", _RING, 'family = "random"\np = 1' + "0" * 400, "topology.p", "probability"),
+    ("huge-leader", _RING, 'family = "star"\nleader = 1' + "0" * 400, "topology.leader",
+     "<= 2147483647"),
+    ("huge-edge-id", _RING, 'family = "edges"\nedges = "2->1,' + "9" * 5000 + '->1"',
+     "topology.edges", "at most 2147483647"),
+    ("toml-decimal-limit", "seed = 1\n", "seed = 1" + "0" * 5000 + "\n", "<toml>",
+     "Exceeds the limit (4300 digits)"),
+    ("table-not-number", "dt = 0.05 ", "dt = { a = 1 } ", "time.dt",
+     "expected a number, found table {'a': 1}"),
+    ("array-not-number", "dt = 0.05 ", "dt = [0.05] ", "time.dt", "found array"),
+    ("table-not-string", 'fleet = "paper"', "fleet = { a = 1 }", "fleet", "found table"),
+    ("datetime-not-number", "dt = 0.05 ", "dt = 1979-05-27 ", "time.dt", "found datetime"),
+    ("deep-table-not-number", "dt = 0.05 ", "dt = " + "{ a = " * 60 + "1" + " }" * 60 + " ",
+     "time.dt", "found table {'a': {'a': {'a': {...}}}}"),
+    ("too-deep-for-toml", "dt = 0.05 ", "dt = " + "{ a = " * 600 + "1" + " }" * 600 + " ",
+     "<toml>", "nested too deeply"),
+    ("run-too-long", "duration = 300.0", "duration = 1e300", "time.duration",
+     "t0 + duration < 1.8e+10 s"),
+    ("segment-overflow", _LINE1, _LINE1.replace("length = 255.0", "length = 1.7e308").replace(
+        "start = [-200.0, -5.0]", "start = [1.7e308, -5.0]"), "paths.u1.segments[0]",
+     "finite length ending at a finite point"),
+    ("long-string", 'mode = "lockstep"', 'mode = "' + "x" * 100_000 + '"', "time.mode", "..."),
+]
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "field", "fragment"),
+    [case[1:] for case in HUGE],
+    ids=[case[0] for case in HUGE],
+)
+def test_refused_sizes(old: str, new: str, field: str, fragment: str) -> None:
+    err = refused(edit(old, new))
+    assert err.field == field, str(err)[:300]
+    assert fragment in err.message, err.message[:300]
+    assert "\n" not in str(err) and len(str(err)) < 600
+
+
+def test_deep_nesting_is_refused_with_a_field() -> None:
+    err = refused(PAPER + "\n[network]\n" + "x" + ".x" * 5000 + " = 1\n")
+    assert err.field.startswith("network.x.x") and "nested more than 32" in err.message
+    err = refused(PAPER + "\n[network]\ndeep = " + "[" * 3000 + "]" * 3000 + "\n")
+    assert err.field == "<toml>" and "nested too deeply" in err.message
+    # a deep table where a number is expected: the message stays short
+    err = refused(edit("dt = 0.05 ", "dt.a" + ".a" * 3000 + " = 1\n"))
+    assert err.field == "time.dt" and "found table" in err.message and len(err.message) < 200
+
+
+def test_too_many_vehicles() -> None:
+    from cpf.scenario import MAX_VEHICLES
+
+    vehicles = "".join(f"[[vehicles]]\nid = {k}\npreset = \"virtual\"\n"
+                       for k in range(4, MAX_VEHICLES + 2))
+    err = refused(PAPER + "\n" + vehicles)
+    assert err.field == "vehicles" and f"at most {MAX_VEHICLES}" in err.message
+
+
+def test_edges_without_family_says_what_to_add() -> None:
+    err = refused(edit(_RING, 'edges = "2->1,3->2,1->3"'))
+    assert err.field == "topology.family"
+    assert 'add family = "edges"' in err.message
+    err = refused(edit(_RING, "# no family"))
+    assert err.field == "topology.family" and "'ring', 'biring'" in err.message
+
+
+def test_family_aliases_and_explicit_edges_round_trip() -> None:
+    scn = parse_scenario(edit(_RING, 'family = "bidirectional-ring"'))
+    assert scn.topology.family is Family.BIRING and len(scn.topology.edges) == 6
+    scn = parse_scenario(edit(_RING, 'family = "edges"\nedges = "3->1,1->2,2->3"'))
+    assert scn.topology.family is None and scn.topology.family_name == "edges"
+    assert scn.topology.graph().to_text() == "3->1,1->2,2->3"
+    assert scenario_to_dict(scn)["topology"]["family"] == "edges"  # as before: a name
+    star = parse_scenario(edit(_RING, 'family = "star"')).topology
+    assert star.leader == 1 and star.family_name == "star"

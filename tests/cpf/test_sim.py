@@ -65,8 +65,8 @@ def test_chi_at_update_instants_equals_closed_form(paper_fleet, paper_states) ->
 
 
 def test_coordination_error_contracts_by_rho(paper_fleet, paper_states) -> None:  # type: ignore[no-untyped-def]
-    """DESIGN.md: the coordination error contracts by rho(E11) = 0.5 per period.  For the
-    directed ring the one-period map is circulant, hence normal on the disagreement
+    """docs/paper-example.md: the coordination error contracts by rho(E11) = 0.5 per
+    period.  For the directed ring the one-period map is circulant, hence normal on the disagreement
     subspace 1^perp, with both eigenvalues (0.25 +- 0.433i) of modulus 0.5: the norm of
     chi - mean(chi) shrinks by exactly 0.5 each period (atol from RK4 rounding)."""
     ids = paper_fleet.graph.ids

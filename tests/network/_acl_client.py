@@ -36,7 +36,8 @@ from typing import Any
 
 import zenoh
 
-from cpf.network.zenoh_config import client_config, wait_for_liveliness
+from cpf.network.liveness import wait_for
+from cpf.network.zenoh_config import client_config
 
 WAIT_S = 10.0
 
@@ -112,7 +113,7 @@ def main(argv: list[str]) -> int:
                 replies = session.liveliness().get(step[1], timeout=WAIT_S)
                 report["tokens"][step[1]] = [str(r.ok.key_expr) for r in replies if r.ok]
             elif op == "wait_token":
-                report["tokens"][step[1]] = wait_for_liveliness(session, step[1], timeout=WAIT_S)
+                report["tokens"][step[1]] = wait_for(session, step[1], WAIT_S)
             elif op == "wait_marker":
                 report["marker"] = marker.wait(WAIT_S)
             elif op == "wait_line":

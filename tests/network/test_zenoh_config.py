@@ -30,6 +30,7 @@ import pytest
 import zenoh
 
 from cpf.messages import Keys, Role, user_name
+from cpf.network.liveness import wait_for
 from cpf.network.zenoh_config import (
     AclFlow,
     AclMessage,
@@ -44,7 +45,6 @@ from cpf.network.zenoh_config import (
     router_bound_port,
     router_config,
     router_config_dict,
-    wait_for_liveliness,
     write_credentials_file,
 )
 
@@ -289,7 +289,7 @@ def test_vehicle_receives_only_its_inbox_and_topology(router: Router) -> None:
     proc = _spawn(router.port, "vehicle-1", router.creds["vehicle-1"], actions)
     try:
         # token declared after the subscribers: once seen, they are all in place
-        assert wait_for_liveliness(router.session, K.alive(Role.VEHICLE, 1), timeout=WAIT_S)
+        assert wait_for(router.session, K.alive(Role.VEHICLE, 1), WAIT_S)
         for key in [f"{v}/2/inbox", f"{v}/2/chi", f"cpf/{F}/net/event", f"cpf/{F}/topology"]:
             router.session.put(key, f"to {key}", congestion_control=zenoh.CongestionControl.BLOCK)
         router.session.put(
@@ -331,7 +331,7 @@ def test_vehicle_can_see_the_shim_token(router: Router) -> None:
     proc = _spawn(router.port, "vehicle-1", router.creds["vehicle-1"], actions)
     token = None
     try:
-        assert wait_for_liveliness(router.session, K.alive(Role.VEHICLE, 1), timeout=WAIT_S)
+        assert wait_for(router.session, K.alive(Role.VEHICLE, 1), WAIT_S)
         token = router.session.liveliness().declare_token(shim)
         assert proc.stdin is not None
         proc.stdin.write("go\n")
@@ -375,7 +375,7 @@ def test_operator_queries_and_commands(router: Router) -> None:
     proc = _spawn(router.port, "operator", router.creds["operator"], actions)
     try:
         got = _until(router.data, (f"cpf/{F}/control/cmd", "marker"))
-        assert wait_for_liveliness(router.session, K.alive(Role.OPERATOR, 7), timeout=WAIT_S)
+        assert wait_for(router.session, K.alive(Role.OPERATOR, 7), WAIT_S)
     finally:
         report = _report(proc)
     assert report["replies"] == {
@@ -398,7 +398,7 @@ def test_logger_receives_the_whole_fleet(router: Router) -> None:
     ]
     proc = _spawn(router.port, "logger", router.creds["logger"], actions)
     try:
-        assert wait_for_liveliness(router.session, K.alive(Role.LOGGER, 0), timeout=WAIT_S)
+        assert wait_for(router.session, K.alive(Role.LOGGER, 0), WAIT_S)
         for key in [*keys, f"cpf/{F}/net/event"]:
             router.session.put(key, key, congestion_control=zenoh.CongestionControl.BLOCK)
     finally:

@@ -10,7 +10,7 @@ import pytest
 
 from cpf.agent import Telemetry
 from cpf.analysis.decode import Block, Field, FieldType, decode_fields
-from cpf.messages import telemetry_to_wire
+from cpf.messages import encode_telemetry
 
 FIELDS = (
     Field("chi", "chi", FieldType.FLOAT),
@@ -51,7 +51,7 @@ def _states(rng: np.random.Generator, n: int, virtual_every: int = 0) -> list[by
             z2=None if virtual else v3,
             V=None if virtual else 2.0,
         )
-        out.append(json.dumps(telemetry_to_wire(tm), separators=(",", ":")).encode())
+        out.append(encode_telemetry(tm))
     return out
 
 

@@ -42,7 +42,7 @@ from cpf.analysis.run import load_run  # noqa: E402
 from cpf.analysis.summary import analyze  # noqa: E402
 from cpf.commands import record_to_wire, run_metadata  # noqa: E402
 from cpf.fleet import build_fleet  # noqa: E402
-from cpf.messages import key_chi, key_net_event, key_state  # noqa: E402
+from cpf.messages import Keys  # noqa: E402
 from cpf.scenario import load_scenario  # noqa: E402
 from cpf.trace import METADATA_RUN, TraceWriter, seconds_to_ns  # noqa: E402
 
@@ -94,7 +94,7 @@ def simulate(
     publish: Any = None,
     end_status: bool = False,
 ) -> None:
-    """Run ``scenario`` with cpf.sim.run_lockstep and write the DESIGN.md topics to ``out``.
+    """Run ``scenario`` with cpf.sim.run_lockstep and write the fleet's topics to ``out``.
 
     Args:
         publish: callable t (s) -> publish time (ns) for every message, or None (= log time).
@@ -111,9 +111,10 @@ def simulate(
         w.add_metadata(METADATA_RUN, meta)
         w.add_attachment("scenario.toml", scn.source_text.encode(), "application/toml")
 
+    keys = Keys(scn.fleet)
+
     def sink(rec: Any) -> None:
-        topic, obj = record_to_wire(scn.fleet, rec)
-        data = json.dumps(obj, separators=(",", ":")).encode()
+        topic, data = record_to_wire(keys, rec)
         log = seconds_to_ns(rec.t)
         w.write(topic, log, data, None if publish is None else publish(rec.t))
 
@@ -121,9 +122,9 @@ def simulate(
     if end_status:
         expected: dict[str, int] = {}
         for vid, agent in sorted(agents.items()):
-            expected[key_state(scn.fleet, vid)] = agent.last_telemetry_seq
-            expected[key_chi(scn.fleet, vid)] = agent.last_transmission_seq
-        expected[key_net_event(scn.fleet)] = core.event_seq - 1
+            expected[keys.state(vid)] = agent.last_telemetry_seq
+            expected[keys.chi(vid)] = agent.last_transmission_seq
+        expected[keys.net_event] = core.last_event_seq
         status = {"v": 1, "state": "ended", "t": fleet.t_end, "expected": expected}
         w.write_obj(f"cpf/{scn.fleet}/net/status", fleet.t_end, status)
     if metadata_at_end:
