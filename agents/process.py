@@ -41,9 +41,11 @@ from typing import Any
 from cpf.agent import AgentCore, Delivery, Telemetry, TopologySwitch, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.messages import (
+    HEARTBEAT_PERIOD_S,
     LIMITS,
     ChiMessage,
     End,
+    Heartbeat,
     Keys,
     Reason,
     Role,
@@ -53,6 +55,7 @@ from cpf.messages import (
     dumps,
     encode_ack,
     encode_chi,
+    encode_heartbeat,
     encode_telemetry,
     user_name,
 )
@@ -315,6 +318,40 @@ def install_stop_handlers(stop: threading.Event) -> None:
     signal.signal(signal.SIGINT, handler)
 
 
+class Heartbeats:
+    """A thread that publishes a :class:`Heartbeat` every HEARTBEAT_PERIOD_S of wall time
+    while the process runs, so the shim tells a frozen vehicle (no heartbeats) from a
+    slow one.  It reads the core's time only (a float, read atomically)."""
+
+    def __init__(self, session: Any, keys: Keys, core: AgentCore) -> None:
+        import zenoh
+
+        self._pub = session.declare_publisher(
+            keys.heartbeat(core.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK,
+            express=True)
+        self._core = core
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="heartbeat", daemon=True)
+
+    def _run(self) -> None:
+        seq = 0
+        while True:
+            self._pub.put(encode_heartbeat(Heartbeat(
+                vid=self._core.vehicle_id, seq=seq, t=self._core.t, wall_ns=time.time_ns())))
+            seq += 1
+            if self._done.wait(HEARTBEAT_PERIOD_S):  # a period, not a synchronisation
+                return
+
+    def __enter__(self) -> Heartbeats:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        self._thread.join(timeout=5.0)
+        self._pub.undeclare()
+
+
 def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = None) -> int:
     """Run vehicle ``vehicle`` of the run in ``run_dir`` until the run ends."""
     import zenoh
@@ -333,11 +370,12 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
     with zenoh.open(cfg) as session:
         say(f"vehicle {vehicle}: connected to {run.router_endpoint} as {user} ({run.mode.value})")
         try:
-            if run.mode is Mode.LOCKSTEP:
-                rc = run_lockstep(core, session, run, stop, counters)
-            else:
-                rc = run_realtime(core, session, run, stop, counters,
-                                  None if run.forever else scn_end)
+            with Heartbeats(session, Keys(run.fleet), core):
+                if run.mode is Mode.LOCKSTEP:
+                    rc = run_lockstep(core, session, run, stop, counters)
+                else:
+                    rc = run_realtime(core, session, run, stop, counters,
+                                      None if run.forever else scn_end)
         except StopRequested:
             say(f"vehicle {vehicle}: stop requested at t = {core.t:.3f} s")
             rc = 0
@@ -350,7 +388,7 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
         f"rejected {sum(counters.rejected.values())} {counters.rejected or ''}, "
         f"deliveries ignored: {core.non_neighbour_deliveries} from non-neighbours, "
         f"{core.stale_deliveries} stale or duplicate, {core.causality_rejects} past their "
-        f"instant"
+        f"instant; {core.late_deliveries} applied after their delivery instant"
     )
     return rc
 

@@ -240,7 +240,9 @@ class Telemetry:
 
     Units: t s; eta (m, m, rad); nu (m/s, m/s, rad/s); tau (N, N, N m); gamma m;
     xi, chi, phi m of xi; phi_dot m/s; pf_error m; zeta, v_d m/s; z1 (m, m, rad)
-    body frame; z2 (m/s, m/s, rad/s); V Lyapunov function of Sec. V.
+    body frame; z2 (m/s, m/s, rad/s); V Lyapunov function of Sec. V.  ``late``: the
+    deliveries applied so far after their delivery instant (a realtime vehicle that
+    was slow or frozen; always 0 in lockstep).
     """
 
     vehicle_id: int
@@ -263,6 +265,7 @@ class Telemetry:
     z1: tuple[float, float, float] | None = None
     z2: tuple[float, float, float] | None = None
     V: float | None = None
+    late: int = 0
 
 
 Output = Transmission | Telemetry
@@ -326,6 +329,8 @@ class AgentCore:
         self.non_neighbour_deliveries = 0
         #: deliveries ignored as duplicates or overtaken by newer ones
         self.stale_deliveries = 0
+        #: deliveries applied after their delivery instant (``at`` later than t_deliver)
+        self.late_deliveries = 0
         self._last_seq: dict[int, int] = {}
         self._pos_at_send: tuple[float, float] | None = None
 
@@ -406,6 +411,8 @@ class AgentCore:
             raise CausalityError(
                 f"agent {self.vehicle_id}: event at t={te} is before the agent's time {self._t}"
             )
+        if isinstance(event, Delivery) and te > event.t_deliver + TIME_TOL:
+            self.late_deliveries += 1
         self._push(event, te)
 
     def queue_all(self, events: Sequence[Delivery | TopologySwitch]) -> None:
@@ -563,6 +570,7 @@ class AgentCore:
                 phi_dot=phid,
                 chi_hat=hats,
                 topology_version=self._topology_version,
+                late=self.late_deliveries,
             )
         rep = plant.reparam
         gamma, R = rep.gamma_R_of_xi(xi)
@@ -595,6 +603,7 @@ class AgentCore:
             z1=z1,
             z2=z2,
             V=lyapunov(plant.model, z1, z2),
+            late=self.late_deliveries,
         )
 
     def _arrive(self, out: list[Output]) -> None:

@@ -15,6 +15,7 @@ Nothing here does I/O.  This module owns:
   ======================  ============================  =============================
   chi                     ``vehicle/{i}/chi``           :class:`ChiMessage`
   telemetry               ``vehicle/{i}/state``         :class:`cpf.agent.Telemetry`
+  heartbeat               ``vehicle/{i}/heartbeat``     :class:`Heartbeat`
   delivery                ``vehicle/{i}/inbox``         :class:`cpf.agent.Delivery`
   topology switch         ``vehicle/{i}/inbox``         :class:`cpf.agent.TopologySwitch`
   start (realtime)        ``vehicle/{i}/inbox``         :class:`Start`
@@ -101,6 +102,7 @@ class KeyKind(enum.Enum):
     CHI = "chi"
     STATE = "state"
     INBOX = "inbox"
+    HEARTBEAT = "heartbeat"
     NET_EVENT = "net/event"
     NET_STATUS = "net/status"
     NET_REJECT = "net/reject"
@@ -111,7 +113,8 @@ class KeyKind(enum.Enum):
     ALIVE = "alive"
 
 
-_VEHICLE_LEAVES = {"chi": KeyKind.CHI, "state": KeyKind.STATE, "inbox": KeyKind.INBOX}
+_VEHICLE_LEAVES = {"chi": KeyKind.CHI, "state": KeyKind.STATE, "inbox": KeyKind.INBOX,
+                   "heartbeat": KeyKind.HEARTBEAT}
 _FLEET_KEYS = {k.value: k for k in KeyKind if "/" in k.value or k is KeyKind.TOPOLOGY}
 _FLEET_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 _ID_RE = re.compile(r"^(0|[1-9][0-9]{0,8})$")
@@ -166,6 +169,9 @@ class Keys:
 
     def inbox(self, vid: int) -> str:
         return self.vehicle(vid, KeyKind.INBOX)
+
+    def heartbeat(self, vid: int) -> str:
+        return self.vehicle(vid, KeyKind.HEARTBEAT)
 
     def all_vehicles(self, kind: KeyKind) -> str:
         """``cpf/F/vehicle/*/<leaf>``: one leaf of every vehicle."""
@@ -273,6 +279,7 @@ class Limits:
     """
 
     chi: int = 1024
+    heartbeat: int = 512
     state: int = 64 * 1024
     inbox: int = 4096
     grant: int = 4 * 1024 * 1024
@@ -516,6 +523,42 @@ def decode_chi(raw: bytes | str, key_id: int | None = None) -> ChiMessage:
     return _decode(raw, LIMITS.chi, build)
 
 
+# =========================================================================== heartbeat
+@dataclass(frozen=True)
+class Heartbeat:
+    """A vehicle is alive and running (sent every HEARTBEAT_PERIOD_S of wall time, by a
+    thread of its own): a frozen process (SIGSTOP, a debugger, swapping) stops them.
+
+    Attributes:
+        vid: the vehicle.  seq: per vehicle, from 0.  t: its simulated time, s.
+        wall_ns: its wall clock, ns since the epoch.
+    """
+
+    vid: int
+    seq: int
+    t: float
+    wall_ns: int
+
+
+#: Wall seconds between two heartbeats of a vehicle.
+HEARTBEAT_PERIOD_S = 0.25
+
+
+def encode_heartbeat(hb: Heartbeat) -> bytes:
+    return dumps({"v": SCHEMA_VERSION, "id": hb.vid, "seq": hb.seq, "t": hb.t,
+                  "wall_ns": hb.wall_ns})
+
+
+def decode_heartbeat(raw: bytes | str, key_id: int | None = None) -> Heartbeat:
+    def build(obj: dict[str, Any]) -> Heartbeat:
+        vid = _int(obj, "id", 1)
+        _check_sender(vid, key_id)
+        return Heartbeat(vid=vid, seq=_int(obj, "seq"), t=_num(obj, "t"),
+                         wall_ns=_int(obj, "wall_ns"))
+
+    return _decode(raw, LIMITS.heartbeat, build)
+
+
 # =========================================================================== telemetry
 def _v3(x: tuple[float, float, float] | None) -> list[float] | None:
     return None if x is None else [x[0], x[1], x[2]]
@@ -544,6 +587,7 @@ def encode_telemetry(tm: Telemetry) -> bytes:
         "V": tm.V,
         "chi_hat": {str(j): val for j, val in tm.chi_hat},
         "topology_version": tm.topology_version,
+        "late": tm.late,
     })
 
 
@@ -581,6 +625,7 @@ def decode_telemetry(raw: bytes | str, key_id: int | None = None) -> Telemetry:
             z1=_vec3(obj, "z1"),
             z2=_vec3(obj, "z2"),
             V=_opt_num(obj, "V"),
+            late=_opt_int(obj, "late") or 0,
         )
 
     return _decode(raw, LIMITS.state, build)
@@ -898,8 +943,11 @@ class RunState(enum.Enum):
     """What a run status says."""
 
     RUNNING = "running"
-    VEHICLE_LOST = "vehicle-lost"
-    FAULT = "fault"
+    VEHICLE_LOST = "vehicle-lost"  # its token went away before the end (killed, crashed)
+    VEHICLE_FROZEN = "vehicle-frozen"  # no heartbeat for longer than the freeze bound
+    VEHICLE_RESUMED = "vehicle-resumed"  # heartbeats again; ``since``: when it froze
+    VEHICLE_REJOINED = "vehicle-rejoined"  # restarted and back; ``since``: when it left
+    FAULT = "fault"  # the run failed; ``faults`` says why
     ENDED = "ended"
 
 
@@ -916,8 +964,11 @@ class RunStatus:
         lost: vehicles that left before the end; remaining_globally_reachable and
         remaining_detail: what the graph without them keeps.
         expected: with ``ended``: last sequence number per key (the logger's goal).
-        faults: with ``fault``/``ended``: what went wrong, one line each.
-        vehicle: with ``vehicle-lost``: the vehicle that left.
+        faults: what went wrong so far, one line each (lost, frozen, restarted
+        vehicles with their intervals; the failure of a ``fault`` status).
+        vehicle: with the ``vehicle-*`` states: the vehicle concerned.
+        since: with ``vehicle-resumed``/``vehicle-rejoined``: the simulated time at which
+        the outage began, s (the status's ``t`` is when it ended).
     """
 
     state: RunState
@@ -938,6 +989,7 @@ class RunStatus:
     expected: Mapping[str, int] | None = None
     faults: tuple[str, ...] = ()
     vehicle: int | None = None
+    since: float | None = None
 
 
 def status_obj(st: RunStatus) -> dict[str, Any]:
@@ -955,6 +1007,8 @@ def status_obj(st: RunStatus) -> dict[str, Any]:
         obj["expected"] = dict(st.expected)
     if st.vehicle is not None:
         obj["vehicle"] = st.vehicle
+    if st.since is not None:
+        obj["since"] = st.since
     return obj
 
 
@@ -994,6 +1048,7 @@ def decode_status(raw: bytes | str) -> RunStatus:
             remaining_globally_reachable=rgr,
             remaining_detail=_opt_str(obj, "remaining_detail", 4096) or "",
             expected=expected, faults=tuple(faults), vehicle=_opt_int(obj, "vehicle"),
+            since=_opt_num(obj, "since"),
         )
 
     return _decode(raw, LIMITS.status, build)

@@ -33,12 +33,14 @@ from dataclasses import dataclass, field
 from cpf.agent import TIME_TOL, AgentConfig, AgentCore, Telemetry, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.messages import (
+    Heartbeat,
     KeyKind,
     Keys,
     Reason,
     RejectRecord,
     SequenceTracker,
     decode_chi,
+    decode_heartbeat,
     decode_telemetry,
 )
 
@@ -147,7 +149,7 @@ class RejectLog:
             self._emit(pair, now)
 
 
-Accepted = Transmission | Telemetry
+Accepted = Transmission | Telemetry | Heartbeat
 
 
 class Ingress:
@@ -175,7 +177,7 @@ class Ingress:
             info = self.keys.parse(key)
             vid = info.vehicle
             if vid is None or vid not in self.bounds.configs or info.kind not in (
-                KeyKind.CHI, KeyKind.STATE
+                KeyKind.CHI, KeyKind.STATE, KeyKind.HEARTBEAT
             ):
                 raise MessageError(Reason.KEY.value, f"the shim does not consume {key[:120]}")
             out: Accepted
@@ -184,11 +186,15 @@ class Ingress:
                 self._check_chi(tx, now)
                 seq = tx.seq
                 out = tx
-            else:
+            elif info.kind is KeyKind.STATE:
                 tm = decode_telemetry(raw, key_id=vid)
                 self._check_telemetry(tm, now)
                 seq = tm.seq
                 out = tm
+            else:
+                hb = decode_heartbeat(raw, key_id=vid)
+                seq = hb.seq
+                out = hb
             self.tracker.check(key, seq)
         except MessageError as exc:
             self.rejects.reject(now, key[:256], exc.reason, exc.detail, len(raw))

@@ -56,6 +56,7 @@ from cpf.messages import (
     Ack,
     End,
     Grant,
+    Heartbeat,
     KeyKind,
     Keys,
     NetEvent,
@@ -90,8 +91,14 @@ END_TIMEOUT_S = 30.0
 INBOUND_MAX = 200_000
 #: Wall seconds the main loop blocks before it checks its flags.
 POLL_S = 0.1
+#: Least wall seconds without a heartbeat before a vehicle counts as frozen (the bound
+#: is max(2 h / speed, this); lockstep: this).
+FREEZE_MIN_S = 2.0
 #: Exit status: the run failed (a vehicle stopped answering, the logger left, ...).
 EXIT_FAULT = 1
+#: Exit status: the run completed but faults happened (a vehicle froze, was lost or
+#: restarted); each is in the trace (``net/status``) and in the shim's log.
+EXIT_FAULTS = 5
 #: Exit status: the run completed, but messages were rejected (a broken or hostile
 #: vehicle); each is recorded on ``net/reject``.
 EXIT_REJECTED = 4
@@ -224,6 +231,13 @@ class Shim:
         self._done: set[tuple[int, int]] = set()
         self._ack_seqs: dict[str, int] = {}
         self._announced = 0
+        # freeze watchdog: the last heartbeat of each vehicle (monotonic s) and, for a
+        # frozen one, the simulated time at which it froze
+        self._beat: dict[int, float] = {}
+        self._frozen: dict[int, float] = {}
+        self._next_watch = 0.0
+        speed = run.speed if run.mode is Mode.REALTIME else math.inf
+        self.freeze_bound_s = max(2.0 * fleet.scenario.time.h / speed, FREEZE_MIN_S)
         self._t0 = fleet.scenario.time.t0
         self._wall0 = clock()
 
@@ -290,7 +304,44 @@ class Shim:
         ev = self.inbound.get(timeout)
         if ev is not None:
             self.handle(ev)
+        self.watch_heartbeats()
         return ev
+
+    # ------------------------------------------------------------------ freezes
+    def on_heartbeat(self, hb: Heartbeat) -> None:
+        self._beat[hb.vid] = time.monotonic()
+        since = self._frozen.pop(hb.vid, None)
+        if since is not None:
+            self.faults.append(f"vehicle {hb.vid} frozen from t = {since:.3f} s to "
+                               f"t = {self.t:.3f} s")
+            self.log(f"shim: vehicle {hb.vid} resumed at t = {self.t:.3f} s (frozen since "
+                     f"t = {since:.3f} s)")
+            self.ports.put(self.keys.net_status, encode_status(
+                self.status(RunState.VEHICLE_RESUMED, vehicle=hb.vid, since=since)))
+
+    def close_faults(self) -> None:
+        """At the end: a vehicle still frozen is a fault too."""
+        for vid, since in sorted(self._frozen.items()):
+            self.faults.append(f"vehicle {vid} frozen since t = {since:.3f} s, at the end")
+        self._frozen.clear()
+
+    def watch_heartbeats(self) -> None:
+        """Report each vehicle whose heartbeats stopped for longer than the freeze
+        bound (checked at most ten times a wall second)."""
+        now = time.monotonic()
+        if now < self._next_watch or not self._beat:
+            return
+        self._next_watch = now + 0.1
+        for vid, last in self._beat.items():
+            if (vid in self._frozen or vid in self._lost
+                    or now - last <= self.freeze_bound_s
+                    or self.keys.alive(Role.VEHICLE, vid) not in self.liveness.alive):
+                continue
+            self._frozen[vid] = self.t
+            self.log(f"shim: vehicle {vid} frozen: no heartbeat for {now - last:.1f} s "
+                     f"(bound {self.freeze_bound_s:.1f} s) at t = {self.t:.3f} s")
+            self.ports.put(self.keys.net_status, encode_status(
+                self.status(RunState.VEHICLE_FROZEN, vehicle=vid)))
 
     def handle(self, ev: Event) -> None:
         if isinstance(ev, Sample):
@@ -316,11 +367,15 @@ class Shim:
         # lockstep: this round's grant T (no honest message is later)
         now = self.core.next_grant() if self.run.mode is Mode.LOCKSTEP else self.now_sim()
         if not ev.raw and ev.size:
-            limit = LIMITS.chi if ev.key.endswith("/chi") else LIMITS.state
+            limit = (LIMITS.state if ev.key.endswith("/state") else
+                     LIMITS.heartbeat if ev.key.endswith("/heartbeat") else LIMITS.chi)
             self.rejects.reject(now, ev.key, "size", f"{ev.size} bytes, more than {limit}",
                                 ev.size)
             return None
         out = self.ingress.accept(ev.key, ev.raw, now)
+        if isinstance(out, Heartbeat):
+            self.on_heartbeat(out)
+            return None
         if isinstance(out, Telemetry):
             if out.eta is not None:
                 self.core.set_position(out.vehicle_id, (out.eta[0], out.eta[1]))
@@ -388,6 +443,8 @@ class Shim:
                 raise ShimError(f"not alive after {READY_TIMEOUT_S:g} s: {', '.join(missing)}")
             self.pump(min(left, POLL_S))
         self.liveness.departures()  # a token that came and went before the start
+        now = time.monotonic()
+        self._beat = {vid: now for vid in self.ids}
         self.log("shim: every process is alive")
 
     # ------------------------------------------------------------------ lockstep
@@ -595,9 +652,11 @@ def declare_inputs(session: Any, keys: Keys, inbound: Inbound) -> list[Any]:
     def on_vehicle(sample: Any) -> None:
         payload = sample.payload
         size = len(payload)
-        limit = LIMITS.state if str(sample.key_expr).endswith("/state") else LIMITS.chi
+        key = str(sample.key_expr)
+        limit = (LIMITS.state if key.endswith("/state") else
+                 LIMITS.heartbeat if key.endswith("/heartbeat") else LIMITS.chi)
         raw = payload.to_bytes() if size <= limit else b""
-        inbound.put(Sample(str(sample.key_expr), raw, size))
+        inbound.put(Sample(key, raw, size))
 
     def on_alive(sample: Any) -> None:
         inbound.put(AliveChange(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
@@ -605,6 +664,7 @@ def declare_inputs(session: Any, keys: Keys, inbound: Inbound) -> list[Any]:
     return [
         session.declare_subscriber(keys.all_vehicles(KeyKind.CHI), on_vehicle),
         session.declare_subscriber(keys.all_vehicles(KeyKind.STATE), on_vehicle),
+        session.declare_subscriber(keys.all_vehicles(KeyKind.HEARTBEAT), on_vehicle),
         session.liveliness().declare_subscriber(keys.alive_of(), on_alive, history=True),
         session.declare_queryable(keys.control_status,
                                   lambda q: inbound.put(Request(KeyKind.CONTROL_STATUS, q))),
@@ -660,6 +720,10 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
                 f"{shim.core.dropped} dropped in {time.perf_counter() - t_wall:.2f} s wall; "
                 f"rejected {shim.rejects.total} {shim.rejects.by_reason or ''}")
             shim.finish()
+            shim.close_faults()
+            if shim.faults:
+                say("shim: the run completed with faults: " + "; ".join(shim.faults))
+                return EXIT_FAULTS
             if shim.rejects.total:
                 say(f"shim: {shim.rejects.total} vehicle messages were rejected "
                     f"{shim.rejects.by_reason} (recorded on {keys.net_reject})")

@@ -257,7 +257,8 @@ def fleet_keys(fleet: str) -> Keys:
 def vehicle_rules(fleet: str, vehicle_id: int) -> tuple[AclRule, ...]:
     """The rules of vehicle i (user ``vehicle-{i}``): its own keys and nothing else.
 
-    Publish only ``vehicle/{i}/chi`` and ``vehicle/{i}/state``; subscribe only
+    Publish only ``vehicle/{i}/chi``, ``vehicle/{i}/state`` and
+    ``vehicle/{i}/heartbeat``; subscribe only
     to ``vehicle/{i}/inbox`` and ``topology``; answer the lockstep grants (a
     queryable on its own inbox: ingress declare_queryable and reply, egress
     query); declare the token ``alive/vehicle/{i}``; observe the shim's tokens
@@ -273,7 +274,8 @@ def vehicle_rules(fleet: str, vehicle_id: int) -> tuple[AclRule, ...]:
     ing, eg = (AclFlow.INGRESS,), (AclFlow.EGRESS,)
     m = AclMessage
     return (
-        AclRule(u, (m.PUT,), (k.chi(vehicle_id), k.state(vehicle_id)), ing),
+        AclRule(u, (m.PUT,), (k.chi(vehicle_id), k.state(vehicle_id),
+                              k.heartbeat(vehicle_id)), ing),
         AclRule(u, (m.DECLARE_SUBSCRIBER,), inbox, ing),
         AclRule(u, (m.PUT,), inbox, eg),
         AclRule(u, (m.DECLARE_QUERYABLE, m.REPLY), own_inbox, ing),

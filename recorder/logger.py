@@ -62,6 +62,7 @@ from cpf.messages import (
     RunState,
     SequenceTracker,
     decode_chi,
+    decode_heartbeat,
     decode_inbox,
     decode_net_event,
     decode_reject,
@@ -151,6 +152,9 @@ def validate(keys: Keys, key: str, payload: bytes, ingress: Ingress | None = Non
         if ingress is not None:
             ingress.check_transmission(tx, math.inf)
         seq, t = tx.seq, tx.t
+    elif kind is KeyKind.HEARTBEAT:
+        hb = decode_heartbeat(payload, key_id=vid)
+        seq, t = hb.seq, hb.t
     elif kind is KeyKind.NET_EVENT:
         ev = decode_net_event(payload)
         seq, t = ev.seq, ev.t_send

@@ -17,6 +17,7 @@ from cpf.messages import (
     Ack,
     ChiMessage,
     Grant,
+    Heartbeat,
     KeyKind,
     Keys,
     NetEvent,
@@ -33,6 +34,7 @@ from cpf.messages import (
     decode_ack,
     decode_chi,
     decode_grant,
+    decode_heartbeat,
     decode_inbox,
     decode_net_event,
     decode_reject,
@@ -44,6 +46,7 @@ from cpf.messages import (
     encode_ack,
     encode_chi,
     encode_grant,
+    encode_heartbeat,
     encode_inbox,
     encode_net_event,
     encode_reject,
@@ -82,6 +85,8 @@ ROUND_TRIPS: list[tuple[str, Any, Callable[[Any], bytes], Callable[[bytes], Any]
     ("chi", ChiMessage(TX), encode_chi, lambda b: decode_chi(b, key_id=3)),
     ("chi-realtime", ChiMessage(TX, wall_ns=1_700_000_000_000_000_000), encode_chi,
      decode_chi),
+    ("heartbeat", Heartbeat(vid=2, seq=9, t=12.5, wall_ns=1_700_000_000_000_000_000),
+     encode_heartbeat, lambda b: decode_heartbeat(b, key_id=2)),
     ("delivery", DL, encode_inbox, decode_inbox),
     ("switch", SW, encode_inbox, decode_inbox),
     ("start", Start(wall0=1.7e9, t0=0.0, speed=30.0), encode_inbox, decode_inbox),
@@ -104,6 +109,9 @@ ROUND_TRIPS: list[tuple[str, Any, Callable[[Any], bytes], Callable[[bytes], Any]
                          rejected={"json": 1}, lost=(2,), remaining_globally_reachable=False,
                          remaining_detail="none", expected={"cpf/p/net/event": 92},
                          faults=("vehicle 2 left",), vehicle=2),
+     encode_status, decode_status),
+    ("status-rejoined", RunStatus(state=RunState.VEHICLE_REJOINED, t=50.0, vehicle=3,
+                                  since=41.5),
      encode_status, decode_status),
     ("reject", RejectRecord(t=1.0, key="cpf/p/vehicle/1/chi", reason="json", detail="bad",
                             size=10, count=4, payload="[["), encode_reject, decode_reject),
@@ -138,7 +146,8 @@ def test_keys_build_and_parse_every_key() -> None:
     k = Keys("paper-1a")
     built = {
         k.chi(3): (KeyKind.CHI, 3), k.state(3): (KeyKind.STATE, 3),
-        k.inbox(12): (KeyKind.INBOX, 12), k.net_event: (KeyKind.NET_EVENT, None),
+        k.inbox(12): (KeyKind.INBOX, 12), k.heartbeat(5): (KeyKind.HEARTBEAT, 5),
+        k.net_event: (KeyKind.NET_EVENT, None),
         k.net_status: (KeyKind.NET_STATUS, None), k.net_reject: (KeyKind.NET_REJECT, None),
         k.logger_reject: (KeyKind.LOGGER_REJECT, None), k.topology: (KeyKind.TOPOLOGY, None),
         k.control_topology: (KeyKind.CONTROL_TOPOLOGY, None),
@@ -197,10 +206,11 @@ def test_strict_parser_refuses_hostile_payloads(payload: bytes, reason: str) -> 
 
 def test_decoders_check_types_sender_and_kind() -> None:
     good = json.loads(encode_chi(ChiMessage(TX)))
-    for mutation, reason in [
+    mutations: list[tuple[dict[str, object], str]] = [
         ({"id": 2}, "sender"), ({"seq": -1}, "range"), ({"seq": 1.5}, "type"),
         ({"chi": "1"}, "type"), ({"t": None}, "type"), ({"id": True}, "type"),
-    ]:
+    ]
+    for mutation, reason in mutations:
         with pytest.raises(MessageError) as info:
             decode_chi(json.dumps({**good, **mutation}).encode(), key_id=3)
         assert info.value.reason == reason, mutation

@@ -120,7 +120,7 @@ def test_access_control_section_structure() -> None:
         if r["flows"] == ["ingress"] and "put" in r["messages"]
         for k in r["key_exprs"]
     }
-    assert puts == {"cpf/F/vehicle/1/chi", "cpf/F/vehicle/1/state"}
+    assert puts == {"cpf/F/vehicle/1/chi", "cpf/F/vehicle/1/state", "cpf/F/vehicle/1/heartbeat"}
     subs = {
         k
         for r in v1_rules
