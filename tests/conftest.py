@@ -1,4 +1,10 @@
-"""Shared fixtures: scenario paths and a cached run of the paper's example."""
+"""Shared fixtures: scenario paths, a cached run of the paper's example, the analysis tests'
+golden traces, and a harness for real fleets (``cpf`` child processes, leftover checks).
+
+Test modules get these through fixtures or, for plain helpers and types, ``from conftest
+import ...``; they never import each other.  This is the only ``conftest.py`` under tests/
+(a second one would replace ``sys.modules["conftest"]`` for the modules collected after it,
+and mypy would see two modules named ``conftest``)."""
 
 from __future__ import annotations
 
@@ -10,14 +16,21 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING, TypeVar
 
 import psutil
 import pytest
 
+if TYPE_CHECKING:
+    from cpf.sim import Record, RecordKind
+
+P = TypeVar("P")
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
+GOLDEN = Path(__file__).resolve().parent / "cpf" / "analysis" / "golden"
 
 
 @pytest.fixture(scope="session")
@@ -35,6 +48,22 @@ def paper_trace(tmp_path_factory: pytest.TempPathFactory, paper_scenario_path: P
     out = tmp_path_factory.mktemp("paper") / "paper.mcap"
     fleet = build_fleet(load_scenario(paper_scenario_path))
     simulate(fleet, out, progress=None, summary=Summary())
+    return out
+
+
+@pytest.fixture(scope="session")
+def golden() -> Path:
+    """The analysis tests' golden traces (tests/cpf/analysis/golden/, see make_golden.py)."""
+    return GOLDEN
+
+
+def payloads(records: Iterable[Record], kind: RecordKind, cls: type[P]) -> list[P]:
+    """The payloads of the simulator records of ``kind``, each checked to be a ``cls``."""
+    out: list[P] = []
+    for r in records:
+        if r.kind is kind:
+            assert isinstance(r.payload, cls), r
+            out.append(r.payload)
     return out
 
 
@@ -138,3 +167,23 @@ class CpfCli:
 def cpf(fleet_dir: Path) -> CpfCli:
     """``cpf`` in ``fleet_dir`` (which is checked for leftover processes afterwards)."""
     return CpfCli(fleet_dir)
+
+
+#: ``short_scenario(duration)``: see the fixture.
+ShortScenario = Callable[[float], Path]
+
+
+@pytest.fixture
+def short_scenario(tmp_path: Path) -> ShortScenario:
+    """``short_scenario(duration)``: the paper's scenario with its duration (s) replaced,
+    written to ``tmp_path / "short.toml"`` (the test's ``fleet_dir``)."""
+
+    def make(duration: float) -> Path:
+        text, n = re.subn(r"(?m)^duration = 300\.0", f"duration = {duration}",
+                          (SCENARIOS / "paper.toml").read_text())
+        assert n == 1
+        p = tmp_path / "short.toml"
+        p.write_text(text)
+        return p
+
+    return make

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -52,7 +53,7 @@ def test_grant_round_trip() -> None:
         {"n": 10**30},
     ],
 )
-def test_bad_grants_are_refused(over: dict) -> None:  # type: ignore[type-arg]
+def test_bad_grants_are_refused(over: dict[str, Any]) -> None:
     with pytest.raises(MessageError):
         decode_grant(_grant(**over))
 

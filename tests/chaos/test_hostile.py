@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import pytest
 from conftest import ROOT, CpfCli
@@ -15,18 +16,18 @@ from cpf.rundir import RunInfo, read_secret
 from cpf.trace import iter_messages, read_metadata
 
 
-def _line_fleet(tmp: Path, n: int, **kw: object) -> Path:
+def _line_fleet(tmp: Path, n: int, **kw: Any) -> Path:
     import sys
 
     sys.path.insert(0, str(ROOT))
     from benchmarks.scenarios import line_fleet_toml
 
     p = tmp / "fleet.toml"
-    p.write_text(line_fleet_toml(n, **kw))  # type: ignore[arg-type]
+    p.write_text(line_fleet_toml(n, **kw))
     return p
 
 
-def _results(rd: Path) -> dict[str, dict]:  # type: ignore[type-arg]
+def _results(rd: Path) -> dict[str, dict[str, Any]]:
     return {p["program"]: p for p in json.loads((rd / "result.json").read_text())["programs"]}
 
 
@@ -98,7 +99,7 @@ def test_hostile_messages_are_refused_counted_and_survived(cpf: CpfCli) -> None:
     assert rc != 0, stdout  # the run reports the rejections as not clean
 
     recs = [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/net/reject"])]
-    counted = Counter()
+    counted: Counter[str] = Counter()
     for r in recs:
         assert r["key"] in (chi, state)
         counted[r["reason"]] += r["count"]

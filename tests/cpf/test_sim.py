@@ -7,17 +7,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import payloads
 from numpy.testing import assert_allclose
 
 from cpf.agent import Telemetry
-from cpf.fleet import build_fleet
+from cpf.fleet import Fleet, build_fleet
+from cpf.messages import NetEvent, TopologyAnnouncement
 from cpf.scenario import load_scenario
 from cpf.sim import Record, RecordKind, run_lockstep
 from cpf.theory import chi_update_map, e11, theta
 from cpf.trace import iter_messages
 
 
-def _run(fleet, grant_hook=None):  # type: ignore[no-untyped-def]
+def _run(fleet: Fleet) -> list[Record]:
     records: list[Record] = []
     agents = fleet.make_agents()
     run_lockstep(agents, fleet.make_core(), records.append)
@@ -34,16 +36,18 @@ def _states(records: list[Record]) -> dict[int, list[Telemetry]]:
 
 
 @pytest.fixture(scope="module")
-def paper_fleet(paper_scenario_path: Path):  # type: ignore[no-untyped-def]
+def paper_fleet(paper_scenario_path: Path) -> Fleet:
     return build_fleet(load_scenario(paper_scenario_path))
 
 
 @pytest.fixture(scope="module")
-def paper_states(paper_fleet) -> dict[int, list[Telemetry]]:  # type: ignore[no-untyped-def]
+def paper_states(paper_fleet: Fleet) -> dict[int, list[Telemetry]]:
     return _states(_run(paper_fleet))
 
 
-def test_chi_at_update_instants_equals_closed_form(paper_fleet, paper_states) -> None:  # type: ignore[no-untyped-def]
+def test_chi_at_update_instants_equals_closed_form(
+    paper_fleet: Fleet, paper_states: dict[int, list[Telemetry]]
+) -> None:
     """chi(t_k) from RK4 equals the exact affine map chi_{k+1} = M chi_k + c (Prop. 1 with the
     v_L drift), and theta_k = G chi_k follows E11^k theta_0 (12)."""
     ids = paper_fleet.graph.ids
@@ -64,7 +68,9 @@ def test_chi_at_update_instants_equals_closed_form(paper_fleet, paper_states) ->
                         atol=1e-9, rtol=0)
 
 
-def test_coordination_error_contracts_by_rho(paper_fleet, paper_states) -> None:  # type: ignore[no-untyped-def]
+def test_coordination_error_contracts_by_rho(
+    paper_fleet: Fleet, paper_states: dict[int, list[Telemetry]]
+) -> None:
     """docs/paper-example.md: the coordination error contracts by rho(E11) = 0.5 per
     period.  For the directed ring the one-period map is circulant, hence normal on the disagreement
     subspace 1^perp, with both eigenvalues (0.25 +- 0.433i) of modulus 0.5: the norm of
@@ -84,7 +90,7 @@ def _series(states: list[Telemetry], field: str) -> tuple[np.ndarray, np.ndarray
     return t, v
 
 
-def test_paper_example_path_errors(paper_states) -> None:  # type: ignore[no-untyped-def]
+def test_paper_example_path_errors(paper_states: dict[int, list[Telemetry]]) -> None:
     """Sec. VII / Fig. 3: path errors decay, with peaks at the kinks near 60 s and 125 s."""
     for vid in (1, 2, 3):
         t, e = _series(paper_states[vid], "pf_error")
@@ -99,7 +105,7 @@ def test_paper_example_path_errors(paper_states) -> None:  # type: ignore[no-unt
             assert e[k_peak] < 5.0  # "small peaks"
 
 
-def test_paper_example_along_path_distances(paper_states) -> None:  # type: ignore[no-untyped-def]
+def test_paper_example_along_path_distances(paper_states: dict[int, list[Telemetry]]) -> None:
     """Fig. 4: xi_12, xi_23 -> 0 before t1 = 150 s, then -> 5 and -5 (phi_1 = (5, -10, 5)/3)."""
     def at(vid: int, t: float) -> float:
         return next(s.xi for s in paper_states[vid] if abs(s.t - t) < 1e-9)
@@ -127,7 +133,7 @@ def test_trace_has_design_topics(paper_trace: Path) -> None:
     assert counts["cpf/paper/topology"] == 1
 
 
-def test_grant_slicing_does_not_change_the_trajectory(paper_fleet) -> None:  # type: ignore[no-untyped-def]
+def test_grant_slicing_does_not_change_the_trajectory(paper_fleet: Fleet) -> None:
     """Agents split steps only at their own events: granting in irregular slices (as a
     shim with TDMA might) gives bit-identical telemetry."""
     ref = _states(_run(paper_fleet))
@@ -180,18 +186,18 @@ def test_scheduled_topology_change_applies_at_the_same_instant_everywhere() -> N
     fleet = build_fleet(scn)
     assert [a.t_effective for a in fleet.scheduled] == [200.0]
     records = _run(fleet)
-    tops = [r.payload for r in records if r.kind is RecordKind.TOPOLOGY]
-    assert [t.version for t in tops] == [1, 2]  # type: ignore[union-attr]
+    tops = payloads(records, RecordKind.TOPOLOGY, TopologyAnnouncement)
+    assert [t.version for t in tops] == [1, 2]
     states = _states(records)
     for vid in (1, 2, 3):
         by_t = {s.t: s for s in states[vid]}
         assert by_t[200.0].topology_version == 1 and len(by_t[200.0].chi_hat) == 1
         assert by_t[201.0].topology_version == 2 and len(by_t[201.0].chi_hat) == 2
-    events = [r.payload for r in records if r.kind is RecordKind.NET_EVENT]
+    events = payloads(records, RecordKind.NET_EVENT, NetEvent)
     per_t: dict[float, int] = defaultdict(int)
     for ev in events:
-        per_t[ev.t_send] += 1  # type: ignore[union-attr]
+        per_t[ev.t_send] += 1
     assert per_t[190.0] == 3 and per_t[200.0] == 6
     # the complete graph on 3 vertices: SOCP gives k_c = ln 3 (y* = 2/3), rho = 0 (to 1e-9)
-    assert tops[1].kc == pytest.approx(np.log(3.0), abs=1e-6)  # type: ignore[union-attr]
-    assert tops[1].rho < 1e-8  # type: ignore[union-attr]
+    assert tops[1].kc == pytest.approx(np.log(3.0), abs=1e-6)
+    assert tops[1].rho < 1e-8

@@ -8,9 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import payloads
 from numpy.testing import assert_allclose
 
-from cpf.agent import Telemetry
+from cpf.agent import Telemetry, Transmission
 from cpf.fleet import build_fleet
 from cpf.messages import NetEvent, Outcome
 from cpf.scenario import load_scenario, parse_scenario
@@ -43,8 +44,8 @@ def test_same_seed_same_trace_other_seed_other_trace() -> None:
     assert a == b  # bit for bit: draws keyed by (seed, edge, seq), never by arrival order
     c = _records(text.replace("seed = 1", "seed = 2", 1))
     drops = [
-        [r.payload.tx_seq for r in rec if r.kind is RecordKind.NET_EVENT
-         and r.payload.outcome is Outcome.DROPPED]  # type: ignore[union-attr]
+        [ev.tx_seq for ev in payloads(rec, RecordKind.NET_EVENT, NetEvent)
+         if ev.outcome is Outcome.DROPPED]
         for rec in (a, c)
     ]
     assert drops[0] != drops[1]
@@ -52,10 +53,8 @@ def test_same_seed_same_trace_other_seed_other_trace() -> None:
 
 def _chi_at_updates(records: list[Record]) -> dict[int, list[tuple[float, float]]]:
     out: dict[int, list[tuple[float, float]]] = defaultdict(list)
-    for r in records:
-        if r.kind is RecordKind.STATE and r.payload.update:  # type: ignore[union-attr]
-            tm = r.payload
-            assert isinstance(tm, Telemetry)
+    for tm in payloads(records, RecordKind.STATE, Telemetry):
+        if tm.update:
             out[tm.vehicle_id].append((tm.t, tm.chi))
     return out
 
@@ -115,9 +114,8 @@ def test_impairment_windows_drop_what_they_cover() -> None:
         'groups = [[1, 2], [3]]\n'
     )
     rec = _records(PAPER + "\n" + net)
-    evs = [r.payload for r in rec if r.kind is RecordKind.NET_EVENT]
-    dropped = {(e.src, e.dst, e.t_send): e.reason for e in evs  # type: ignore[union-attr]
-               if isinstance(e, NetEvent) and e.outcome is Outcome.DROPPED}
+    evs = payloads(rec, RecordKind.NET_EVENT, NetEvent)
+    dropped = {(e.src, e.dst, e.t_send): e.reason for e in evs if e.outcome is Outcome.DROPPED}
     assert dropped == {
         (2, 1, 50.0): "link-down", (2, 1, 60.0): "link-down", (2, 1, 70.0): "link-down",
         (3, 2, 100.0): "partition", (1, 3, 100.0): "partition",
@@ -136,10 +134,9 @@ def test_acoustic_delays_are_distance_over_c() -> None:
             assert isinstance(tm, Telemetry) and tm.eta is not None
             pos[(tm.vehicle_id, tm.t)] = (tm.eta[0], tm.eta[1])
     n = 0
-    for r in rec:
-        ev = r.payload
-        if r.kind is RecordKind.NET_EVENT and ev.outcome is Outcome.DELIVERED:  # type: ignore[union-attr]
-            assert isinstance(ev, NetEvent) and ev.delay is not None
+    for ev in payloads(rec, RecordKind.NET_EVENT, NetEvent):
+        if ev.outcome is Outcome.DELIVERED:
+            assert ev.delay is not None
             ps = pos[(ev.src, ev.t_send)]
             # receiver: its position at its last grid point <= t_send; t_send is on the grid
             pd = pos.get((ev.dst, ev.t_send))
@@ -160,6 +157,7 @@ def test_tdma_instants_as_configured() -> None:
     sends: dict[int, list[float]] = defaultdict(list)
     for r in rec:
         if r.kind is RecordKind.CHI:
-            sends[r.payload.src].append(r.t)  # type: ignore[union-attr]
+            assert isinstance(r.payload, Transmission)
+            sends[r.payload.src].append(r.t)
     for k, vid in enumerate((1, 2, 3)):  # slot 2 s, order 1, 2, 3
         assert sends[vid][:3] == [2.0 * k, 10.0 + 2.0 * k, 20.0 + 2.0 * k]

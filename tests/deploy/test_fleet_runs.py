@@ -11,16 +11,10 @@ import re
 import time
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import pytest
-from test_launcher import (  # noqa: F401 (guard is a fixture)
-    ROOT,
-    Launched,
-    guard,
-    leftovers,
-    run_cpf,
-    short_scenario,
-)
+from conftest import ROOT, CpfCli, ShortScenario, leftovers
 
 from cpf.commands import Summary, simulate
 from cpf.fleet import build_fleet
@@ -32,18 +26,18 @@ STATE_FIELDS = ("t", "eta", "nu", "tau", "gamma", "xi", "chi", "phi", "phi_dot",
                 "zeta", "v_d", "z1", "z2", "V", "chi_hat", "update", "seq")
 
 
-def _flat(v: object) -> list[float]:
+def _flat(v: float | list[float] | dict[str, float] | None) -> list[float]:
     if v is None:
         return []
     if isinstance(v, dict):
         return [float(v[k]) for k in sorted(v)]
     if isinstance(v, list):
         return [float(x) for x in v]
-    return [float(v)]  # type: ignore[arg-type]
+    return [float(v)]
 
 
-def _states(path: Path, fleet: str) -> dict[int, list[dict]]:  # type: ignore[type-arg]
-    out: dict[int, list[dict]] = defaultdict(list)  # type: ignore[type-arg]
+def _states(path: Path, fleet: str) -> dict[int, list[dict[str, Any]]]:
+    out: dict[int, list[dict[str, Any]]] = defaultdict(list)
     for m in iter_messages(path):
         parts = m.topic.split("/")
         if parts[1] == fleet and len(parts) == 5 and parts[4] == "state":
@@ -53,13 +47,13 @@ def _states(path: Path, fleet: str) -> dict[int, list[dict]]:  # type: ignore[ty
     return out
 
 
-def _fleet_run(scenario: Path, tmp: Path, *extra: str) -> tuple[Path, RunInfo, str]:
-    out = tmp / "fleet.mcap"
-    rd = tmp / "run"
-    res = run_cpf(["run", str(scenario), "--out", str(out), "--run-dir", str(rd), *extra],
-                  tmp, 300)
+def _fleet_run(cpf: CpfCli, scenario: Path, *extra: str) -> tuple[Path, RunInfo, str]:
+    out = cpf.cwd / "fleet.mcap"
+    rd = cpf.cwd / "run"
+    res = cpf.run("run", str(scenario), "--out", str(out), "--run-dir", str(rd), *extra,
+                  timeout=300)
     assert res.returncode == 0, res.stderr + res.stdout
-    assert leftovers(tmp) == []
+    assert leftovers(cpf.cwd) == []
     return out, RunInfo.load(rd), res.stderr
 
 
@@ -79,12 +73,12 @@ def _check_processes(info: RunInfo, n_vehicles: int) -> None:
 @pytest.mark.parametrize(
     "name", ["paper.toml", "leader6.toml", "paper-switch.toml", "paper-acoustic.toml"]
 )
-def test_lockstep_fleet_equals_simulate(guard: Path, name: str) -> None:  # noqa: F811
+def test_lockstep_fleet_equals_simulate(fleet_dir: Path, cpf: CpfCli, name: str) -> None:
     scenario = ROOT / "scenarios" / name
-    out, info, _ = _fleet_run(scenario, guard)
+    out, info, _ = _fleet_run(cpf, scenario)
     scn = load_scenario(scenario)
     _check_processes(info, len(scn.vehicles))
-    ref = guard / "sim.mcap"
+    ref = fleet_dir / "sim.mcap"
     simulate(build_fleet(scn), ref, progress=None, summary=Summary())
     got, want = _states(out, info.fleet), _states(ref, scn.fleet)
     assert sorted(got) == sorted(want) == list(scn.vehicle_ids)
@@ -97,9 +91,10 @@ def test_lockstep_fleet_equals_simulate(guard: Path, name: str) -> None:  # noqa
                 # issue 3: every state field within 1e-9 (same code, same event instants:
                 # in practice bit-identical)
                 assert all(abs(p - q) <= 1e-9 for p, q in zip(xa, xb, strict=True)), (vid, f)
+
     # every other topic of the simulator too: transmissions, net events, topology versions
-    def by_topic(path: Path, fleet: str) -> dict[str, list[dict]]:  # type: ignore[type-arg]
-        out_: dict[str, list[dict]] = defaultdict(list)  # type: ignore[type-arg]
+    def by_topic(path: Path, fleet: str) -> dict[str, list[dict[str, Any]]]:
+        out_: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for m in iter_messages(path):
             rel = m.topic.split("/", 2)[2]
             if m.topic.split("/")[1] == fleet and not rel.endswith("state"):
@@ -117,9 +112,9 @@ def test_lockstep_fleet_equals_simulate(guard: Path, name: str) -> None:  # noqa
 
 @pytest.mark.integration
 @pytest.mark.timeout(300)
-def test_realtime_speed_30_converges_like_the_reference(guard: Path) -> None:  # noqa: F811
+def test_realtime_speed_30_converges_like_the_reference(cpf: CpfCli) -> None:
     scenario = ROOT / "scenarios" / "paper.toml"
-    out, info, stderr = _fleet_run(scenario, guard, "--mode", "realtime", "--speed", "30")
+    out, info, stderr = _fleet_run(cpf, scenario, "--mode", "realtime", "--speed", "30")
     # progress while it runs: the shim's simulated time, from its status answers
     assert re.search(r"t = \d+\.\d s \(\d+ %\)", stderr), stderr
     _check_processes(info, 3)
@@ -137,25 +132,26 @@ def test_realtime_speed_30_converges_like_the_reference(guard: Path) -> None:  #
 
 @pytest.mark.integration
 @pytest.mark.timeout(300)
-def test_live_topology_change_and_refusal(guard: Path) -> None:  # noqa: F811
+def test_live_topology_change_and_refusal(fleet_dir: Path, cpf: CpfCli,
+                                          short_scenario: ShortScenario) -> None:
     """`cpf topology set` on a running realtime fleet: an invalid request is refused (exit 1,
     reason printed, nothing changes); a valid one is accepted with an update instant at which
     every agent switches (all their samples after it carry the new version, none before).
     The run is finite (120 s at speed 5), so its end is what the test waits for."""
-    scenario = short_scenario(guard, 120.0)
-    rd = guard / "run"
-    out = guard / "live.mcap"
-    run = Launched(["run", str(scenario), "--out", str(out), "--run-dir", str(rd), "--mode",
-                    "realtime", "--speed", "5"], guard)
+    scenario = short_scenario(120.0)
+    rd = fleet_dir / "run"
+    out = fleet_dir / "live.mcap"
+    run = cpf.start("run", str(scenario), "--out", str(out), "--run-dir", str(rd), "--mode",
+                    "realtime", "--speed", "5")
     run.wait_line(r"running \(realtime\)", 120)
-    bad = run_cpf(["topology", "set", "--run-dir", str(rd), "--edges", "2->1,3->1"], guard, 90)
+    bad = cpf.run("topology", "set", "--run-dir", str(rd), "--edges", "2->1,3->1", timeout=90)
     assert bad.returncode == 1
     assert "rejected" in bad.stderr and "no globally reachable vertex" in bad.stderr
-    unknown = run_cpf(["topology", "set", "--run-dir", str(rd), "--edges", "2->1,9->2"],
-                      guard, 90)
+    unknown = cpf.run("topology", "set", "--run-dir", str(rd), "--edges", "2->1,9->2",
+                      timeout=90)
     assert unknown.returncode == 1 and "9" in unknown.stderr
-    ok = run_cpf(["topology", "set", "--run-dir", str(rd), "--family", "biring", "--json"],
-                 guard, 90)
+    ok = cpf.run("topology", "set", "--run-dir", str(rd), "--family", "biring", "--json",
+                 timeout=90)
     assert ok.returncode == 0, ok.stderr
     ans = json.loads(ok.stdout.splitlines()[-1])
     assert ans["accepted"] is True and ans["version"] == 2
@@ -163,7 +159,7 @@ def test_live_topology_change_and_refusal(guard: Path) -> None:  # noqa: F811
     assert t_eff % 10.0 == 0.0 and t_eff < 120.0  # an update instant t_k = k h
     rc, _ = run.wait(200)
     assert rc == 0, run.err
-    assert leftovers(guard) == []
+    assert leftovers(fleet_dir) == []
     info = RunInfo.load(rd)
     tops = [m.data["version"] for m in iter_messages(out, [f"cpf/{info.fleet}/topology"])]
     assert tops == [1, 2]  # the refused requests changed nothing
@@ -177,7 +173,7 @@ def test_live_topology_change_and_refusal(guard: Path) -> None:  # noqa: F811
 
 @pytest.mark.integration
 @pytest.mark.timeout(300)
-def test_lost_vehicle_is_reported_with_reachability(guard: Path) -> None:  # noqa: F811
+def test_lost_vehicle_is_reported_with_reachability(fleet_dir: Path, cpf: CpfCli) -> None:
     """leader6 (a virtual leader informing 5 vessels, star): when the leader's process dies
     the shim reports it (status and cpf/F/net/status) and says that the remaining graph has
     no globally reachable vertex."""
@@ -189,9 +185,9 @@ def test_lost_vehicle_is_reported_with_reachability(guard: Path) -> None:  # noq
     from cpf.network.zenoh_config import client_config
     from cpf.rundir import read_secret
 
-    rd = guard / "run"
-    up = run_cpf(["up", str(ROOT / "scenarios" / "leader6.toml"), "--speed", "2",
-                  "--run-dir", str(rd)], guard, 120)
+    rd = fleet_dir / "run"
+    up = cpf.run("up", str(ROOT / "scenarios" / "leader6.toml"), "--speed", "2",
+                 "--run-dir", str(rd), timeout=120)
     assert up.returncode == 0, up.stderr
     info = RunInfo.load(rd)
     try:
@@ -216,7 +212,7 @@ def test_lost_vehicle_is_reported_with_reachability(guard: Path) -> None:  # noq
             sub.undeclare()
 
             # the shim's answer is the acknowledgement (queries within a deadline, no sleep)
-            def status_now() -> dict:  # type: ignore[type-arg]
+            def status_now() -> dict[str, Any]:
                 replies = list(session.get(f"cpf/{info.fleet}/control/status", timeout=10.0))
                 return json.loads(next(r.ok for r in replies if r.ok).payload.to_bytes())
 
@@ -224,14 +220,14 @@ def test_lost_vehicle_is_reported_with_reachability(guard: Path) -> None:  # noq
             status = status_now()
             while not status["lost"] and time.monotonic() < deadline:
                 status = status_now()
-        show = run_cpf(["topology", "show", "--run-dir", str(rd)], guard, 90)
+        show = cpf.run("topology", "show", "--run-dir", str(rd), timeout=90)
         status = json.loads(show.stdout)
         assert status["lost"] == [1]
         assert status["remaining_globally_reachable"] is False
         assert "NO globally reachable vertex" in status["remaining_detail"]
     finally:
-        dn = run_cpf(["down", "--run-dir", str(rd)], guard, 120)
-    assert leftovers(guard) == []
+        dn = cpf.run("down", "--run-dir", str(rd), timeout=120)
+    assert leftovers(fleet_dir) == []
     # a program of the run had failed (vehicle 1 was killed): `cpf down` says so
     assert dn.returncode == 1, dn.stderr
     assert "vehicle-1 had failed (terminated by SIGKILL" in dn.stderr
@@ -245,7 +241,7 @@ def test_lost_vehicle_is_reported_with_reachability(guard: Path) -> None:  # noq
 
 @pytest.mark.integration
 @pytest.mark.timeout(300)
-def test_shim_rejects_and_counts_bad_vehicle_messages(guard: Path) -> None:  # noqa: F811
+def test_shim_rejects_and_counts_bad_vehicle_messages(fleet_dir: Path, cpf: CpfCli) -> None:
     """A process holding vehicle 1's credentials publishes malformed transmissions on its own
     chi key (the only key the ACL lets it use): the shim rejects each one with its reason,
     counts it, records it on cpf/F/net/reject, and the fleet runs on."""
@@ -254,9 +250,9 @@ def test_shim_rejects_and_counts_bad_vehicle_messages(guard: Path) -> None:  # n
     from cpf.network.zenoh_config import client_config
     from cpf.rundir import read_secret
 
-    rd = guard / "run"
-    up = run_cpf(["up", str(ROOT / "scenarios" / "paper.toml"), "--speed", "10",
-                  "--run-dir", str(rd)], guard, 120)
+    rd = fleet_dir / "run"
+    up = cpf.run("up", str(ROOT / "scenarios" / "paper.toml"), "--speed", "10",
+                 "--run-dir", str(rd), timeout=120)
     assert up.returncode == 0, up.stderr
     info = RunInfo.load(rd)
     key = f"cpf/{info.fleet}/vehicle/1/chi"
@@ -279,7 +275,7 @@ def test_shim_rejects_and_counts_bad_vehicle_messages(guard: Path) -> None:  # n
         with zenoh.open(op) as session:
             # The rejections are counted by the shim's main loop; its status answer is the
             # acknowledgement we wait for (status queries within a deadline, no sleeping).
-            def status_now() -> dict:  # type: ignore[type-arg]
+            def status_now() -> dict[str, Any]:
                 replies = list(session.get(f"cpf/{info.fleet}/control/status", timeout=10.0))
                 return json.loads(next(r.ok for r in replies if r.ok).payload.to_bytes())
 
@@ -296,8 +292,8 @@ def test_shim_rejects_and_counts_bad_vehicle_messages(guard: Path) -> None:  # n
             assert float(status["t"]) > t_bad + 25.0
             assert status["rejected"] == want
     finally:
-        run_cpf(["down", "--run-dir", str(rd)], guard, 120)
-    assert leftovers(guard) == []
+        cpf.run("down", "--run-dir", str(rd), timeout=120)
+    assert leftovers(fleet_dir) == []
     rejects = [m.data for m in iter_messages(Path(info.out), [f"cpf/{info.fleet}/net/reject"])]
     assert sorted(r["reason"] for r in rejects) == sorted(want)
     assert all(r["key"] == key for r in rejects)
@@ -305,21 +301,21 @@ def test_shim_rejects_and_counts_bad_vehicle_messages(guard: Path) -> None:  # n
 
 @pytest.mark.integration
 @pytest.mark.timeout(300)
-def test_two_runs_at_once_do_not_see_each_other(guard: Path) -> None:  # noqa: F811
+def test_two_runs_at_once_do_not_see_each_other(fleet_dir: Path, cpf: CpfCli,
+                                                short_scenario: ShortScenario) -> None:
     """Two fleets of the same scenario started together: each has its own fleet name, port
     and credentials; both succeed, and each trace holds only its own run's keys, exactly
     the messages of one run."""
-    scenario = short_scenario(guard, 60.0)
+    scenario = short_scenario(60.0)
     runs = []
     for k in (1, 2):
-        rd = guard / f"run{k}"
-        runs.append((rd, guard / f"t{k}.mcap", Launched(
-            ["run", str(scenario), "--out", str(guard / f"t{k}.mcap"), "--run-dir", str(rd)],
-            guard)))
+        rd = fleet_dir / f"run{k}"
+        runs.append((rd, fleet_dir / f"t{k}.mcap", cpf.start(
+            "run", str(scenario), "--out", str(fleet_dir / f"t{k}.mcap"), "--run-dir", str(rd))))
     for _rd, _out, launched in runs:
         rc, _ = launched.wait(240)
         assert rc == 0, launched.err
-    assert leftovers(guard) == []
+    assert leftovers(fleet_dir) == []
     infos = [RunInfo.load(rd) for rd, _, _ in runs]
     assert infos[0].fleet != infos[1].fleet and infos[0].router_port != infos[1].router_port
     counts = []

@@ -10,19 +10,17 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import re
 import signal
 import stat
-import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import psutil
 import pytest
+from conftest import ROOT, SCENARIOS, CpfCli, ShortScenario, leftovers
 
 from cpf.deploy import cli
 from cpf.deploy.fleetctl import down, status
@@ -32,44 +30,9 @@ from cpf.deploy.supervision import run_processes
 from cpf.rundir import Mode, RunInfo, read_secret
 from cpf.trace import iter_messages, read_metadata
 
-ROOT = Path(__file__).resolve().parents[2]
-PAPER = ROOT / "scenarios" / "paper.toml"
-CPF = [sys.executable, "-m", "cpf.cli"]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+PAPER = SCENARIOS / "paper.toml"
 #: Wall seconds a whole fleet may take to start on a loaded 2-core CI machine.
 START_S = 90.0
-
-
-def short_scenario(tmp_path: Path, duration: float) -> Path:
-    """The paper's scenario with a shorter duration (s), written to ``tmp_path``."""
-    text, n = re.subn(r"(?m)^duration = 300\.0", f"duration = {duration}", PAPER.read_text())
-    assert n == 1
-    p = tmp_path / "short.toml"
-    p.write_text(text)
-    return p
-
-
-def leftovers(path: Path) -> list[psutil.Process]:
-    """Live processes whose command line mentions ``path`` (zombies count as gone)."""
-    needle = str(path.resolve())
-    out = []
-    for p in psutil.process_iter(["cmdline", "status"]):
-        if p.pid == os.getpid() or p.info["status"] == psutil.STATUS_ZOMBIE:
-            continue
-        if any(needle in part for part in (p.info["cmdline"] or ())):
-            out.append(p)
-    return out
-
-
-@pytest.fixture
-def guard(tmp_path: Path) -> Iterator[Path]:
-    """``tmp_path``; afterwards nothing started under it may still run (killed if so)."""
-    yield tmp_path
-    left = leftovers(tmp_path)
-    for p in left:
-        p.kill()
-    psutil.wait_procs(left, timeout=10)
-    assert not left, f"processes left behind: {[p.pid for p in left]}"
 
 
 # --------------------------------------------------------------------------- preparation
@@ -148,17 +111,17 @@ def test_socket_path_fits_a_unix_socket(tmp_path: Path) -> None:
     assert p == socket_path(deep) and p != socket_path(tmp_path / ("d" * 120) / "run2")
 
 
-def test_supervisord_lifecycle_status_and_down(guard: Path) -> None:
+def test_supervisord_lifecycle_status_and_down(fleet_dir: Path) -> None:
     """Real supervisord, no program started: status says not all RUNNING; down stops it."""
-    info = prepare_run(PAPER, None, None, 1.0, True, guard / "run")
+    info = prepare_run(PAPER, None, None, 1.0, True, fleet_dir / "run")
     launcher = Launcher(info, stop=threading.Event(), detach=True)
     launcher.start_supervisord()
     assert launcher.proc is not None
     pid = launcher.proc.pid
     assert psutil.pid_exists(pid)
     assert status(info.run_dir) == 1  # every program STOPPED
-    assert status(None, root=guard) == 1  # found as the most recent run that is up
-    assert down(None, root=guard) == 0
+    assert status(None, root=fleet_dir) == 1  # found as the most recent run that is up
+    assert down(None, root=fleet_dir) == 0
     assert launcher.proc.wait(timeout=30) == 0
     assert run_processes(info.run_dir) == []
     result = json.loads((info.path / "result.json").read_text())
@@ -234,71 +197,22 @@ def test_cpf_has_the_fleet_commands() -> None:
 # --------------------------------------------------------------------------- real fleets
 
 
-class Launched:
-    """``cpf run`` as a child in its own process group; stderr lines streamed to a queue."""
-
-    def __init__(self, args: list[str], cwd: Path) -> None:
-        self.stdout_path = cwd / "launcher.out"
-        self._out = open(self.stdout_path, "w")  # closed in wait()
-        self.proc = subprocess.Popen(
-            [*CPF, *args], cwd=cwd, env=ENV, stdout=self._out, stderr=subprocess.PIPE,
-            text=True, start_new_session=True,
-        )
-        self.lines: queue.Queue[str | None] = queue.Queue()
-        self.err: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.err.append(line)
-            self.lines.put(line)
-        self.lines.put(None)
-
-    def wait_line(self, pattern: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
-            except queue.Empty:
-                raise AssertionError(
-                    f"no line /{pattern}/ within {timeout} s: {self.err}") from None
-            if line is None:
-                raise AssertionError(f"launcher ended before /{pattern}/: {self.err}")
-            if re.search(pattern, line):
-                return line
-
-    def wait(self, timeout: float) -> tuple[int, str]:
-        try:
-            rc = self.proc.wait(timeout=timeout)
-        finally:
-            if self.proc.poll() is None:
-                os.killpg(self.proc.pid, signal.SIGTERM)
-                self.proc.wait(timeout=60)
-            self._out.close()
-        return rc, self.stdout_path.read_text()
-
-
-def run_cpf(args: list[str], cwd: Path, timeout: float) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*CPF, *args], cwd=cwd, env=ENV, capture_output=True, text=True,
-                          timeout=timeout)
-
-
 @pytest.mark.integration
 @pytest.mark.timeout(240)
-def test_cpf_run_lockstep_writes_the_simulators_trace(guard: Path) -> None:
+def test_cpf_run_lockstep_writes_the_simulators_trace(fleet_dir: Path, cpf: CpfCli,
+                                                      short_scenario: ShortScenario) -> None:
     from cpf.commands import Summary, simulate
     from cpf.fleet import build_fleet
     from cpf.scenario import load_scenario
 
-    scn = short_scenario(guard, 40.0)
-    out = guard / "fleet.mcap"
-    rd = guard / "run"
-    res = run_cpf(["run", str(scn), "--out", str(out), "--run-dir", str(rd)], guard, 180)
+    scn = short_scenario(40.0)
+    out = fleet_dir / "fleet.mcap"
+    rd = fleet_dir / "run"
+    res = cpf.run("run", str(scn), "--out", str(out), "--run-dir", str(rd), timeout=180)
     assert res.returncode == 0, res.stderr + res.stdout
     assert re.search(r"starting shim \.\.\. alive \(\d+\.\d s\)", res.stderr), res.stderr
     assert "ok" in res.stdout.splitlines()[-1]
-    assert leftovers(guard) == []
+    assert leftovers(fleet_dir) == []
 
     result = json.loads((rd / "result.json").read_text())
     assert result["ok"] is True and result["rc"] == 0
@@ -319,7 +233,7 @@ def test_cpf_run_lockstep_writes_the_simulators_trace(guard: Path) -> None:
     assert all(a["gaps"] == 0 and a["rejected"] == 0 for a in seq.values()), seq
 
     # Same payloads as `cpf simulate` on the same topics (lockstep: bit for bit).
-    ref = guard / "sim.mcap"
+    ref = fleet_dir / "sim.mcap"
     simulate(build_fleet(load_scenario(scn)), ref, progress=None, summary=Summary())
     got = [m for m in iter_messages(out) if m.topic != f"cpf/{fleet}/net/status"]
     topics = {m.topic for m in got}
@@ -339,30 +253,31 @@ def test_cpf_run_lockstep_writes_the_simulators_trace(guard: Path) -> None:
 
 @pytest.mark.integration
 @pytest.mark.timeout(240)
-def test_cpf_up_status_down_leaves_nothing(guard: Path) -> None:
-    scn = short_scenario(guard, 300.0)
-    up = run_cpf(["up", str(scn), "--speed", "1"], guard, 180)
+def test_cpf_up_status_down_leaves_nothing(fleet_dir: Path, cpf: CpfCli,
+                                           short_scenario: ShortScenario) -> None:
+    scn = short_scenario(300.0)
+    up = cpf.run("up", str(scn), "--speed", "1", timeout=180)
     assert up.returncode == 0, up.stderr + up.stdout
     rd = Path(re.search(r"(?m)^run dir: (.+)$", up.stdout).group(1))  # type: ignore[union-attr]
-    assert rd.parent == guard / "runs"
+    assert rd.parent == fleet_dir / "runs"
     info = RunInfo.load(rd)
     # the fleet outlives `cpf up`; supervisord's pid is in the run directory
     pid = int((rd / "supervisord.pid").read_text())
     assert psutil.pid_exists(pid)
     assert len(run_processes(rd)) == 6  # supervisord + shim + logger + 3 vehicles
 
-    st = run_cpf(["status"], guard, 60)
+    st = cpf.run("status", timeout=60)
     assert st.returncode == 0, st.stderr + st.stdout
     rows = [ln.split() for ln in st.stdout.splitlines()[2:]]
     assert sorted(r[0] for r in rows) == ["logger", "shim", "vehicle-1", "vehicle-2",
                                           "vehicle-3"]
     assert all(r[1] == "RUNNING" and int(r[2]) > 0 for r in rows)
 
-    dn = run_cpf(["down"], guard, 120)
+    dn = cpf.run("down", timeout=120)
     assert dn.returncode == 0, dn.stderr + dn.stdout
-    assert leftovers(guard) == []
+    assert leftovers(fleet_dir) == []
     assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
-    assert run_cpf(["status", "--run-dir", str(rd)], guard, 60).returncode == 1
+    assert cpf.run("status", "--run-dir", str(rd), timeout=60).returncode == 1
     # SIGTERM made the logger finish the trace
     lg = read_metadata(info.out)["cpf.logger"]
     assert lg["end"] == "signal"
@@ -371,11 +286,12 @@ def test_cpf_up_status_down_leaves_nothing(guard: Path) -> None:
 
 @pytest.mark.integration
 @pytest.mark.timeout(240)
-def test_killed_vehicle_fails_the_run_and_leaves_nothing(guard: Path) -> None:
-    scn = short_scenario(guard, 300.0)
-    rd = guard / "run"
-    run = Launched(["run", str(scn), "--out", str(guard / "t.mcap"), "--mode", "realtime",
-                    "--run-dir", str(rd)], guard)
+def test_killed_vehicle_fails_the_run_and_leaves_nothing(fleet_dir: Path, cpf: CpfCli,
+                                                         short_scenario: ShortScenario) -> None:
+    scn = short_scenario(300.0)
+    rd = fleet_dir / "run"
+    run = cpf.start("run", str(scn), "--out", str(fleet_dir / "t.mcap"), "--mode", "realtime",
+                    "--run-dir", str(rd))
     run.wait_line(r"all 5 processes alive", START_S)
     procs = {p["program"]: p["pid"] for p in json.loads((rd / "processes.json").read_text())}
     os.kill(procs["vehicle-2"], signal.SIGKILL)
@@ -386,18 +302,19 @@ def test_killed_vehicle_fails_the_run_and_leaves_nothing(guard: Path) -> None:
     v2 = next(p for p in result["programs"] if p["program"] == "vehicle-2")
     assert (v2["failed"], v2["exitstatus"]) == (True, -1) and "SIGKILL" in v2["message"]
     assert result["ok"] is False and v2["log"] in result["failed_logs"]
-    assert leftovers(guard) == []
+    assert leftovers(fleet_dir) == []
     # the logger was stopped with SIGTERM and still finished the trace
-    assert read_metadata(guard / "t.mcap")["cpf.logger"]["end"] == "signal"
+    assert read_metadata(fleet_dir / "t.mcap")["cpf.logger"]["end"] == "signal"
 
 
 @pytest.mark.integration
 @pytest.mark.timeout(240)
-def test_ctrl_c_stops_the_fleet_and_leaves_nothing(guard: Path) -> None:
-    scn = short_scenario(guard, 300.0)
-    rd = guard / "run"
-    run = Launched(["run", str(scn), "--out", str(guard / "t.mcap"), "--mode", "realtime",
-                    "--run-dir", str(rd)], guard)
+def test_ctrl_c_stops_the_fleet_and_leaves_nothing(fleet_dir: Path, cpf: CpfCli,
+                                                   short_scenario: ShortScenario) -> None:
+    scn = short_scenario(300.0)
+    rd = fleet_dir / "run"
+    run = cpf.start("run", str(scn), "--out", str(fleet_dir / "t.mcap"), "--mode", "realtime",
+                    "--run-dir", str(rd))
     run.wait_line(r"all 5 processes alive", START_S)
     t0 = time.monotonic()
     os.killpg(run.proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
@@ -408,18 +325,18 @@ def test_ctrl_c_stops_the_fleet_and_leaves_nothing(guard: Path) -> None:
     assert result["interrupted"] is True
     assert {p["state"] for p in result["programs"]} == {"STOPPED"}
     assert not any(p["failed"] for p in result["programs"])
-    assert leftovers(guard) == []
-    assert read_metadata(guard / "t.mcap")["cpf.logger"]["end"] == "signal"
+    assert leftovers(fleet_dir) == []
+    assert read_metadata(fleet_dir / "t.mcap")["cpf.logger"]["end"] == "signal"
 
 
 @pytest.mark.integration
 @pytest.mark.timeout(240)
-def test_sigterm_stops_a_lockstep_run_within_seconds(guard: Path) -> None:
+def test_sigterm_stops_a_lockstep_run_within_seconds(fleet_dir: Path, cpf: CpfCli) -> None:
     """SIGTERM to `cpf run` alone (what a service manager or `kill` sends) stops the run like
     Ctrl-C: the whole fleet is down within a few seconds, nothing of the run is left."""
-    rd = guard / "run"
-    run = Launched(["run", str(PAPER), "--out", str(guard / "t.mcap"), "--mode", "lockstep",
-                    "--run-dir", str(rd)], guard)
+    rd = fleet_dir / "run"
+    run = cpf.start("run", str(PAPER), "--out", str(fleet_dir / "t.mcap"), "--mode", "lockstep",
+                    "--run-dir", str(rd))
     run.wait_line(r"running \(lockstep\)", START_S)
     assert (rd / "processes.json").is_file()  # written once every program was RUNNING
     fleet = [p for p in run_processes(rd) if p.pid != run.proc.pid]
@@ -441,12 +358,13 @@ def test_sigterm_stops_a_lockstep_run_within_seconds(guard: Path) -> None:
 
 @pytest.mark.integration
 @pytest.mark.timeout(240)
-def test_killed_launcher_takes_the_fleet_down(guard: Path) -> None:
+def test_killed_launcher_takes_the_fleet_down(fleet_dir: Path, cpf: CpfCli,
+                                              short_scenario: ShortScenario) -> None:
     """SIGKILL to `cpf run` itself: supervisord gets SIGTERM (PR_SET_PDEATHSIG) and stops all."""
-    scn = short_scenario(guard, 300.0)
-    rd = guard / "run"
-    run = Launched(["run", str(scn), "--out", str(guard / "t.mcap"), "--mode", "realtime",
-                    "--run-dir", str(rd)], guard)
+    scn = short_scenario(300.0)
+    rd = fleet_dir / "run"
+    run = cpf.start("run", str(scn), "--out", str(fleet_dir / "t.mcap"), "--mode", "realtime",
+                    "--run-dir", str(rd))
     run.wait_line(r"all 5 processes alive", START_S)
     procs = [p for p in run_processes(rd) if p.pid != run.proc.pid]
     assert len(procs) == 6  # supervisord + shim + logger + 3 vehicles
@@ -454,4 +372,4 @@ def test_killed_launcher_takes_the_fleet_down(guard: Path) -> None:
     run.wait(30)
     _, alive = psutil.wait_procs(procs, timeout=90)
     assert alive == []
-    assert read_metadata(guard / "t.mcap")["cpf.logger"]["end"] == "signal"
+    assert read_metadata(fleet_dir / "t.mcap")["cpf.logger"]["end"] == "signal"

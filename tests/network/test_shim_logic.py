@@ -3,24 +3,31 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from cpf.fleet import build_fleet
+from cpf.agent import Transmission
+from cpf.fleet import Fleet, build_fleet
+from cpf.links import LinkContext, LinkDecision
+from cpf.messages import RejectRecord
 from cpf.network.control import remaining_graph_report, topology_request
+from cpf.network.ingress import Ingress
 from cpf.scenario import load_scenario
-from cpf.sim import TopologyRejected
+from cpf.sim import NetworkCore, TopologyRejected
 
 ROOT = Path(__file__).resolve().parents[2]
+#: The paper's fleet and a network core of it.
+Paper = tuple[Fleet, NetworkCore]
 
 
 @pytest.fixture(scope="module")
-def paper():  # type: ignore[no-untyped-def]
+def paper() -> Paper:
     fleet = build_fleet(load_scenario(ROOT / "scenarios" / "paper.toml"))
     return fleet, fleet.make_core()
 
 
-def test_accepted_request_holds_from_an_update_instant(paper) -> None:  # type: ignore[no-untyped-def]
+def test_accepted_request_holds_from_an_update_instant(paper: Paper) -> None:
     fleet, core = paper
     ann = topology_request(fleet, core, {"family": "biring"}, now=42.0)
     # the first update instant after now + h/2 = 47 s
@@ -43,19 +50,19 @@ def test_accepted_request_holds_from_an_update_instant(paper) -> None:  # type: 
         ({}, "edges"),
     ],
 )
-def test_rejected_requests_say_why(paper, req: dict, needle: str) -> None:  # type: ignore[no-untyped-def,type-arg]
+def test_rejected_requests_say_why(paper: Paper, req: dict[str, Any], needle: str) -> None:
     fleet, core = paper
     with pytest.raises(TopologyRejected, match=needle):
         topology_request(fleet, core, req, now=0.0)
 
 
-def test_request_too_late_for_the_run_is_rejected(paper) -> None:  # type: ignore[no-untyped-def]
+def test_request_too_late_for_the_run_is_rejected(paper: Paper) -> None:
     fleet, core = paper
     with pytest.raises(TopologyRejected, match="ends"):
         topology_request(fleet, core, {"family": "biring"}, now=296.0)
 
 
-def test_remaining_graph_report(paper) -> None:  # type: ignore[no-untyped-def]
+def test_remaining_graph_report(paper: Paper) -> None:
     _fleet, core = paper
     # directed ring 2->1, 3->2, 1->3 without vehicle 2: edge 1->3 only, root 1
     ok, detail = remaining_graph_report(core, {2}, 0.0)
@@ -68,8 +75,8 @@ def test_remaining_graph_report(paper) -> None:  # type: ignore[no-untyped-def]
 
 
 # --------------------------------------------------------------------------- realtime timers
-def test_due_releases_deliveries_at_their_instant_in_routing_order(paper) -> None:  # type: ignore[no-untyped-def]
-    from cpf.agent import Delivery, TopologySwitch, Transmission
+def test_due_releases_deliveries_at_their_instant_in_routing_order(paper: Paper) -> None:
+    from cpf.agent import Delivery, TopologySwitch
 
     fleet, _ = paper
     core = fleet.make_core()
@@ -88,13 +95,13 @@ def test_due_releases_deliveries_at_their_instant_in_routing_order(paper) -> Non
 
 
 def test_due_waits_for_delayed_deliveries() -> None:
-    from cpf.agent import Delivery, Transmission
-    from cpf.links import LinkDecision
+    from cpf.agent import Delivery
     from cpf.messages import TopologyAnnouncement
     from cpf.sim import NetworkCore
 
     class Delay:
-        def decide(self, src, dst, tx, ctx=None):  # type: ignore[no-untyped-def]
+        def decide(self, src: int, dst: int, tx: Transmission,
+                   ctx: LinkContext | None = None) -> tuple[LinkDecision, ...]:
             return (LinkDecision(delivered=True, delay=2.5 if dst == 1 else 0.5, chi=None),)
 
     ann = TopologyAnnouncement(version=1, t_effective=0.0, ids=(1, 2, 3),
@@ -113,25 +120,24 @@ def test_due_waits_for_delayed_deliveries() -> None:
 
 
 # --------------------------------------------------------------------------- ingress
-def _ingress(paper):  # type: ignore[no-untyped-def]
+def _ingress(paper: Paper) -> tuple[Ingress, list[RejectRecord], list[float]]:
     from cpf.messages import Keys
-    from cpf.network.ingress import Bounds, Ingress, RejectLog
+    from cpf.network.ingress import Bounds, RejectLog
 
     fleet, _ = paper
-    records: list = []  # type: ignore[type-arg]
+    records: list[RejectRecord] = []
     clock = [0.0]
     log = RejectLog(records.append, clock=lambda: clock[0])
     return Ingress(Keys("paper"), Bounds.of(fleet.configs), log), records, clock
 
 
 def _chi(vid: int, seq: int, t: float, chi: float) -> bytes:
-    from cpf.agent import Transmission
     from cpf.messages import ChiMessage, encode_chi
 
     return encode_chi(ChiMessage(Transmission(src=vid, seq=seq, t=t, chi=chi)))
 
 
-def test_ingress_refuses_hostile_chi_without_changing_state(paper) -> None:  # type: ignore[no-untyped-def]
+def test_ingress_refuses_hostile_chi_without_changing_state(paper: Paper) -> None:
     ing, records, _clock = _ingress(paper)
     key = "cpf/paper/vehicle/1/chi"
     assert ing.accept(key, _chi(1, 0, 0.0, -5.0), now=0.0) is not None
@@ -161,7 +167,7 @@ def test_ingress_refuses_hostile_chi_without_changing_state(paper) -> None:  # t
     assert ing.rejects.by_reason["sequence"] == 1 and ing.last[key] == 1
 
 
-def test_reject_log_summarises_floods(paper) -> None:  # type: ignore[no-untyped-def]
+def test_reject_log_summarises_floods(paper: Paper) -> None:
     ing, records, clock = _ingress(paper)
     key = "cpf/paper/vehicle/2/chi"
     for n in range(20_000):

@@ -55,6 +55,8 @@ def key_status(_f: str) -> str:
 
 def key_logger_reject(_f: str) -> str:
     return K.logger_reject
+
+
 WALL = 1_700_000_000_000_000_000  # ns, an arbitrary wall receive time
 
 
@@ -182,7 +184,8 @@ def test_valid_messages_of_every_kind_pass(tmp_path: Path) -> None:
             ),
             None,
         ),
-        (f"cpf/{F}/vehicle/2/inbox", dumps({"v": 1, "kind": "start", "wall0": 1.5, "t0": 0.0, "speed": 1.0}), None),
+        (f"cpf/{F}/vehicle/2/inbox",
+         dumps({"v": 1, "kind": "start", "wall0": 1.5, "t0": 0.0, "speed": 1.0}), None),
         (key_status(F), status_ended(20.0, {key_state(F, 1): 0}), None),
     ]
     for key, payload, seq in cases:
@@ -463,7 +466,7 @@ def test_mutated_messages_never_crash_the_sink(tmp_path: Path) -> None:
         (f"cpf/{F}/vehicle/1/inbox", inbox),
         (key_status(F), json.loads(status_ended(1.0, {key_state(F, 1): 0}))),
     ]
-    odd = [None, True, -1, 2**70, 1e308, "x", [], {}, [None], {"a": []}, [[1, "2"]]]
+    odd: list[object] = [None, True, -1, 2**70, 1e308, "x", [], {}, [None], {"a": []}, [[1, "2"]]]
     rng = np.random.default_rng(7)
     sink = new_sink(tmp_path / "t.mcap")
     n = 0

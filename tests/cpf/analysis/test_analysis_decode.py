@@ -28,7 +28,8 @@ def _states(rng: np.random.Generator, n: int, virtual_every: int = 0) -> list[by
     out = []
     for k in range(n):
         virtual = virtual_every and k % virtual_every == 0
-        v3 = tuple(float(x) for x in rng.normal(size=3) * 10.0 ** rng.integers(-8, 4))
+        x = rng.normal(size=3) * 10.0 ** rng.integers(-8, 4)
+        v3 = (float(x[0]), float(x[1]), float(x[2]))
         tm = Telemetry(
             vehicle_id=1 + k % 3,
             seq=k + 1,
@@ -74,7 +75,8 @@ def _assert_same(dec_cols: dict[str, np.ndarray], want: dict[str, list[object]])
         got = dec_cols[name].tolist()
         assert len(got) == len(vals)
         for a, b in zip(got, vals, strict=True):
-            assert a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)), name
+            assert a == b or (isinstance(a, float) and isinstance(b, float)
+                              and math.isnan(a) and math.isnan(b)), name
 
 
 def test_block_tier_on_canonical_states() -> None:

@@ -15,7 +15,7 @@ def test_chi_map_equals_the_expm_of_the_augmented_system() -> None:
     rng = np.random.default_rng(11)
     for _ in range(5):
         g = Digraph.family(Family.RANDOM, range(1, 8), rng=rng, p=0.3)
-        kc = rng.uniform(0.01, 0.3, size=7)
+        kc = rng.uniform(0.01, 0.3, size=7).tolist()
         M, _c = chi_update_map(g, kc, 3.0, 1.0)
         # both are exact maps of the same linear system; only rounding differs
         assert_allclose(mx.chi_map(g, kc, 3.0), M, atol=1e-13)
@@ -52,6 +52,7 @@ def test_three_vehicle_ring_contracts_by_rho_every_period() -> None:
     X, k, rho = _ring_run(3, 20)
     assert_allclose(rho, 0.5, atol=1e-12)  # closed form above
     con = mx.contraction(k * 10.0, k, X, rho, 1.0)
+    assert con.rho_measured is not None and con.rho_lsq is not None
     assert_allclose(con.rho_measured, 0.5, rtol=1e-10)  # double rounding only
     assert_allclose(con.rho_lsq, 0.5, rtol=1e-10)
     assert_allclose(con.ratio, 0.5, rtol=1e-8)  # relative noise grows as ||e|| shrinks
@@ -112,6 +113,7 @@ def test_contraction_skips_periods_below_the_noise_floor_and_gaps() -> None:
     con = mx.contraction(k * 1.0, k, X, 0.25, 1.0)
     assert np.isnan(con.ratio[-1])
     assert_allclose(con.ratio[:-1], 0.25, rtol=1e-12)  # the gap is taken per period
+    assert con.rho_measured is not None
     assert_allclose(con.rho_measured, 0.25, rtol=1e-12)
 
 
@@ -147,6 +149,7 @@ def test_jitter_recovers_noise_orthogonal_to_the_line() -> None:
     j = mx.transmission_jitter(
         np.rint(sim * 1e9).astype(np.int64), np.rint(wall * 1e9).astype(np.int64)
     )
+    assert j.speed is not None and j.std is not None and j.max_abs is not None
     assert_allclose(j.speed, speed, rtol=1e-6)  # ns rounding of the inputs
     assert_allclose(j.std, np.std(noise), rtol=1e-4)
     assert_allclose(j.max_abs, np.max(np.abs(noise)), rtol=1e-3)
@@ -172,7 +175,9 @@ def test_formation_error_ignores_a_common_shift() -> None:
 def test_quantiles_match_numpy() -> None:
     x = np.random.default_rng(8).normal(size=37)
     for q in (0.0, 0.1, 0.5, 0.99, 1.0):
-        assert_allclose(mx.quantile(x, q), np.quantile(x, q), rtol=1e-15)
+        got = mx.quantile(x, q)
+        assert got is not None
+        assert_allclose(got, np.quantile(x, q), rtol=1e-15)
     assert mx.quantile(np.array([np.nan]), 0.5) is None
 
 

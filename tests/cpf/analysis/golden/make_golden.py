@@ -38,10 +38,12 @@ from mcap.reader import make_reader
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[3]))
 
+from cpf.agent import Transmission  # noqa: E402
 from cpf.analysis.run import load_run  # noqa: E402
 from cpf.analysis.summary import analyze  # noqa: E402
 from cpf.commands import record_to_wire, run_metadata  # noqa: E402
 from cpf.fleet import build_fleet  # noqa: E402
+from cpf.links import LinkContext, LinkDecision  # noqa: E402
 from cpf.messages import Keys  # noqa: E402
 from cpf.scenario import load_scenario  # noqa: E402
 from cpf.trace import METADATA_RUN, TraceWriter, seconds_to_ns  # noqa: E402
@@ -77,9 +79,8 @@ def lossy_decision(src: int, dst: int, seq: int, t: float) -> tuple[bool, float,
 class LossyLink:
     """:func:`lossy_decision` as a ``cpf.sim.LinkModel``."""
 
-    def decide(self, src: int, dst: int, tx: Any, ctx: Any) -> Any:
-        from cpf.sim import LinkDecision
-
+    def decide(self, src: int, dst: int, tx: Transmission,
+               ctx: LinkContext | None = None) -> tuple[LinkDecision, ...]:
         ok, delay, reason = lossy_decision(src, dst, tx.seq, tx.t)
         return (LinkDecision(delivered=ok, delay=delay, reason=reason),)
 
