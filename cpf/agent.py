@@ -41,6 +41,8 @@ from cpf.vehicle import VesselModel, plant_derivative
 #: Two instants closer than this are the same instant (s).  Event times are computed
 #: as t0 + k*h etc. and may differ from grid points t0 + m*dt by rounding only.
 TIME_TOL = 1e-9
+#: A delivery applied later than t_deliver + LATE_FRACTION * h counts as late.
+LATE_FRACTION = 0.1
 
 
 def update_index(t0: float, h: float, t: float) -> float:
@@ -241,8 +243,8 @@ class Telemetry:
     Units: t s; eta (m, m, rad); nu (m/s, m/s, rad/s); tau (N, N, N m); gamma m;
     xi, chi, phi m of xi; phi_dot m/s; pf_error m; zeta, v_d m/s; z1 (m, m, rad)
     body frame; z2 (m/s, m/s, rad/s); V Lyapunov function of Sec. V.  ``late``: the
-    deliveries applied so far after their delivery instant (a realtime vehicle that
-    was slow or frozen; always 0 in lockstep).
+    deliveries applied so far more than 0.1 h after their delivery instant (a realtime
+    vehicle that was slow or frozen; always 0 in lockstep).
     """
 
     vehicle_id: int
@@ -329,7 +331,9 @@ class AgentCore:
         self.non_neighbour_deliveries = 0
         #: deliveries ignored as duplicates or overtaken by newer ones
         self.stale_deliveries = 0
-        #: deliveries applied after their delivery instant (``at`` later than t_deliver)
+        #: deliveries applied more than LATE_FRACTION h after their delivery instant (a
+        #: realtime vehicle that was frozen or could not keep up; network latency of a
+        #: few ms is not late)
         self.late_deliveries = 0
         self._last_seq: dict[int, int] = {}
         self._pos_at_send: tuple[float, float] | None = None
@@ -411,7 +415,7 @@ class AgentCore:
             raise CausalityError(
                 f"agent {self.vehicle_id}: event at t={te} is before the agent's time {self._t}"
             )
-        if isinstance(event, Delivery) and te > event.t_deliver + TIME_TOL:
+        if isinstance(event, Delivery) and te > event.t_deliver + LATE_FRACTION * self.config.h:
             self.late_deliveries += 1
         self._push(event, te)
 

@@ -1,0 +1,158 @@
+"""Fault paths on a real fleet: each fault is detected, recorded in the trace and in the
+exit status, and survived where it can be.  Processes are frozen with SIGSTOP and killed
+with SIGKILL; every wait is on a progress line, a status answer or a process exit."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import psutil
+import pytest
+from conftest import ROOT, CpfCli, leftovers
+
+from cpf.rundir import RunInfo
+from cpf.trace import iter_messages, read_metadata
+
+
+def _pid(rd: Path, role: str, ident: int = 0) -> int:
+    procs = json.loads((rd / "processes.json").read_text())
+    return next(p["pid"] for p in procs if p["role"] == role and p["id"] == ident)
+
+
+def _results(rd: Path) -> dict[str, dict[str, Any]]:
+    return {p["program"]: p for p in json.loads((rd / "result.json").read_text())["programs"]}
+
+
+def _statuses(out: Path, fleet: str) -> list[dict[str, Any]]:
+    return [m.data for m in iter_messages(out, [f"cpf/{fleet}/net/status"])]
+
+
+def _frozen_for(pid: int, seconds: float) -> None:
+    """SIGSTOP ``pid`` for ``seconds`` of wall time, then SIGCONT (the freeze itself is
+    the fault under test: its length is the point, not a synchronisation)."""
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        psutil.Process(pid).wait(timeout=seconds)  # returns early only if it died
+    except psutil.TimeoutExpired:
+        pass
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_frozen_vehicle_in_realtime_is_detected_recorded_and_fails_the_run(
+        cpf: CpfCli) -> None:
+    """SIGSTOP vehicle 2 for 6 s of a realtime run at speed 10 (bound: max(2 h / speed,
+    2 s) = 2 s): the shim reports it frozen and resumed with the interval, vehicle 2's
+    telemetry counts the deliveries it applied late, and the run is not "ok"."""
+    rd, out = cpf.cwd / "run", cpf.cwd / "rt.mcap"
+    run = cpf.start("run", str(ROOT / "scenarios" / "paper.toml"), "--out", str(out),
+                    "--run-dir", str(rd), "--mode", "realtime", "--speed", "10")
+    run.wait_line(r"running \(realtime\)", 120)
+    _frozen_for(_pid(rd, "vehicle", 2), 6.0)
+    rc, stdout = run.wait(200)
+    assert rc == 1, stdout
+    progs = _results(rd)
+    assert progs["shim"]["exitstatus"] == 5, stdout  # completed with faults
+    assert all(progs[f"vehicle-{i}"]["exitstatus"] == 0 for i in (1, 2, 3)), stdout
+    info = RunInfo.load(rd)
+    sts = _statuses(out, info.fleet)
+    frozen = [s for s in sts if s["state"] == "vehicle-frozen"]
+    resumed = [s for s in sts if s["state"] == "vehicle-resumed"]
+    assert [s["vehicle"] for s in frozen] == [2] and [s["vehicle"] for s in resumed] == [2]
+    # the interval: frozen for about 6 s wall = 60 s simulated, detected within 2 s wall
+    outage = resumed[0]["t"] - resumed[0]["since"]
+    assert 30.0 <= outage <= 70.0, resumed[0]
+    assert any("vehicle 2 frozen" in f for f in sts[-1]["faults"]), sts[-1]
+    # vehicle 2 applied the deliveries that came while it was frozen late, and says so
+    states = [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/vehicle/2/state"])]
+    assert states[-1]["late"] >= 1
+    # vehicle 1 receives vehicle 2's catch-up burst (old send times): late too; vehicle 3
+    # hears only from vehicle 1, which never stopped
+    topic3 = f"cpf/{info.fleet}/vehicle/3/state"
+    assert max(m.data["late"] for m in iter_messages(out, [topic3])) == 0
+    meta = read_metadata(out)["cpf.logger"]
+    assert meta["end"] == "ended" and json.loads(meta["missing_at_end"]) == {}
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_frozen_vehicle_in_lockstep_delays_but_does_not_change_the_trace(
+        cpf: CpfCli) -> None:
+    """Lockstep waits for a frozen vehicle (SIGSTOP 4 s): the fault is reported, and the
+    trace still equals the simulator's."""
+    scn = ROOT / "scenarios" / "leader6.toml"
+    rd, out = cpf.cwd / "run", cpf.cwd / "ls.mcap"
+    run = cpf.start("run", str(scn), "--out", str(out), "--run-dir", str(rd))
+    run.wait_line(r"running \(lockstep\)", 120)
+    _frozen_for(_pid(rd, "vehicle", 3), 4.0)
+    rc, stdout = run.wait(200)
+    progs = _results(rd)
+    if progs["shim"]["exitstatus"] == 0:
+        pytest.skip("the run ended before the freeze took hold (too fast a machine)")
+    assert rc == 1 and progs["shim"]["exitstatus"] == 5, stdout
+    info = RunInfo.load(rd)
+    sts = _statuses(out, info.fleet)
+    assert [s["vehicle"] for s in sts if s["state"] == "vehicle-frozen"] == [3]
+    ref = cpf.cwd / "ref.mcap"
+    sim = cpf.run("simulate", str(scn), "--out", str(ref), "-q", timeout=120)
+    assert sim.returncode == 0, sim.stderr
+    topic = f"cpf/{info.fleet}/vehicle/3/state"
+    mine = [m.data for m in iter_messages(out, [topic])]
+    theirs = [m.data for m in iter_messages(ref, [topic.replace(info.fleet, "leader6")])]
+    assert [d["chi"] for d in mine] == [d["chi"] for d in theirs]
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_killed_logger_fails_the_run_loudly_and_recover_restores_the_trace(
+        cpf: CpfCli) -> None:
+    """kill -9 of the logger mid-run: the shim says the trace is incomplete and fails,
+    the vehicles stop (the shim left), nothing hangs, and ``cpf recover`` restores the
+    flushed part of the trace."""
+    rd, out = cpf.cwd / "run", cpf.cwd / "k.mcap"
+    run = cpf.start("run", str(ROOT / "scenarios" / "paper.toml"), "--out", str(out),
+                    "--run-dir", str(rd), "--mode", "realtime", "--speed", "10")
+    run.wait_line(r"t = \d+(\.\d+)? s \(\d+ %\)", 120)  # a progress line: data is flowing
+    os.kill(_pid(rd, "logger"), signal.SIGKILL)
+    rc, stdout = run.wait(120)
+    assert rc == 1, stdout
+    progs = _results(rd)
+    assert progs["shim"]["exitstatus"] == 1, stdout
+    log = (rd / "logs" / "shim.log").read_text()
+    assert "the logger left before the end of the run" in log
+    fixed = cpf.cwd / "fixed.mcap"
+    rec = cpf.run("recover", str(out), str(fixed), timeout=120)
+    assert rec.returncode in (0, 1), rec.stderr
+    assert any(True for _ in iter_messages(fixed))
+    assert leftovers(cpf.cwd) == []
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_killed_shim_under_cpf_up_stops_the_vehicles_within_2_s(cpf: CpfCli) -> None:
+    """No headless fleet: kill -9 of the shim under ``cpf up``; every vehicle notices
+    (the shim's liveliness token is gone) and exits with status 3 within 2 s."""
+    rd = cpf.cwd / "run"
+    up = cpf.run("up", str(ROOT / "scenarios" / "paper.toml"), "--speed", "2",
+                 "--run-dir", str(rd), timeout=120)
+    assert up.returncode == 0, up.stderr
+    try:
+        vehicles = [psutil.Process(_pid(rd, "vehicle", i)) for i in (1, 2, 3)]
+        t0 = time.monotonic()
+        os.kill(_pid(rd, "shim"), signal.SIGKILL)
+        _gone, alive = psutil.wait_procs(vehicles, timeout=10)
+        took = time.monotonic() - t0
+        assert not alive, f"vehicles still running {took:.1f} s after the shim died"
+        assert took <= 3.0, f"vehicles took {took:.1f} s to stop"  # 2 s + process exit
+    finally:
+        dn = cpf.run("down", "--run-dir", str(rd), timeout=120)
+    assert dn.returncode == 1  # programs had failed: `cpf down` says so
+    logs = [(rd / "logs" / f"vehicle-{i}.log").read_text() for i in (1, 2, 3)]
+    assert all("the shim left" in text for text in logs)
