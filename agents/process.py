@@ -27,6 +27,8 @@ never fatal.
 from __future__ import annotations
 
 import argparse
+import os
+import pickle
 import queue
 import signal
 import sys
@@ -102,6 +104,69 @@ def load_core(run: RunInfo, vehicle: int) -> AgentCore:
     if vehicle not in fleet.configs:
         raise CpfError(f"vehicle {vehicle} is not in scenario {run.scenario_path}")
     return AgentCore(fleet.configs[vehicle])
+
+
+@dataclass
+class Resume:
+    """What a restarted vehicle resumes from: its core after the last acknowledged
+    grant ``n`` and that grant's acknowledgement (re-sent if the shim asks again)."""
+
+    n: int
+    core: AgentCore
+    ack: bytes
+
+
+class Checkpoint:
+    """The vehicle's checkpoint: written atomically (a temporary file, then rename)
+    after each grant it applied and before it acknowledges it, in its own private
+    directory of the run, and read back only by the same vehicle after a restart.
+
+    A kill between the outputs and the checkpoint makes the restarted vehicle apply
+    the grant again from the previous checkpoint and publish the same outputs again
+    (bit-identical: the integration is deterministic); receivers drop such exact
+    duplicates.  A kill between the checkpoint and the ack makes the shim ask again
+    and the vehicle answer the stored ack.  (Crash consistency, not power loss: no
+    fsync.)
+    """
+
+    VERSION = 1
+
+    def __init__(self, directory: Path, vid: int) -> None:
+        self.path = directory / "checkpoint.pkl"
+        self.vid = vid
+
+    def save(self, n: int, core: AgentCore, ack: bytes) -> None:
+        data = pickle.dumps({"v": self.VERSION, "vid": self.vid, "n": n, "core": core,
+                             "ack": ack}, protocol=pickle.HIGHEST_PROTOCOL)
+        tmp = self.path.with_suffix(".tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, self.path)
+
+    def load(self) -> Resume | None:
+        """The last checkpoint, or None when there is none (a first start)."""
+        try:
+            raw = self.path.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise CpfError(f"{self.path}: cannot read the checkpoint: {exc.strerror}") from None
+        try:
+            obj = pickle.loads(raw)  # written by this vehicle, in its private directory
+        except (pickle.UnpicklingError, EOFError, AttributeError, ValueError) as exc:
+            raise CpfError(f"{self.path}: damaged checkpoint: {exc}") from None
+        if (not isinstance(obj, dict) or obj.get("v") != self.VERSION
+                or obj.get("vid") != self.vid or not isinstance(obj.get("core"), AgentCore)):
+            raise CpfError(f"{self.path}: not a checkpoint of vehicle {self.vid}")
+        return Resume(n=int(obj["n"]), core=obj["core"], ack=bytes(obj["ack"]))
+
+
+def state_dir(run: RunInfo, vid: int) -> Path:
+    """The vehicle's private directory of the run (created if missing)."""
+    d = run.path / "state" / f"vehicle-{vid}"
+    d.mkdir(parents=True, exist_ok=True, mode=0o700)
+    return d
 
 
 class Outputs:
@@ -203,7 +268,10 @@ def await_end(inbox: Inbox, stop: threading.Event, counters: Counters) -> int:
 
 
 def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Event,
-                 counters: Counters) -> int:
+                 counters: Counters, ckpt: Checkpoint, resume: Resume | None = None) -> int:
+    """Answer grants until the final one.  With ``resume`` (a restart), the core and the
+    last grant come from the checkpoint: that grant asked again is answered with its
+    stored acknowledgement, the next one is applied as usual."""
     vid = core.vehicle_id
     keys = Keys(run.fleet)
     outputs = Outputs(session, keys, vid, counters, wall_stamp=False)
@@ -212,8 +280,8 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
     sub = session.declare_subscriber(keys.inbox(vid), on_inbox_sample(inbox))
     shim = watch_shim(session, keys, inbox)
     token = session.liveliness().declare_token(keys.alive(Role.VEHICLE, vid))
+    last_n, last_ack = (-1, b"") if resume is None else (resume.n, resume.ack)
     try:
-        last_n = -1
         while True:
             query = inbox.take(stop, POLL_S)
             if query is None:
@@ -224,6 +292,12 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
             try:
                 payload = query.payload
                 grant = decode_grant(payload.to_bytes() if payload is not None else b"")
+                if grant.n == last_n and last_ack:
+                    # asked again (we were restarted after acknowledging it): same answer
+                    query.reply(query.key_expr, last_ack)
+                    if grant.final:
+                        return await_end(inbox, stop, counters)
+                    continue
                 if grant.n <= last_n:
                     raise MessageError(Reason.SEQUENCE.value,
                                        f"grant {grant.n} not above previous {last_n}")
@@ -232,11 +306,12 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 counters.reject(getattr(exc, "reason", "invalid"), str(exc))
                 query.reply_err(dumps({"v": 1, "error": str(exc)[:400]}))
                 continue
-            last_n = grant.n
             counters.grants += 1
             counters.deliveries += len(grant.deliveries)
             txs = outputs.publish(outs)
-            query.reply(query.key_expr, encode_ack(ack_of(core, grant.n, txs)))
+            last_n, last_ack = grant.n, encode_ack(ack_of(core, grant.n, txs))
+            ckpt.save(last_n, core, last_ack)
+            query.reply(query.key_expr, last_ack)
             del query
             if grant.final:
                 return await_end(inbox, stop, counters)
@@ -360,7 +435,12 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
 
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
     run = RunInfo.load(run_dir)
-    core = load_core(run, vehicle)
+    ckpt = Checkpoint(state_dir(run, vehicle), vehicle)
+    resume = ckpt.load() if run.mode is Mode.LOCKSTEP else None
+    core = load_core(run, vehicle) if resume is None else resume.core
+    if resume is not None:
+        say(f"vehicle {vehicle}: restarted; resuming after grant {resume.n} "
+            f"(t = {core.t:.3f} s) from {ckpt.path}")
     stop = threading.Event()
     install_stop_handlers(stop)
     counters = Counters()
@@ -372,7 +452,7 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
         try:
             with Heartbeats(session, Keys(run.fleet), core):
                 if run.mode is Mode.LOCKSTEP:
-                    rc = run_lockstep(core, session, run, stop, counters)
+                    rc = run_lockstep(core, session, run, stop, counters, ckpt, resume)
                 else:
                     rc = run_realtime(core, session, run, stop, counters,
                                       None if run.forever else scn_end)

@@ -1174,6 +1174,39 @@ STATUS_REQUEST = dumps({"v": SCHEMA_VERSION, "kind": "status-request"})
 
 
 # =========================================================================== sequences
+class ReplayFilter:
+    """Recognises exact replays of recently accepted messages: a sender restarted from a
+    checkpoint publishes again, bit for bit, what it had published before it died.  A
+    replay is dropped and counted, not rejected; a message that reuses a sequence number
+    with other content is still a sequence error.
+
+    Args:
+        depth: accepted messages remembered per key.
+    """
+
+    def __init__(self, depth: int = 1024) -> None:
+        self.depth = depth
+        self._seen: dict[str, dict[int, int]] = {}
+        self.replays: dict[str, int] = {}
+
+    def is_replay(self, key: str, seq: int, raw: bytes) -> bool:
+        """Whether ``raw`` is exactly what was accepted as ``seq`` on ``key`` (counted)."""
+        if self._seen.get(key, {}).get(seq) != hash(raw):
+            return False
+        self.replays[key] = self.replays.get(key, 0) + 1
+        return True
+
+    def remember(self, key: str, seq: int, raw: bytes) -> None:
+        seen = self._seen.setdefault(key, {})
+        seen[seq] = hash(raw)
+        if len(seen) > self.depth:
+            del seen[min(seen)]
+
+    @property
+    def total(self) -> int:
+        return sum(self.replays.values())
+
+
 class SequenceTracker:
     """Per-sender check that sequence numbers increase; counts gaps and rejects.
 

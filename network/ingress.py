@@ -17,7 +17,9 @@ Every vehicle process is treated as possibly hostile or broken.  A message on
      :data:`POSITION_LIMIT_M` of the origin;
    * ``seq`` strictly increases per key and jumps at most :data:`SEQ_WINDOW` ahead.
 
-Only then is the sequence number adopted: a rejected message changes no state.
+Only then is the sequence number adopted: a rejected message changes no state.  An
+exact replay of a message accepted before (a vehicle restarted from its checkpoint
+publishes again what it had published) is dropped and counted, not rejected.
 Rejections are counted per (key, reason) and summarised by :class:`RejectLog` into
 at most one record per second per key and reason, each carrying its count, so a
 flood costs one record a second and nothing goes unaccounted.
@@ -38,6 +40,7 @@ from cpf.messages import (
     Keys,
     Reason,
     RejectRecord,
+    ReplayFilter,
     SequenceTracker,
     decode_chi,
     decode_heartbeat,
@@ -166,6 +169,7 @@ class Ingress:
         self.bounds = bounds
         self.rejects = rejects
         self.tracker = SequenceTracker(window=SEQ_WINDOW)
+        self.replays = ReplayFilter()
         #: last accepted sequence number per key
         self.last: dict[str, int] = {}
         self.accepted = 0
@@ -195,6 +199,8 @@ class Ingress:
                 hb = decode_heartbeat(raw, key_id=vid)
                 seq = hb.seq
                 out = hb
+            if seq <= self.last.get(key, -1) and self.replays.is_replay(key, seq, raw):
+                return None  # a restarted vehicle publishing again what it had published
             self.tracker.check(key, seq)
         except MessageError as exc:
             self.rejects.reject(now, key[:256], exc.reason, exc.detail, len(raw))
@@ -203,6 +209,7 @@ class Ingress:
             self.rejects.reject(now, key[:256], Reason.RANGE.value, str(exc)[:200], len(raw))
             return None
         self.last[key] = seq
+        self.replays.remember(key, seq, raw)
         self.accepted += 1
         return out
 

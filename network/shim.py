@@ -85,6 +85,8 @@ from cpf.sim import NetworkCore, Record, RecordKind, drive_lockstep
 ACK_DEADLINE_S = 30.0
 #: Wall seconds to wait for every process to come alive.
 READY_TIMEOUT_S = 60.0
+#: Wall seconds a lockstep run waits for a vehicle that died to be restarted.
+REJOIN_S = 30.0
 #: Wall seconds to wait for the vehicles, then the logger, to leave after the end.
 END_TIMEOUT_S = 30.0
 #: Events the inbound queue holds before further ones are dropped (and counted).
@@ -228,6 +230,12 @@ class Shim:
         self._lost: set[int] = set()
         self._pending_control: list[Request] = []
         self._acks: dict[tuple[int, int], Reply] = {}
+        # lockstep: the grant each vehicle has not acknowledged yet (n, payload, tokens
+        # seen from it when it was sent) and the tokens seen per vehicle; when a vehicle
+        # left (simulated time), until it comes back
+        self._grants: dict[int, tuple[int, bytes, int]] = {}
+        self._joins: dict[int, int] = {}
+        self._left_at: dict[int, float] = {}
         self._done: set[tuple[int, int]] = set()
         self._ack_seqs: dict[str, int] = {}
         self._announced = 0
@@ -357,6 +365,8 @@ class Shim:
             self.liveness.update(ev.key, ev.alive)
             for dep in self.liveness.departures():
                 self.on_departure(dep.key)
+            if ev.alive:
+                self.on_arrival(ev.key)
         elif ev.kind is KeyKind.CONTROL_STATUS:
             ev.query.reply(ev.query.key_expr, encode_status(self.status(RunState.RUNNING)))
         else:
@@ -400,10 +410,33 @@ class Shim:
         if vid in self._lost or vid not in self.ids or self._near_end():
             return
         self._lost.add(vid)
+        self._left_at[vid] = self.t
         st = self.status(RunState.VEHICLE_LOST, vehicle=vid)
         self.faults.append(f"vehicle {vid} left at t = {self.t:.3f} s")
         self.log(f"shim: vehicle {vid} left at t = {self.t:.3f} s; {st.remaining_detail}")
         self.ports.put(self.keys.net_status, encode_status(st))
+
+    def on_arrival(self, key: str) -> None:
+        """A token appeared: a restarted vehicle that left earlier is back."""
+        try:
+            info = self.keys.parse(key)
+        except MessageError:
+            return
+        if info.role is not Role.VEHICLE or info.ident not in self.ids:
+            return
+        vid = info.ident
+        self._joins[vid] = self._joins.get(vid, 0) + 1
+        left_at = self._left_at.pop(vid, None)
+        if left_at is None:
+            return
+        self._lost.discard(vid)
+        self._beat[vid] = time.monotonic()
+        self.faults.append(f"vehicle {vid} restarted: out from t = {left_at:.3f} s to "
+                           f"t = {self.t:.3f} s")
+        self.log(f"shim: vehicle {vid} is back at t = {self.t:.3f} s (left at "
+                 f"t = {left_at:.3f} s)")
+        self.ports.put(self.keys.net_status, encode_status(
+            self.status(RunState.VEHICLE_REJOINED, vehicle=vid, since=left_at)))
 
     def _near_end(self) -> bool:
         """Whether a vehicle leaving now has simply finished: lockstep after the final
@@ -468,15 +501,33 @@ class Shim:
         drive_lockstep(self.core, ZenohTransport(self), self.sink, before_round=before,
                        after_round=after)
 
+    def send_grant(self, vid: int, n: int, data: bytes) -> None:
+        """Send grant ``n`` (encoded) to ``vid``; kept until acknowledged, to be sent again
+        to a restarted vehicle."""
+        self._grants[vid] = (n, data, self._joins.get(vid, 0))
+        self.ports.grant(vid, n, data)
+
     def await_ack(self, vid: int, n: int) -> Ack:
-        """Wait for vehicle ``vid``'s acknowledgement of grant ``n`` (the watchdog)."""
+        """Wait for vehicle ``vid``'s acknowledgement of grant ``n`` (the watchdog).
+
+        A vehicle whose query ends without any reply died: when supervisord restarts
+        it (a new liveliness token within REJOIN_S), it resumes from its checkpoint and
+        the same grant is sent again; otherwise the run fails naming it.
+        """
         deadline = time.monotonic() + ACK_DEADLINE_S
         while (vid, n) not in self._acks or self._acks[(vid, n)].ok is None:
             if (vid, n) in self._done:
                 rep = self._acks.get((vid, n))
-                why = f"error reply {rep.error}" if rep is not None and rep.error else \
-                    "no reply (the process is gone or its query timed out)"
-                raise ShimError(f"vehicle {vid} did not acknowledge grant {n}: {why}")
+                if rep is not None and rep.error:
+                    raise ShimError(f"vehicle {vid} did not acknowledge grant {n}: error "
+                                    f"reply {rep.error}")
+                self._done.discard((vid, n))
+                self._acks.pop((vid, n), None)
+                self._await_rejoin(vid, n)
+                _n, data, _j = self._grants[vid]
+                self.send_grant(vid, n, data)
+                deadline = time.monotonic() + ACK_DEADLINE_S
+                continue
             left = deadline - time.monotonic()
             if left <= 0:
                 raise ShimError(f"vehicle {vid} did not acknowledge grant {n} within "
@@ -492,6 +543,20 @@ class Shim:
         except MessageError as exc:
             raise ShimError(f"vehicle {vid}: bad acknowledgement of grant {n}: {exc}") from None
         return ack
+
+    def _await_rejoin(self, vid: int, n: int) -> None:
+        """Wait (at most REJOIN_S wall) for a new instance of ``vid``: a liveliness token
+        declared after grant ``n`` was sent."""
+        _n, _data, joins_at_grant = self._grants[vid]
+        self.log(f"shim: vehicle {vid} gave no reply to grant {n}; waiting up to "
+                 f"{REJOIN_S:g} s for it to be restarted")
+        deadline = time.monotonic() + REJOIN_S
+        while self._joins.get(vid, 0) <= joins_at_grant:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise ShimError(f"vehicle {vid} did not acknowledge grant {n} and was not "
+                                f"restarted within {REJOIN_S:g} s")
+            self.pump(min(left, POLL_S))
 
     # ------------------------------------------------------------------ realtime
     def dispatch(self, now: float) -> None:
@@ -599,7 +664,7 @@ class ZenohTransport:
         self.shim = shim
 
     def grant(self, vid: int, grant: Grant) -> None:
-        self.shim.ports.grant(vid, grant.n, encode_grant(grant))
+        self.shim.send_grant(vid, grant.n, encode_grant(grant))
 
     def collect(self, vid: int, n: int) -> Ack:
         return self.shim.await_ack(vid, n)

@@ -58,6 +58,7 @@ from cpf.messages import (
     Keys,
     Reason,
     RejectRecord,
+    ReplayFilter,
     Role,
     RunState,
     SequenceTracker,
@@ -93,6 +94,9 @@ _MCAP_TIME_LIMIT_NS = 2**64  # MCAP log_time is a uint64 of ns
 EXIT_INCOMPLETE = 3
 #: Exit status: the trace is complete but some received messages were rejected.
 EXIT_REJECTED = 4
+
+#: What a vehicle publishes (a restarted vehicle may publish some of it again).
+_VEHICLE_KINDS = frozenset({KeyKind.CHI, KeyKind.STATE, KeyKind.HEARTBEAT})
 
 METADATA_SEQUENCE = "cpf.sequence"
 METADATA_LOGGER = "cpf.logger"
@@ -200,6 +204,7 @@ class LogSink:
         self.writer = writer
         self.ingress = ingress
         self.tracker = SequenceTracker(window=SEQ_WINDOW)
+        self.replays = ReplayFilter()
         self.received = 0
         self.written = 0
         self.rejected: dict[str, int] = {}
@@ -217,7 +222,11 @@ class LogSink:
         try:
             acc = validate(self.keys, key, payload, self.ingress)
             if acc.seq is not None:
+                if (acc.kind in _VEHICLE_KINDS and acc.seq <= self.tracker.last.get(key, -1)
+                        and self.replays.is_replay(key, acc.seq, payload)):
+                    return None  # a restarted vehicle published it again: kept once
                 self.tracker.check(key, acc.seq)
+                self.replays.remember(key, acc.seq, payload)
         except MessageError as exc:
             self._reject(key, exc.reason, exc.detail, payload, wall_ns)
             return exc.reason
@@ -273,6 +282,7 @@ class LogSink:
             "received": str(self.received),
             "written": str(self.written),
             "rejected_total": str(self.rejected_total),
+            "replays": json.dumps(dict(sorted(self.replays.replays.items()))),
             "rejected": json.dumps(dict(sorted(self.rejected.items()))),
             "rejected_by_key": json.dumps(dict(sorted(self.rejected_by_key.items()))),
             "end": end.value,

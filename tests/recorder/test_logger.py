@@ -217,11 +217,15 @@ def test_sequence_must_increase_per_key_and_gaps_are_accounted(tmp_path: Path) -
     path = tmp_path / "t.mcap"
     sink = new_sink(path)
     k1, k2 = key_chi(F, 1), key_chi(F, 2)
+
+    def forged(seq: int, t: float) -> bytes:  # a valid message reusing a sequence number
+        return encode_chi(ChiMessage(Transmission(src=1, seq=seq, t=t, chi=99.0)))
+
     verdicts = [
         sink.feed(k1, tx(1, 0, 0.0), WALL),
         sink.feed(k1, tx(1, 1, 10.0), WALL),
-        sink.feed(k1, tx(1, 1, 10.0), WALL),  # duplicate
-        sink.feed(k1, tx(1, 0, 0.0), WALL),  # going back
+        sink.feed(k1, forged(1, 10.0), WALL),  # same seq, other content
+        sink.feed(k1, forged(0, 0.0), WALL),  # going back
         sink.feed(k2, tx(2, 0, 0.0), WALL),  # other sender: own sequence
         sink.feed(k1, tx(1, 5, 50.0), WALL),  # gap: 2, 3, 4 missing
         sink.feed(k1, tx(1, 6, 60.0), WALL),
@@ -234,6 +238,20 @@ def test_sequence_must_increase_per_key_and_gaps_are_accounted(tmp_path: Path) -
     assert seq[k2] == {"received": 1, "last_seq": 0, "gaps": 0, "missing": 0, "rejected": 0}
     written = [m.data["seq"] for m in messages(path) if m.topic == k1]
     assert written == [0, 1, 5, 6]
+
+
+def test_exact_replays_of_a_restarted_sender_are_kept_once(tmp_path: Path) -> None:
+    """A vehicle restarted from its checkpoint publishes again, bit for bit, what it had
+    published: dropped and counted as replays, not rejected."""
+    path = tmp_path / "t.mcap"
+    sink = new_sink(path)
+    k1 = key_chi(F, 1)
+    for s in (0, 1, 2, 1, 2, 3):
+        assert sink.feed(k1, tx(1, s, 10.0 * s), WALL) is None
+    sink.close(EndReason.SIGNAL)
+    assert sink.rejected == {} and sink.replays.replays == {k1: 2}
+    assert [m.data["seq"] for m in messages(path) if m.topic == k1] == [0, 1, 2, 3]
+    assert json.loads(read_metadata(path)["cpf.logger"]["replays"]) == {k1: 2}
 
 
 def test_rejected_message_does_not_advance_the_sequence(tmp_path: Path) -> None:
