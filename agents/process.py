@@ -409,11 +409,14 @@ class Heartbeats:
         self._thread = threading.Thread(target=self._run, name="heartbeat", daemon=True)
 
     def _run(self) -> None:
-        seq = 0
+        period_ns = int(HEARTBEAT_PERIOD_S * 1e9)
+        seq = -1
         while True:
+            wall = time.time_ns()
+            # numbered by wall time, so a restarted vehicle goes on where it left off
+            seq = max(seq + 1, wall // period_ns)
             self._pub.put(encode_heartbeat(Heartbeat(
-                vid=self._core.vehicle_id, seq=seq, t=self._core.t, wall_ns=time.time_ns())))
-            seq += 1
+                vid=self._core.vehicle_id, seq=seq, t=self._core.t, wall_ns=wall)))
             if self._done.wait(HEARTBEAT_PERIOD_S):  # a period, not a synchronisation
                 return
 

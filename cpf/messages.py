@@ -530,7 +530,8 @@ class Heartbeat:
     thread of its own): a frozen process (SIGSTOP, a debugger, swapping) stops them.
 
     Attributes:
-        vid: the vehicle.  seq: per vehicle, from 0.  t: its simulated time, s.
+        vid: the vehicle.  seq: the number of heartbeat periods since the epoch (strictly
+        increasing, also across restarts of the vehicle).  t: its simulated time, s.
         wall_ns: its wall clock, ns since the epoch.
     """
 
@@ -1224,8 +1225,9 @@ class SequenceTracker:
         self.rejected: dict[str, int] = {}
         self.received: dict[str, int] = {}
 
-    def check(self, sender: str, seq: int) -> None:
-        """Accept ``seq`` from ``sender`` or raise MessageError(reason='sequence')."""
+    def check(self, sender: str, seq: int, *, bounded: bool = True) -> None:
+        """Accept ``seq`` from ``sender`` or raise MessageError(reason='sequence');
+        ``bounded=False`` skips the window (heartbeats, numbered by wall time)."""
         prev = self.last.get(sender)
         if prev is not None and seq <= prev:
             self.rejected[sender] = self.rejected.get(sender, 0) + 1
@@ -1233,7 +1235,7 @@ class SequenceTracker:
                 Reason.SEQUENCE.value, f"{sender}: sequence {seq} not above previous {prev}"
             )
         base = -1 if prev is None else prev
-        if self.window is not None and seq > base + self.window:
+        if bounded and self.window is not None and seq > base + self.window:
             self.rejected[sender] = self.rejected.get(sender, 0) + 1
             raise MessageError(Reason.SEQUENCE.value,
                                f"{sender}: sequence {seq} more than {self.window} above {base}")

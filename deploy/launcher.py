@@ -6,7 +6,7 @@ The contract between the processes is in ``docs/design.md`` and ``docs/protocol.
    ``<scenario fleet>-<6 hex>`` and a free loopback port), one Zenoh password per
    user in ``secrets/`` plus the router's dictionary, and ``supervisord.conf``
    (:func:`cpf.deploy.programs.render_config`) with one ``[program:x]`` per process:
-   ``shim``, ``logger``, ``vehicle-<i>``.
+   ``shim``, ``logger``, ``vehicle-<i>`` (as root, each with its ``user=``).
 2. :class:`Launcher` starts ``supervisord -n -c RUN/supervisord.conf`` as its
    child, waits until its XML-RPC interface (unix socket) answers ``RUNNING``,
    then starts the programs in order over XML-RPC and waits for each one's
@@ -29,6 +29,17 @@ Nothing outlives ``cpf run``: supervisord gets SIGTERM if the launcher dies
 at the end any process whose command line still names the run directory is killed
 and reported.
 
+Least privilege (:mod:`cpf.deploy.accounts`).  Started as root, the launcher runs every
+program as its own unprivileged system user (``cpf-shim``, ``cpf-logger``, ``cpf-v<i>``;
+``cpf-operator`` owns the operator's secret), creating the missing users, and
+:func:`prepare` gives each one only its own credentials, its own ``RUN/state/<program>/``
+and, for the logger, the trace file itself (created here and handed over; taken back when
+the run ends or at ``cpf down``).  Where the interpreter, the ``cpf`` package, the run
+directory or the trace lies below a directory those users may not enter (``/root``),
+supervisord runs in a private mount namespace showing them just those paths
+(:mod:`cpf.deploy.fsview`).  Started by anyone else, every program runs as the invoking
+user, as the launcher does (each still gets its ``RUN/state/<program>/``).
+
 The scenario is loaded once per command (:func:`prepare` hands it to :func:`launch`).
 """
 
@@ -44,12 +55,21 @@ import sys
 import threading
 import time
 import xmlrpc.client
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import IO, Any
 
+from cpf.deploy import fsview
+from cpf.deploy import programs as programs_mod
+from cpf.deploy.accounts import (
+    ensure_accounts,
+    hand_over_trace,
+    privileged,
+    require_usable,
+    take_back_trace,
+)
 from cpf.deploy.programs import (
     CONF_FILE,
     DEFAULT_TRACE,
@@ -58,6 +78,7 @@ from cpf.deploy.programs import (
     SUPERVISORD_OUT,
     LaunchError,
     Program,
+    config_users,
     fleet_programs,
     import_root,
     render_config,
@@ -92,9 +113,11 @@ from cpf.rundir import (
     RESULT_FILE,
     Mode,
     RunInfo,
+    make_private_dirs,
     read_secret,
     write_credentials,
     write_processes,
+    write_shared,
 )
 from cpf.scenario import Scenario, load_scenario
 
@@ -107,6 +130,9 @@ START_TIMEOUT_S = 60.0
 RPC_TIMEOUT_S = 30.0
 #: Wall seconds between two looks at the programs' states while a run is going.
 POLL_S = 0.25
+#: Wall seconds a restartable program (a lockstep vehicle) may stay down while
+#: supervisord restarts it before the run counts it as failed.
+RESTART_GRACE_S = 5.0
 #: Wall seconds between two attempts to connect to the shim's router.
 CONNECT_RETRY_S = 0.1
 #: Wall seconds between two status questions to the shim for the progress lines.
@@ -144,7 +170,8 @@ def prepare(
 
     Args:
         scenario_path: the scenario TOML (ScenarioError if it does not load).
-        out: the MCAP file the logger writes; None: ``RUN/trace.mcap``.
+        out: the MCAP file the logger writes; None: ``RUN/trace.mcap``.  As root it is
+            created here and owned by the logger's user until the run ends.
         mode: lockstep or realtime; None: the scenario's ``time.mode``.
         speed: realtime pacing, simulated seconds per wall second (> 0).
         forever: run until ``cpf down`` instead of until the scenario's end.
@@ -162,14 +189,9 @@ def prepare(
         rd = (Path.cwd() / RUNS_DIR / f"{scn.fleet}-{stamp}-{tag}").resolve()
     else:
         rd = Path(run_dir).resolve()
-    if rd.exists() and (not rd.is_dir() or any(rd.iterdir())):
-        raise LaunchError(f"run directory {rd} already exists and is not empty")
+    _check_empty(rd)
     out_path = (rd / DEFAULT_TRACE) if out is None else Path(out).resolve()
-    # Every process of the run (and `cpf down`) reads this frozen copy, so editing the
-    # original while the run starts or runs cannot make them disagree.
-    rd.mkdir(parents=True, exist_ok=True)
     frozen = rd / "scenario.toml"
-    frozen.write_text(scn.source_text)
     info = RunInfo(
         run_id=rd.name,
         fleet=fleet,
@@ -181,15 +203,60 @@ def prepare(
         out=str(out_path),
         run_dir=str(rd),
     )
+    programs = fleet_programs(info, scn.vehicle_ids)
+    # Least privilege (deploy/accounts.py): as root, every program runs as its own system
+    # user; the users exist (or fail the run) before anything is written.
+    accounts = None
+    if privileged():
+        accounts = ensure_accounts(programs)
+        require_usable(fleet_paths(info, python, run_dir=False))
+    rd.mkdir(parents=True, exist_ok=True)
+    if accounts is not None:
+        # an empty directory someone else made: theirs no longer (they could swap files)
+        os.chown(rd, 0, 0, follow_symlinks=False)
+        _check_empty(rd)
+        os.chmod(rd, 0o755)
+    # Every process of the run (and `cpf down`) reads this frozen copy, so editing the
+    # original while the run starts or runs cannot make them disagree.
+    write_shared(frozen, scn.source_text)
     info.save()
     info.logs_dir.mkdir(parents=True, exist_ok=True)
     users = [user_name(Role.LOGGER), user_name(Role.OPERATOR)]
     users += [user_name(Role.VEHICLE, i) for i in scn.vehicle_ids]
-    write_credentials(info, users)
-    conf = render_config(info, fleet_programs(info, scn.vehicle_ids), python=python,
-                         pythonpath=str(import_root()))
+    if accounts is None:
+        write_credentials(info, users)
+        make_private_dirs(info, {p.name: None for p in programs})
+    else:
+        os.chmod(info.logs_dir, 0o700)  # supervisord (root) writes the programs' logs
+        write_credentials(info, users, owners=accounts.secret_owners(programs),
+                          router_owner=accounts.programs["shim"].owner)
+        make_private_dirs(info, {n: a.owner for n, a in accounts.programs.items()})
+    conf = render_config(info, programs, python=python, pythonpath=str(import_root()),
+                         users=None if accounts is None else accounts.users)
     (rd / CONF_FILE).write_text(conf)
+    if accounts is not None:
+        # the logger writes the trace in place: it needs no right on --out's directory
+        hand_over_trace(out_path, accounts.programs["logger"])
     return PreparedRun(info, scn)
+
+
+def _check_empty(rd: Path) -> None:
+    if rd.exists() and (not rd.is_dir() or any(rd.iterdir())):
+        raise LaunchError(f"run directory {rd} already exists and is not empty")
+
+
+def fleet_paths(info: RunInfo, python: str, *, run_dir: bool = True) -> list[Path]:
+    """What the fleet's programs must reach: the interpreter and its prefixes, the
+    directory ``cpf`` is imported from, (``run_dir``) the run directory and the trace."""
+    exe = Path(python)
+    paths = [exe, Path(os.path.realpath(exe)), exe.parent.parent,
+             Path(os.path.realpath(exe)).parent.parent, import_root()]
+    if os.path.realpath(python) == os.path.realpath(sys.executable):
+        paths += [Path(p) for p in (sys.prefix, sys.base_prefix, sys.exec_prefix,
+                                    sys.base_exec_prefix)]
+    if run_dir:
+        paths += [info.path, Path(info.out)]
+    return list(dict.fromkeys(paths))
 
 
 def prepare_run(
@@ -295,6 +362,9 @@ class Launcher:
         self.programs = fleet_programs(info, self.scenario.vehicle_ids)
         self.keys = Keys(info.fleet)
         self.rpc = Supervisor(socket_path(info.run_dir))
+        #: restarts per program seen during the run, and the last pid of each
+        self.restarts: dict[str, int] = {}
+        self.pids_seen: dict[str, int] = {}
         self.proc: subprocess.Popen[bytes] | None = None
         self.session: Any = None
         self._design_error: str | None = None
@@ -328,7 +398,11 @@ class Launcher:
     def start_supervisord(self) -> None:
         """Start supervisord (child, own session) and wait until its RPC answers RUNNING."""
         rd = self.info.path
-        self.proc = spawn_supervisord(rd, self.python, detach=self.detach)
+        masks: tuple[fsview.Mask, ...] = ()
+        if config_users((rd / CONF_FILE).read_text()):
+            # the programs run as other users: they get a view of what they must reach
+            masks = fsview.plan(fleet_paths(self.info, self.python))
+        self.proc = spawn_supervisord(rd, self.python, detach=self.detach, masks=masks)
         deadline = time.monotonic() + RPC_TIMEOUT_S
         while True:
             rc = self.proc.poll()
@@ -461,12 +535,28 @@ class Launcher:
         progress = Progress(self.scenario.time.t0,
                             None if self.info.forever else self.scenario.time.duration,
                             self.say, self.ask_status)
+        restartable = {p.name for p in self.programs if programs_mod.restartable(self.info, p)}
+        down_since: dict[str, float] = {}
         while True:
             infos = self.rpc.all_info()
-            if all(i["statename"] in FINAL_STATES for i in infos):
+            self._note_restarts(infos)
+            if all(i["statename"] in FINAL_STATES for i in infos) and not any(
+                    program_failed(i) and i["name"] in restartable
+                    and time.monotonic() - down_since.get(i["name"], time.monotonic())
+                    < RESTART_GRACE_S for i in infos):
                 return infos, False
             interrupted = self.stop.is_set()
-            bad = [i for i in infos if program_failed(i)]
+            now = time.monotonic()
+            bad = []
+            for i in infos:
+                if not program_failed(i):
+                    down_since.pop(i["name"], None)
+                elif i["name"] in restartable and i["statename"] != "FATAL":
+                    # supervisord restarts it (the vehicle resumes from its checkpoint)
+                    if now - down_since.setdefault(i["name"], now) > RESTART_GRACE_S:
+                        bad.append(i)
+                else:
+                    bad.append(i)
             if interrupted:
                 self.say("interrupted: stopping the fleet")
             elif bad:
@@ -479,6 +569,18 @@ class Launcher:
                 continue
             final = self.stop_programs()
             return (final if final is not None else self.rpc.all_info()), interrupted
+
+    def _note_restarts(self, infos: Sequence[Mapping[str, Any]]) -> None:
+        """Count the restarts of each program (a new pid while the run goes on)."""
+        for i in infos:
+            pid = i.get("pid") or 0
+            if not pid:
+                continue
+            old = self.pids_seen.get(i["name"])
+            if old is not None and old != pid:
+                self.restarts[i["name"]] = self.restarts.get(i["name"], 0) + 1
+                self.say(f"{i['name']} was restarted (pid {old} -> {pid})")
+            self.pids_seen[i["name"]] = pid
 
     def ask_status(self, then: Callable[[RunStatus], None]) -> None:
         """Ask the shim for its status without waiting; ``then`` gets the answer (in a
@@ -526,6 +628,8 @@ class Launcher:
         leftovers = kill_leftovers(self.info.run_dir)
         for d in leftovers:
             self.say(f"killed a leftover process of the run: {d}")
+        if privileged():
+            take_back_trace(self.info.out)
         return infos, leftovers
 
     # ------------------------------------------------------------------ the whole thing
@@ -574,7 +678,7 @@ class Launcher:
                 ok, rc = run_outcome(results, interrupted=interrupted, error=error,
                                      leftovers=leftovers)
                 write_result(self.info, results, ok=ok, rc=rc, interrupted=interrupted,
-                             error=error, leftovers=leftovers)
+                             error=error, leftovers=leftovers, restarts=self.restarts)
                 self._print_report(results, ok, interrupted)
         return rc
 

@@ -3,7 +3,9 @@
 :func:`fleet_programs` lists the processes of a run in start order (shim, logger,
 one vehicle per id); :func:`render_config` renders ``supervisord.conf`` from
 ``deploy/supervisord.conf.tmpl`` with one ``[program:x]`` section per program
-(``deploy/program.conf.tmpl``).  Nothing here starts anything.
+(``deploy/program.conf.tmpl``), with ``user=`` for each program when the run is
+privileged (the launcher runs as root, see :mod:`cpf.deploy.accounts`).  Nothing here
+starts anything.
 """
 
 from __future__ import annotations
@@ -14,13 +16,13 @@ import re
 import shlex
 import string
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from cpf.errors import CpfError
 from cpf.messages import Keys, Role
-from cpf.rundir import RunInfo
+from cpf.rundir import Mode, RunInfo
 
 CONF_FILE = "supervisord.conf"
 PID_FILE = "supervisord.pid"
@@ -126,16 +128,50 @@ def import_root() -> Path:
     return Path(cpf.__file__).parent.parent
 
 
+#: Restarts supervisord attempts for a lockstep vehicle that died.
+VEHICLE_RESTARTS = 3
+
+
+def restartable(info: RunInfo, prog: Program) -> bool:
+    """Whether supervisord restarts ``prog`` when it dies: lockstep vehicles only (they
+    resume from their checkpoint; the shim grants them again)."""
+    return prog.role is Role.VEHICLE and info.mode is Mode.LOCKSTEP
+
+
+#: umask of a program that runs as its own user: what it creates is its own alone.
+PROGRAM_UMASK = "077"
+_USER_RE = re.compile(r"^[a-z_][a-z0-9_-]{0,31}$")
+
+
+def _account(prog: Program, info: RunInfo, user: str | None) -> tuple[str, str]:
+    """The ``user=``/``umask=`` lines and the extra environment of ``prog``."""
+    if user is None:
+        return "; runs as the user who started the run (the launcher is not root)", ""
+    if not _USER_RE.match(user):
+        raise LaunchError(f"system user {user!r} of {prog.name} is not a valid user name")
+    home = _conf_value(str(info.private_dir(prog.name)), "home directory")
+    return (f"; runs as its own system user (see deploy/accounts.py)\nuser={user}\n"
+            f"umask={PROGRAM_UMASK}",
+            f',HOME="{home}",USER="{user}",LOGNAME="{user}"')
+
+
 def render_config(
-    info: RunInfo, programs: Sequence[Program], *, python: str, pythonpath: str
+    info: RunInfo, programs: Sequence[Program], *, python: str, pythonpath: str,
+    users: Mapping[str, str] | None = None,
 ) -> str:
-    """The text of ``supervisord.conf`` for ``programs`` of the run ``info``."""
+    """The text of ``supervisord.conf`` for ``programs`` of the run ``info``.
+
+    ``users``: program name -> the system user it runs as (``user=``, umask 077, and
+    HOME its private directory ``RUN/state/<program>``); None: every program runs as
+    supervisord does (the invoking user).
+    """
     main = string.Template((_TEMPLATES / "supervisord.conf.tmpl").read_text())
     section = string.Template((_TEMPLATES / "program.conf.tmpl").read_text())
     rd = _conf_value(info.run_dir, "run directory")
     blocks = []
     for prog in programs:
         cmd = " ".join(shlex.quote(a) for a in prog.argv(python))
+        account, environment = _account(prog, info, None if users is None else users[prog.name])
         blocks.append(section.substitute(
             name=prog.name,
             role=prog.role.value,
@@ -144,8 +180,14 @@ def render_config(
             run_dir=rd,
             priority=prog.priority,
             stopwaitsecs=STOP_WAIT_S,
+            # a lockstep vehicle that dies is restarted by supervisord and resumes from
+            # its checkpoint; everything else that dies fails the run
+            autorestart="unexpected" if restartable(info, prog) else "false",
+            startretries=VEHICLE_RESTARTS if restartable(info, prog) else 0,
             log=_conf_value(str(prog.log_file(info)), "log file"),
             pythonpath=_conf_value(pythonpath, "PYTHONPATH"),
+            account=account,
+            environment=environment,
         ))
     return main.substitute(
         run_dir=rd,
@@ -154,3 +196,26 @@ def render_config(
         socket=_conf_value(str(socket_path(info.run_dir)), "socket path"),
         programs="\n".join(blocks),
     )
+
+
+_SECTION_RE = re.compile(r"^\[program:([^\]]+)\]\s*$")
+_USER_LINE_RE = re.compile(r"^user=(\S+)\s*$")
+
+
+def config_users(text: str) -> dict[str, str]:
+    """Program -> ``user=`` of the ``[program:x]`` sections of a ``supervisord.conf``
+    (those without ``user=`` are left out; {} for a run that is not privileged)."""
+    out: dict[str, str] = {}
+    program = None
+    for line in text.splitlines():
+        m = _SECTION_RE.match(line)
+        if m:
+            program = m.group(1)
+            continue
+        if line.startswith("["):
+            program = None
+            continue
+        u = _USER_LINE_RE.match(line)
+        if u and program is not None:
+            out[program] = u.group(1)
+    return out

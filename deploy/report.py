@@ -172,8 +172,9 @@ def verdict(ok: bool, interrupted: bool) -> str:
 
 
 def write_result(info: RunInfo, results: Sequence[ProgramResult], *, ok: bool, rc: int,
-                 interrupted: bool, error: str | None, leftovers: Sequence[str]) -> None:
-    """Write ``RUN/result.json`` (atomically)."""
+                 interrupted: bool, error: str | None, leftovers: Sequence[str],
+                 restarts: Mapping[str, int] | None = None) -> None:
+    """Write ``RUN/result.json`` (atomically); ``restarts``: restarts per program."""
     doc = {
         "v": 1,
         "run_id": info.run_id,
@@ -186,6 +187,7 @@ def write_result(info: RunInfo, results: Sequence[ProgramResult], *, ok: bool, r
         "failed_logs": [r.log for r in results if r.failed],
         "killed": [r.program for r in results if r.killed],
         "leftovers_killed": list(leftovers),
+        "restarts": dict(sorted((restarts or {}).items())),
         "out": info.out,
     }
     tmp = info.path / (RESULT_FILE + ".tmp")

@@ -15,7 +15,8 @@ Every vehicle process is treated as possibly hostile or broken.  A message on
    * ``|chi| <= chi_limit(t)`` (see :meth:`Bounds.chi_limit`);
    * a telemetry sample's ``t`` lies in [t0 - h, now + h] and its position within
      :data:`POSITION_LIMIT_M` of the origin;
-   * ``seq`` strictly increases per key and jumps at most :data:`SEQ_WINDOW` ahead.
+   * ``seq`` strictly increases per key and jumps at most :data:`SEQ_WINDOW` ahead
+     (heartbeats, numbered by wall time, only increase).
 
 Only then is the sequence number adopted: a rejected message changes no state.  An
 exact replay of a message accepted before (a vehicle restarted from its checkpoint
@@ -201,7 +202,7 @@ class Ingress:
                 out = hb
             if seq <= self.last.get(key, -1) and self.replays.is_replay(key, seq, raw):
                 return None  # a restarted vehicle publishing again what it had published
-            self.tracker.check(key, seq)
+            self.tracker.check(key, seq, bounded=not isinstance(out, Heartbeat))
         except MessageError as exc:
             self.rejects.reject(now, key[:256], exc.reason, exc.detail, len(raw))
             return None

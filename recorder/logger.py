@@ -225,7 +225,7 @@ class LogSink:
                 if (acc.kind in _VEHICLE_KINDS and acc.seq <= self.tracker.last.get(key, -1)
                         and self.replays.is_replay(key, acc.seq, payload)):
                     return None  # a restarted vehicle published it again: kept once
-                self.tracker.check(key, acc.seq)
+                self.tracker.check(key, acc.seq, bounded=acc.kind is not KeyKind.HEARTBEAT)
                 self.replays.remember(key, acc.seq, payload)
         except MessageError as exc:
             self._reject(key, exc.reason, exc.detail, payload, wall_ns)

@@ -156,3 +156,57 @@ def test_killed_shim_under_cpf_up_stops_the_vehicles_within_2_s(cpf: CpfCli) -> 
     assert dn.returncode == 1  # programs had failed: `cpf down` says so
     logs = [(rd / "logs" / f"vehicle-{i}.log").read_text() for i in (1, 2, 3)]
     assert all("the shim left" in text for text in logs)
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_killed_vehicle_in_lockstep_is_restarted_and_the_trace_is_unchanged(
+        cpf: CpfCli) -> None:
+    """kill -9 of vehicle 2 mid-run in lockstep: supervisord restarts it, it resumes from
+    its checkpoint, the shim grants it again; every topic of the trace equals the
+    simulator's, and the result and the trace record the restart."""
+    import sys
+
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.scenarios import line_fleet_toml
+
+    scn = cpf.cwd / "line3.toml"
+    scn.write_text(line_fleet_toml(3, duration=2000.0, fleet="line3"))
+    rd, out = cpf.cwd / "run", cpf.cwd / "ls.mcap"
+    run = cpf.start("run", str(scn), "--out", str(out), "--run-dir", str(rd))
+    run.wait_line(r"t = \d+(\.\d+)? s \(\d+ %\)", 120)  # a progress line: mid-run
+    victim = _pid(rd, "vehicle", 2)
+    os.kill(victim, signal.SIGKILL)
+    rc, stdout = run.wait(240)
+    result = json.loads((rd / "result.json").read_text())
+    assert result["restarts"] == {"vehicle-2": 1}, stdout
+    progs = _results(rd)
+    assert progs["shim"]["exitstatus"] == 5 and rc == 1, stdout  # completed, with a fault
+    assert all(progs[f"vehicle-{i}"]["exitstatus"] == 0 for i in (1, 2, 3)), stdout
+    assert progs["logger"]["exitstatus"] == 0, stdout
+    info = RunInfo.load(rd)
+    sts = _statuses(out, info.fleet)
+    lost = [s for s in sts if s["state"] == "vehicle-lost"]
+    back = [s for s in sts if s["state"] == "vehicle-rejoined"]
+    assert [s["vehicle"] for s in lost] == [2] and [s["vehicle"] for s in back] == [2]
+    assert any("vehicle 2 restarted" in f for f in sts[-1]["faults"]), sts[-1]
+    assert "resuming after grant" in (rd / "logs" / "vehicle-2.log").read_text()
+    # every topic of the simulator, every field: as if nothing had happened
+    ref = cpf.cwd / "ref.mcap"
+    sim = cpf.run("simulate", str(scn), "--out", str(ref), "-q", timeout=200)
+    assert sim.returncode == 0, sim.stderr
+
+    def topics(path: Path, fleet: str) -> dict[str, list[dict[str, Any]]]:
+        got: dict[str, list[dict[str, Any]]] = {}
+        for m in iter_messages(path):
+            rel = m.topic.split("/", 2)[2]
+            if m.topic.split("/")[1] == fleet and rel.split("/")[-1] in (
+                    "state", "chi", "event", "topology"):
+                d = {k: v for k, v in m.data.items() if k != "wall_ns"}
+                got.setdefault(rel, []).append(d)
+        return got
+
+    mine, theirs = topics(out, info.fleet), topics(ref, "line3")
+    assert set(mine) == set(theirs)
+    for rel, msgs in theirs.items():
+        assert mine[rel] == msgs, rel
