@@ -71,6 +71,11 @@ POLL_S = 0.1
 EXIT_SHIM_LOST = 3
 #: Exit status of a vehicle that finished but never heard the shim's End.
 EXIT_NO_END = 5
+#: Exit status of a vehicle restarted more than MAX_RESTARTS times (a crash loop):
+#: supervisord does not restart it again (deploy/programs.py: EXIT_GAVE_UP).
+EXIT_GAVE_UP = 6
+#: Restarts from a checkpoint a vehicle accepts in one run.
+MAX_RESTARTS = 3
 #: Wall seconds a finished vehicle waits for the shim's End before it leaves anyway.
 END_WAIT_S = 30.0
 
@@ -144,6 +149,20 @@ class Checkpoint:
             f.write(data)
         os.replace(tmp, self.path)
 
+    def count_restart(self) -> int:
+        """Count one more restart of this vehicle in this run; the count so far."""
+        counter = self.path.with_name("restarts")
+        try:
+            n = int(counter.read_text() or "0") + 1
+        except FileNotFoundError:
+            n = 1
+        except (OSError, ValueError) as exc:
+            raise CpfError(f"{counter}: cannot read the restart count: {exc}") from None
+        tmp = counter.with_suffix(".tmp")
+        tmp.write_text(str(n))
+        os.replace(tmp, counter)
+        return n
+
     def load(self) -> Resume | None:
         """The last checkpoint, or None when there is none (a first start)."""
         try:
@@ -184,6 +203,10 @@ class Outputs:
         self._chi = session.declare_publisher(keys.chi(vid), **kw)
         self._counters = counters
         self._wall = wall_stamp
+        #: a rejoining vehicle publishes nothing up to these (its predecessor did)
+        self.skip_chi = -1
+        self.skip_state = -1
+        self.skipped = 0
 
     def publish(self, outs: list[Telemetry | Transmission]) -> list[Transmission]:
         """Publish outputs; at one instant the transmission goes before the telemetry
@@ -191,6 +214,10 @@ class Outputs:
         txs: list[Transmission] = []
         outs = sorted(outs, key=lambda o: (o.t, isinstance(o, Telemetry)))
         for out in outs:
+            if (out.seq <= self.skip_state if isinstance(out, Telemetry)
+                    else out.seq <= self.skip_chi):
+                self.skipped += 1
+                continue
             if isinstance(out, Telemetry):
                 self._state.put(encode_telemetry(out))
             else:
@@ -323,7 +350,15 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
 
 
 def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Event,
-                 counters: Counters, t_end: float | None) -> int:
+                 counters: Counters, t_end: float | None, ckpt: Checkpoint,
+                 resumed: bool = False) -> int:
+    """Integrate against the wall clock from the shim's ``start`` until t_end.
+
+    A checkpoint is written after every transmission.  A vehicle restarted from one
+    (``resumed``) waits for the shim's ``start`` of its rejoin, which also says what the
+    shim already has from it; it integrates from its checkpoint to now and publishes
+    only what comes after that; its predictors are reset by the next deliveries.
+    """
     vid = core.vehicle_id
     keys = Keys(run.fleet)
     outputs = Outputs(session, keys, vid, counters, wall_stamp=True)
@@ -341,13 +376,18 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         now_sim = t0 + (time.time() - wall0) * speed
         return now_sim if t_end is None else min(now_sim, t_end)
 
+    def step(until: float) -> None:
+        txs = outputs.publish(core.advance(until))
+        if txs:
+            ckpt.save(-1, core, b"")
+
     try:
         while True:
             if wall0 is None:
                 timeout = POLL_S
             else:
                 tgt = target()
-                outputs.publish(core.advance(tgt))
+                step(tgt)
                 if t_end is not None and tgt >= t_end:
                     return await_end(inbox, stop, counters)
                 nxt = core.next_wake_time()
@@ -364,12 +404,18 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 msg = decode_inbox(raw)
                 if isinstance(msg, Start):
                     if wall0 is None:
-                        wall0 = msg.wall0
+                        wall0, t0 = msg.wall0, msg.t0
+                        outputs.skip_chi, outputs.skip_state = msg.chi_seq, msg.state_seq
+                        if resumed:
+                            print(f"agent: rejoining at t = {target():.3f} s from t = "
+                                  f"{core.t:.3f} s; the shim has chi up to seq "
+                                  f"{msg.chi_seq}, state up to {msg.state_seq}",
+                                  file=sys.stderr, flush=True)
                     continue
                 if wall0 is None:
                     raise MessageError(Reason.SEQUENCE.value,
                                        f"{type(msg).__name__} before the start message")
-                outputs.publish(core.advance(target()))
+                step(target())
                 if isinstance(msg, TopologySwitch):
                     core.queue(msg, at=max(msg.t_effective, core.t))
                 elif isinstance(msg, Delivery):
@@ -439,10 +485,15 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
     run = RunInfo.load(run_dir)
     ckpt = Checkpoint(state_dir(run, vehicle), vehicle)
-    resume = ckpt.load() if run.mode is Mode.LOCKSTEP else None
+    resume = ckpt.load()
+    if resume is not None and ckpt.count_restart() > MAX_RESTARTS:
+        say(f"vehicle {vehicle}: error: restarted more than {MAX_RESTARTS} times in this "
+            "run; giving up")
+        return EXIT_GAVE_UP
     core = load_core(run, vehicle) if resume is None else resume.core
     if resume is not None:
-        say(f"vehicle {vehicle}: restarted; resuming after grant {resume.n} "
+        after = f"grant {resume.n}" if resume.n >= 0 else "its last transmission"
+        say(f"vehicle {vehicle}: restarted; resuming after {after} "
             f"(t = {core.t:.3f} s) from {ckpt.path}")
     stop = threading.Event()
     install_stop_handlers(stop)
@@ -458,7 +509,8 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
                     rc = run_lockstep(core, session, run, stop, counters, ckpt, resume)
                 else:
                     rc = run_realtime(core, session, run, stop, counters,
-                                      None if run.forever else scn_end)
+                                      None if run.forever else scn_end, ckpt,
+                                      resumed=resume is not None)
         except StopRequested:
             say(f"vehicle {vehicle}: stop requested at t = {core.t:.3f} s")
             rc = 0

@@ -402,6 +402,11 @@ def _opt_int(obj: Mapping[str, Any], name: str, minimum: int = 0) -> int | None:
     return _int(obj, name, minimum)
 
 
+def _seq_or_none(obj: Mapping[str, Any], name: str) -> int:
+    """A sequence number that may be absent or null (-1: none)."""
+    return -1 if obj.get(name) is None else _int(obj, name, -1)
+
+
 def _bool(obj: Mapping[str, Any], name: str) -> bool:
     val = _get(obj, name)
     if not isinstance(val, bool):
@@ -664,11 +669,18 @@ def _switch_from(obj: Mapping[str, Any]) -> TopologySwitch:
 @dataclass(frozen=True)
 class Start:
     """Realtime start: simulated time t0 (s) corresponds to wall time ``wall0`` (s since
-    the epoch); the fleet runs at ``speed`` simulated seconds per wall second."""
+    the epoch); the fleet runs at ``speed`` simulated seconds per wall second.
+
+    To a restarted vehicle (a rejoin) the shim also gives the last sequence numbers it
+    accepted from it, ``chi_seq`` and ``state_seq`` (-1: none): the vehicle, resumed from
+    its checkpoint, publishes nothing up to them (its predecessor already did).
+    """
 
     wall0: float
     t0: float
     speed: float
+    chi_seq: int = -1
+    state_seq: int = -1
 
 
 @dataclass(frozen=True)
@@ -691,7 +703,7 @@ def encode_inbox(msg: InboxMessage) -> bytes:
     if isinstance(msg, End):
         return dumps({"v": SCHEMA_VERSION, "kind": "end", "t": msg.t})
     return dumps({"v": SCHEMA_VERSION, "kind": "start", "wall0": msg.wall0, "t0": msg.t0,
-                  "speed": msg.speed})
+                  "speed": msg.speed, "chi_seq": msg.chi_seq, "state_seq": msg.state_seq})
 
 
 def decode_inbox(raw: bytes | str) -> InboxMessage:
@@ -705,7 +717,9 @@ def decode_inbox(raw: bytes | str) -> InboxMessage:
             speed = _num(obj, "speed")
             if speed <= 0:
                 raise MessageError(Reason.RANGE.value, "field 'speed' is not positive")
-            return Start(wall0=_num(obj, "wall0"), t0=_num(obj, "t0"), speed=speed)
+            return Start(wall0=_num(obj, "wall0"), t0=_num(obj, "t0"), speed=speed,
+                         chi_seq=_seq_or_none(obj, "chi_seq"),
+                         state_seq=_seq_or_none(obj, "state_seq"))
         if kind == "end":
             return End(t=_num(obj, "t"))
         raise MessageError(Reason.TYPE.value, f"unknown inbox kind {str(kind)[:40]!r}")

@@ -20,7 +20,7 @@ from __future__ import annotations
 import enum
 import heapq
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -53,6 +53,10 @@ class LinkModel(Protocol):
     def decide(
         self, src: int, dst: int, tx: Transmission, ctx: LinkContext | None = None
     ) -> Sequence[LinkDecision]: ...
+
+
+#: Drop reason of a delivery to a vehicle whose process is gone.
+RECEIVER_DOWN = "receiver-down"
 
 
 class TopologyRejected(CpfError):
@@ -264,11 +268,14 @@ class NetworkCore:
         return tuple(sorted(i for j, i in self.active_topology(t).edges if j == src))
 
     def route(
-        self, tx: Transmission, src_pos: Position = None
+        self, tx: Transmission, src_pos: Position = None, down: Collection[int] = ()
     ) -> list[tuple[int, Delivery | None, NetEvent]]:
         """Each edge src -> dst of the topology active at tx.t: deliveries and net events.
 
-        Deliveries are also queued for their receivers (see :meth:`take`).
+        Deliveries are also queued for their receivers (see :meth:`take`).  A receiver
+        in ``down`` (its process is gone, realtime) gets a dropped event with reason
+        ``receiver-down``; the link model still decides, so its random draws do not
+        depend on the outage.
         """
         if src_pos is not None:
             self._positions[tx.src] = src_pos
@@ -279,6 +286,9 @@ class NetworkCore:
             decisions = self._link.decide(tx.src, dst, tx, ctx)
             if not decisions:
                 raise CpfError(f"link model returned no decision for {tx.src}->{dst}")
+            if dst in down:
+                decisions = (LinkDecision(delivered=False, delay=0.0, chi=None,
+                                          reason=RECEIVER_DOWN),)
             for dec in decisions:
                 out.append(self._one(tx, dst, dec))
         return out

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import IO
 
+from cpf.deploy.accounts import privileged, take_back_trace
 from cpf.deploy.programs import RUNS_DIR, fleet_programs, socket_path, stop_order
 from cpf.deploy.report import down_exit_code, format_table, summarize, write_result
 from cpf.deploy.supervision import (
@@ -115,10 +116,16 @@ def down(run_dir: str | Path | None, *, root: Path | None = None,
     rpc = Supervisor(socket_path(rd))
     pid = read_pid(rd)
     results = []
+    restarted: dict[str, tuple[int, int]] = {}
     supervisord_killed = False
     if rpc.reachable():
         try:
             before = rpc.all_info()
+            # a program whose pid is not the one recorded at the start died and was
+            # restarted by supervisord (vehicles): it had failed
+            first = recorded_pids(info)
+            restarted = {i["name"]: (first[i["name"]], int(i["pid"])) for i in before
+                         if i["pid"] and i["name"] in first and first[i["name"]] != i["pid"]}
             # started once (supervisord's "start" time), running now (its pid), recorded
             started = {i["name"]: 0 for i in before if i.get("start")}
             pids = started | recorded_pids(info) | {
@@ -141,7 +148,14 @@ def down(run_dir: str | Path | None, *, root: Path | None = None,
     leftovers = kill_leftovers(rd)
     for d in leftovers:
         print(f"cpf down: killed a leftover process of the run: {d}", file=err)
+    if privileged():
+        take_back_trace(info.out)  # the logger's user had it while the run was up
     rc = down_exit_code(results, leftovers=leftovers, supervisord_killed=supervisord_killed)
+    if restarted:
+        rc = max(rc, 1)
+        print("cpf down: " + "; ".join(
+            f"{name} had failed and was restarted (pid {a} -> {b})"
+            for name, (a, b) in sorted(restarted.items())), file=err)
     bad = [r for r in results if r.bad]
     if bad:
         print("cpf down: " + "; ".join(

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from cpf.errors import CpfError
 from cpf.messages import Keys, Role
-from cpf.rundir import Mode, RunInfo
+from cpf.rundir import RunInfo
 
 CONF_FILE = "supervisord.conf"
 PID_FILE = "supervisord.pid"
@@ -128,14 +128,15 @@ def import_root() -> Path:
     return Path(cpf.__file__).parent.parent
 
 
-#: Restarts supervisord attempts for a lockstep vehicle that died.
-VEHICLE_RESTARTS = 3
+#: Exit status of a vehicle restarted too often (see cpf.agents.process).
+EXIT_GAVE_UP = 6
 
 
 def restartable(info: RunInfo, prog: Program) -> bool:
-    """Whether supervisord restarts ``prog`` when it dies: lockstep vehicles only (they
-    resume from their checkpoint; the shim grants them again)."""
-    return prog.role is Role.VEHICLE and info.mode is Mode.LOCKSTEP
+    """Whether supervisord restarts ``prog`` when it dies: vehicles (they resume from
+    their checkpoint; in lockstep the shim grants them again, in realtime it hands them
+    the clock and the topology)."""
+    return prog.role is Role.VEHICLE
 
 
 #: umask of a program that runs as its own user: what it creates is its own alone.
@@ -180,10 +181,12 @@ def render_config(
             run_dir=rd,
             priority=prog.priority,
             stopwaitsecs=STOP_WAIT_S,
-            # a lockstep vehicle that dies is restarted by supervisord and resumes from
-            # its checkpoint; everything else that dies fails the run
+            # a vehicle that dies is restarted by supervisord and resumes from its
+            # checkpoint; anything else that dies fails the run
             autorestart="unexpected" if restartable(info, prog) else "false",
-            startretries=VEHICLE_RESTARTS if restartable(info, prog) else 0,
+            # a vehicle ends its own crash loop: after MAX_RESTARTS restarts it exits
+            # with EXIT_GAVE_UP, which supervisord does not restart (and the run fails)
+            exitcodes=f"0,{EXIT_GAVE_UP}" if restartable(info, prog) else "0",
             log=_conf_value(str(prog.log_file(info)), "log file"),
             pythonpath=_conf_value(pythonpath, "PYTHONPATH"),
             account=account,

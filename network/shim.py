@@ -391,7 +391,8 @@ class Shim:
                 self.core.set_position(out.vehicle_id, (out.eta[0], out.eta[1]))
             return None
         if out is not None and self.run.mode is Mode.REALTIME:
-            for _dst, _dl, nev in self.core.route(out, self.core.position(out.src)):
+            for _dst, _dl, nev in self.core.route(out, self.core.position(out.src),
+                                                   down=self._lost):
                 self.ports.put(self.keys.net_event, encode_net_event(nev))
             self.dispatch(self.now_sim())
         return out
@@ -437,6 +438,21 @@ class Shim:
                  f"t = {left_at:.3f} s)")
         self.ports.put(self.keys.net_status, encode_status(
             self.status(RunState.VEHICLE_REJOINED, vehicle=vid, since=left_at)))
+        if self.run.mode is Mode.REALTIME:
+            self.rejoin_realtime(vid)
+
+    def rejoin_realtime(self, vid: int) -> None:
+        """Hand a restarted realtime vehicle the run's clock, what the shim already has
+        from it, and the topology (the version holding now and any scheduled one)."""
+        start = Start(wall0=self._wall0, t0=self._t0, speed=self.run.speed,
+                      chi_seq=self.ingress.last.get(self.keys.chi(vid), -1),
+                      state_seq=self.ingress.last.get(self.keys.state(vid), -1))
+        inbox = self.keys.inbox(vid)
+        self.ports.put(inbox, encode_inbox(start))
+        now = self.core.active_topology(self.t)
+        for ann in self.core.versions:
+            if ann.version >= now.version:
+                self.ports.put(inbox, encode_inbox(ann.switch_for(vid)))
 
     def _near_end(self) -> bool:
         """Whether a vehicle leaving now has simply finished: lockstep after the final

@@ -210,3 +210,40 @@ def test_killed_vehicle_in_lockstep_is_restarted_and_the_trace_is_unchanged(
     assert set(mine) == set(theirs)
     for rel, msgs in theirs.items():
         assert mine[rel] == msgs, rel
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_killed_vehicle_in_realtime_is_restarted_and_rejoins(cpf: CpfCli) -> None:
+    """kill -9 of vehicle 2 in a realtime run: supervisord restarts it, the shim hands it
+    the clock, what it already has and the topology; it resumes from its checkpoint and
+    finishes the run.  The outage is recorded, deliveries to it while it was down are
+    dropped as ``receiver-down``, its sequence numbers never repeat, and it converges."""
+    rd, out = cpf.cwd / "run", cpf.cwd / "rt.mcap"
+    run = cpf.start("run", str(ROOT / "scenarios" / "paper.toml"), "--out", str(out),
+                    "--run-dir", str(rd), "--mode", "realtime", "--speed", "10")
+    run.wait_line(r"t = \d+(\.\d+)? s \(\d+ %\)", 120)
+    os.kill(_pid(rd, "vehicle", 2), signal.SIGKILL)
+    rc, stdout = run.wait(240)
+    result = json.loads((rd / "result.json").read_text())
+    assert result["restarts"] == {"vehicle-2": 1}, stdout
+    progs = _results(rd)
+    assert progs["shim"]["exitstatus"] == 5 and rc == 1, stdout
+    assert all(progs[f"vehicle-{i}"]["exitstatus"] == 0 for i in (1, 2, 3)), stdout
+    assert progs["logger"]["exitstatus"] == 0, stdout
+    assert "rejoining at t" in (rd / "logs" / "vehicle-2.log").read_text()
+    info = RunInfo.load(rd)
+    sts = _statuses(out, info.fleet)
+    back = [s for s in sts if s["state"] == "vehicle-rejoined"]
+    assert [s["vehicle"] for s in back] == [2] and back[0]["t"] > back[0]["since"]
+    events = [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/net/event"])]
+    assert all(e["dst"] == 2 for e in events if e["reason"] == "receiver-down")
+    for key in ("chi", "state"):
+        seqs = [m.data["seq"] for m in iter_messages(out, [f"cpf/{info.fleet}/vehicle/2/{key}"])]
+        assert seqs == sorted(set(seqs)), key  # no sequence number twice
+    meta = read_metadata(out)["cpf.logger"]
+    assert meta["end"] == "ended" and meta["rejected_total"] == "0"
+    # the coordination recovered: xi_12 and xi_23 near their formation values at the end
+    last = {vid: [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/vehicle/{vid}/state"])][-1]
+            for vid in (1, 2, 3)}
+    assert abs(last[1]["chi"] - last[2]["chi"]) < 1.0 and abs(last[2]["chi"] - last[3]["chi"]) < 1.0

@@ -90,6 +90,8 @@ ROUND_TRIPS: list[tuple[str, Any, Callable[[Any], bytes], Callable[[bytes], Any]
     ("delivery", DL, encode_inbox, decode_inbox),
     ("switch", SW, encode_inbox, decode_inbox),
     ("start", Start(wall0=1.7e9, t0=0.0, speed=30.0), encode_inbox, decode_inbox),
+    ("start-rejoin", Start(wall0=1.7e9, t0=0.0, speed=30.0, chi_seq=4, state_seq=41),
+     encode_inbox, decode_inbox),
     ("grant", Grant(n=3, T=30.0, final=False, deliveries=(DL,), switches=(SW,)),
      encode_grant, decode_grant),
     ("grant-empty", Grant(n=0, T=0.0, final=True), encode_grant, decode_grant),

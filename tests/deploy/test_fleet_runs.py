@@ -10,6 +10,7 @@ import os
 import re
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -176,9 +177,9 @@ def test_live_topology_change_and_refusal(fleet_dir: Path, cpf: CpfCli,
 def test_lost_vehicle_is_reported_with_reachability(fleet_dir: Path, cpf: CpfCli) -> None:
     """leader6 (a virtual leader informing 5 vessels, star): when the leader's process dies
     the shim reports it (status and cpf/F/net/status) and says that the remaining graph has
-    no globally reachable vertex."""
+    no globally reachable vertex; supervisord restarts it, it rejoins (the trace records
+    the outage) and `cpf down` says that it had failed."""
     import signal
-    import threading
 
     import zenoh
 
@@ -191,52 +192,45 @@ def test_lost_vehicle_is_reported_with_reachability(fleet_dir: Path, cpf: CpfCli
     assert up.returncode == 0, up.stderr
     info = RunInfo.load(rd)
     try:
-        gone = threading.Event()
-
-        lost_key = f"cpf/{info.fleet}/alive/vehicle/1"
-
-        def on_token(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.DELETE and str(sample.key_expr) == lost_key:
-                gone.set()
-
         cfg = client_config(info.router_port, user="operator",
                             password=read_secret(info, "operator"))
         with zenoh.open(cfg) as session:
-            # (a subscriber on the wildcard: one on the exact key saw no DELETE in 1.10.2)
-            sub = session.liveliness().declare_subscriber(
-                f"cpf/{info.fleet}/alive/**", on_token, history=True)
-            procs = json.loads((rd / "processes.json").read_text())
-            leader = next(p["pid"] for p in procs if p["role"] == "vehicle" and p["id"] == 1)
-            os.kill(leader, signal.SIGKILL)
-            assert gone.wait(30), "the router never noticed the lost vehicle"
-            sub.undeclare()
-
             # the shim's answer is the acknowledgement (queries within a deadline, no sleep)
             def status_now() -> dict[str, Any]:
                 replies = list(session.get(f"cpf/{info.fleet}/control/status", timeout=10.0))
                 return json.loads(next(r.ok for r in replies if r.ok).payload.to_bytes())
 
-            deadline = time.monotonic() + 30.0
-            status = status_now()
-            while not status["lost"] and time.monotonic() < deadline:
+            def until(pred: Callable[[dict[str, Any]], bool], what: str) -> dict[str, Any]:
+                deadline = time.monotonic() + 30.0
                 status = status_now()
-        show = cpf.run("topology", "show", "--run-dir", str(rd), timeout=90)
-        status = json.loads(show.stdout)
-        assert status["lost"] == [1]
-        assert status["remaining_globally_reachable"] is False
-        assert "NO globally reachable vertex" in status["remaining_detail"]
+                while not pred(status):
+                    assert time.monotonic() < deadline, f"{what}: {status}"
+                    status = status_now()
+                return status
+
+            procs = json.loads((rd / "processes.json").read_text())
+            leader = next(p["pid"] for p in procs if p["role"] == "vehicle" and p["id"] == 1)
+            os.kill(leader, signal.SIGKILL)
+            # (the report while it is out; supervisord restarts it within about a second)
+            until(lambda st: bool(st["lost"]) or any(
+                "vehicle 1 restarted" in f for f in st["faults"]), "never reported lost")
+            back = until(lambda st: any("vehicle 1 restarted" in f for f in st["faults"]),
+                         "never came back")
+            assert back["lost"] == [] and back["state"] == "running"
     finally:
         dn = cpf.run("down", "--run-dir", str(rd), timeout=120)
     assert leftovers(fleet_dir) == []
-    # a program of the run had failed (vehicle 1 was killed): `cpf down` says so
+    # a program of the run had failed (vehicle 1 was killed and restarted): `cpf down` says so
     assert dn.returncode == 1, dn.stderr
-    assert "vehicle-1 had failed (terminated by SIGKILL" in dn.stderr
-    lost = [m.data for m in iter_messages(Path(info.out), [f"cpf/{info.fleet}/net/status"])
-            if m.data.get("state") == "vehicle-lost"]
-    # the first report is the killed leader (cpf down then stops the others, which the shim
-    # reports too, in whatever order they leave)
-    assert (lost[0]["vehicle"], lost[0]["remaining_globally_reachable"]) == (1, False)
-    assert lost[0]["lost"] == [1]
+    assert "vehicle-1 had failed and was restarted" in dn.stderr
+    sts = [m.data for m in iter_messages(Path(info.out), [f"cpf/{info.fleet}/net/status"])]
+    gone = [s for s in sts if s.get("state") == "vehicle-lost"]
+    # the first report is the killed leader: with it out, nobody informs the vessels
+    assert (gone[0]["vehicle"], gone[0]["remaining_globally_reachable"]) == (1, False)
+    assert gone[0]["lost"] == [1]
+    assert "NO globally reachable vertex" in gone[0]["remaining_detail"]
+    rejoined = [s for s in sts if s.get("state") == "vehicle-rejoined"]
+    assert [s["vehicle"] for s in rejoined] == [1]
 
 
 @pytest.mark.integration
