@@ -6,6 +6,8 @@
 * :mod:`cpf.analysis.run`: a run's typed tables per topic kind (:func:`load_run`);
 * :mod:`cpf.analysis.metrics`: the metrics as pure numpy functions (coordination
   contraction against rho(E11), age of information, jitter, settling);
+* :mod:`cpf.analysis.faults`: the ``faults`` section (lost, frozen, restarted vehicles,
+  late deliveries, rejections, trace gaps, the run's failure);
 * :mod:`cpf.analysis.summary`: :func:`analyze`, the text summary and comparisons;
 * :mod:`cpf.analysis.plots` (matplotlib) and :mod:`cpf.analysis.rerun_export` (rerun),
   both imported lazily; :mod:`cpf.analysis.recover`; :mod:`cpf.analysis.cli`.

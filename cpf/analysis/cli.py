@@ -87,18 +87,29 @@ def add_parsers(sub: Any) -> None:
     """Register ``analyze`` and ``recover`` on the ``cpf`` subparsers ``sub``."""
     p = sub.add_parser(
         "analyze",
-        help="summarise an MCAP trace: path following, formation, coordination vs theory, network",
+        help="summarise an MCAP trace: path following, formation, coordination vs theory, "
+        "network, faults",
         description=(
             "Read an MCAP trace of 'cpf simulate' or of a fleet run (truncated or damaged files "
             "are read as far as they go, with warnings saying what is missing) and print a "
             "summary: path-following errors, along-path distances, formation settling, the "
             "measured contraction of the coordination error against rho(E11) predicted from "
             "the run's gains and graph (periods exceeding the bound are flagged), per-edge "
-            "network statistics and, for realtime runs, transmission jitter."
+            "network statistics, for realtime runs transmission jitter, and the run's faults: "
+            "lost, frozen and restarted vehicles with their intervals (from net/status), "
+            "deliveries applied late, messages rejected by the shim and by the logger, gaps "
+            "of the trace (sequence gaps, messages missing at the end, the logger's end "
+            "reason, file damage) and why the run failed, if it did ('faults' in --json, "
+            "with 'clean': true when there are none)."
         ),
     )
     p.add_argument("trace", help="MCAP trace (cpf simulate --out, or a fleet run's trace)")
-    p.add_argument("--json", action="store_true", help="print the machine-readable summary")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the machine-readable summary (keys run, vehicles, along_path, formation, "
+        "coordination, network, timing, faults, file, warnings)",
+    )
     p.add_argument("--plots", metavar="DIR", help="write the paper's figures as PNG into DIR")
     p.add_argument("--rrd", metavar="FILE", help="write a Rerun recording (.rrd)")
     p.add_argument("--compare", metavar="OTHER", help="compare with another trace (b - a)")

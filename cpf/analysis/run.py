@@ -174,6 +174,9 @@ class Run:
         self.inbox_topics: dict[int, str] = {}
         self.by_kind: dict[Kind, list[str]] = {}
         self.status_topics: list[str] = []
+        #: reject records by who refused the messages: "net" (the shim's ``net/reject``)
+        #: and "logger" (``logger/reject``)
+        self.reject_topics: dict[str, list[str]] = {"net": [], "logger": []}
         for topic, r in rows.items():
             fr = _fleet_and_rest(topic)
             if fr is None or fr[0] != self.fleet:
@@ -194,6 +197,10 @@ class Run:
                 }[kind][vid] = topic
             elif rest[:2] == ["net", "status"]:
                 self.status_topics.append(topic)
+            elif rest == ["net", "reject"]:
+                self.reject_topics["net"].append(topic)
+            elif rest == ["logger", "reject"]:
+                self.reject_topics["logger"].append(topic)
         self.run_meta: dict[str, str] | None = raw.metadata.get(METADATA_RUN)
         self.gains: dict[str, Any] | None = None
         self.scenario: dict[str, Any] | None = None
@@ -231,6 +238,7 @@ class Run:
         self._net: NetTable | None = None
         self._topologies: list[Topology] | None = None
         self._status: list[dict[str, Any]] | None = None
+        self._rejects: dict[str, list[dict[str, Any]]] = {}
 
     # ----------------------------------------------------------------- metadata
     @property
@@ -514,6 +522,41 @@ class Run:
             self._status = [o for _t, o in self._json_messages(self.status_topics)]
         return self._status
 
+    def rejects(self, source: str) -> list[dict[str, Any]]:
+        """Reject records (cpf.messages.RejectRecord) of ``source`` ("net": the shim's
+        ``net/reject``, "logger": ``logger/reject``), in time order."""
+        got = self._rejects.get(source)
+        if got is None:
+            got = [o for _t, o in self._json_messages(self.reject_topics.get(source, []))]
+            self._rejects[source] = got
+        return got
+
+    def late_deliveries(self) -> dict[int, int]:
+        """Per vehicle: the ``late`` counter of its last telemetry sample (deliveries
+        applied more than LATE_FRACTION * h after their delivery instant, cumulative; a
+        restarted vehicle resumes its counter from its checkpoint).  0 when the samples
+        do not have the field (older traces).  Only the last decodable sample of each
+        vehicle is read."""
+        out: dict[int, int] = {}
+        log = self.raw.messages.log_ns
+        for vid, topic in sorted(self.state_topics.items()):
+            rows = self.topic_rows[topic]
+            order = rows[np.argsort(log[rows], kind="stable")]
+            value = 0
+            for r in order[::-1][:_LAST_TRIES].tolist():
+                try:
+                    obj = json.loads(self.raw.payload(int(r)))
+                except (ValueError, UnicodeDecodeError):
+                    continue
+                if not isinstance(obj, dict):
+                    continue
+                late = obj.get("late", 0)
+                if isinstance(late, int) and not isinstance(late, bool) and late >= 0:
+                    value = late
+                break
+            out[vid] = value
+        return out
+
     def message_counts(self) -> dict[str, int]:
         out: dict[str, int] = {}
         for kind, topics in self.by_kind.items():
@@ -521,6 +564,10 @@ class Run:
         out["status"] = sum(int(self.topic_rows[t].size) for t in self.status_topics)
         out["total"] = len(self.raw.messages)
         return dict(sorted(out.items()))
+
+
+#: Samples tried from the end of a vehicle's telemetry to find one that decodes.
+_LAST_TRIES = 16
 
 
 class _LazyPayloads:

@@ -16,6 +16,9 @@
 * ``network.edges.{"j->i"}``: ``sent``, ``delivered``, ``dropped`` (by reason), delay
   quantiles and age of information at the receiver's update instants;
 * ``timing``: transmission jitter per vehicle (realtime runs);
+* ``faults``: lost, frozen and restarted vehicles with their intervals, late deliveries,
+  rejected messages, gaps of the trace and the run's failure, if any, with ``clean``
+  (see :mod:`cpf.analysis.faults`);
 * ``file``: completeness and every damage found, ``warnings``: the same as sentences.
 """
 
@@ -29,6 +32,8 @@ from typing import Any
 import numpy as np
 
 from cpf.analysis import metrics as mx
+from cpf.analysis.faults import faults as run_faults
+from cpf.analysis.faults import render_faults
 from cpf.analysis.reader import Damage, DamageKind
 from cpf.analysis.run import Run, Topology
 from cpf.errors import CpfError
@@ -463,6 +468,7 @@ def analyze(run: Run, options: AnalysisOptions | None = None) -> dict[str, Any]:
     network = _network(run)
     timing = _timing(run)
     formation = _formation(run, opts, t0, t_last)
+    faults = run_faults(run)  # before the damage is gathered: it may decode more topics
     meta = run.run_meta or {}
     damage: list[Damage] = []
     for d in [*run.damage, *run_damage]:  # decoding a table twice may report twice
@@ -487,6 +493,7 @@ def analyze(run: Run, options: AnalysisOptions | None = None) -> dict[str, Any]:
         "coordination": coordination,
         "network": network,
         "timing": timing,
+        "faults": faults,
         "file": {
             "path": str(run.raw.path),
             "size": run.raw.size,
@@ -616,6 +623,8 @@ def render_text(s: Mapping[str, Any], *, max_rows: int = 12) -> str:
     tm = s.get("timing")
     if tm:
         out.append(f"timing ({tm['mode']}): max jitter std {_fmt(tm['jitter_std_max'], '.3e')} s")
+    if "faults" in s:  # absent from summaries written before the section existed
+        out.extend(render_faults(s["faults"], max_rows=max_rows))
     if s["warnings"]:
         out.append("")
         out.append("warnings:")
