@@ -25,6 +25,7 @@ Nothing here does I/O.  This module owns:
   net event               ``net/event``                 :class:`NetEvent`
   run status              ``net/status``, control reply :class:`RunStatus`
   reject record           ``net/reject``, ``logger/..`` :class:`RejectRecord`
+  logger done             ``logger/status``             :class:`LoggerDone`
   topology                ``topology``                  :class:`TopologyAnnouncement`
   control request         ``control/topology``          :class:`TopologyRequest`
   control reply           ``control/topology``          :class:`TopologyReply`
@@ -107,6 +108,7 @@ class KeyKind(enum.Enum):
     NET_STATUS = "net/status"
     NET_REJECT = "net/reject"
     LOGGER_REJECT = "logger/reject"
+    LOGGER_STATUS = "logger/status"
     TOPOLOGY = "topology"
     CONTROL_TOPOLOGY = "control/topology"
     CONTROL_STATUS = "control/status"
@@ -202,6 +204,10 @@ class Keys:
     @property
     def logger_reject(self) -> str:
         return self.of(KeyKind.LOGGER_REJECT)
+
+    @property
+    def logger_status(self) -> str:
+        return self.of(KeyKind.LOGGER_STATUS)
 
     @property
     def topology(self) -> str:
@@ -1106,6 +1112,37 @@ def decode_reject(raw: bytes | str) -> RejectRecord:
                             reason=_str(obj, "reason", 64), detail=_str(obj, "detail", 1024),
                             size=_opt_int(obj, "size") or 0, count=_opt_int(obj, "count") or 1,
                             payload=_opt_str(obj, "payload", 4096))
+
+    return _decode(raw, LIMITS.reject, build)
+
+
+# =========================================================================== logger
+@dataclass(frozen=True)
+class LoggerDone:
+    """The logger has finished the trace (``logger/status``, after the shim's ``ended``):
+    how it ended (``ended`` or ``incomplete``) and its counts.  The shim takes the
+    logger as finished only on this message, never on its token's disappearance alone
+    (a frozen logger loses its token too)."""
+
+    end: str
+    received: int
+    written: int
+    rejected: int
+    missing: int
+
+
+def encode_logger_done(d: LoggerDone) -> bytes:
+    return dumps({"v": SCHEMA_VERSION, "kind": "logger-done", "end": d.end,
+                  "received": d.received, "written": d.written, "rejected": d.rejected,
+                  "missing": d.missing})
+
+
+def decode_logger_done(raw: bytes | str) -> LoggerDone:
+    def build(obj: dict[str, Any]) -> LoggerDone:
+        _kind(obj, "logger-done")
+        return LoggerDone(end=_str(obj, "end", 32), received=_int(obj, "received"),
+                          written=_int(obj, "written"), rejected=_int(obj, "rejected"),
+                          missing=_int(obj, "missing"))
 
     return _decode(raw, LIMITS.reject, build)
 

@@ -130,6 +130,9 @@ START_TIMEOUT_S = 60.0
 RPC_TIMEOUT_S = 30.0
 #: Wall seconds between two looks at the programs' states while a run is going.
 POLL_S = 0.25
+#: Wall seconds the other programs may run on after the shim has ended (the shim waits
+#: for them with its own bounds; beyond this they are stopped and the run fails).
+LINGER_S = 45.0
 #: Wall seconds a restartable program (a lockstep vehicle) may stay down while
 #: supervisord restarts it before the run counts it as failed.
 RESTART_GRACE_S = 5.0
@@ -537,6 +540,7 @@ class Launcher:
                             self.say, self.ask_status)
         restartable = {p.name for p in self.programs if programs_mod.restartable(self.info, p)}
         down_since: dict[str, float] = {}
+        shim_done: float | None = None
         while True:
             infos = self.rpc.all_info()
             self._note_restarts(infos)
@@ -547,6 +551,13 @@ class Launcher:
                 return infos, False
             interrupted = self.stop.is_set()
             now = time.monotonic()
+            shim = next((i for i in infos if i["name"] == "shim"), None)
+            if shim is not None and shim["statename"] in FINAL_STATES:
+                shim_done = now if shim_done is None else shim_done
+                if now - shim_done > LINGER_S:
+                    late = [i["name"] for i in infos if i["statename"] not in FINAL_STATES]
+                    raise LaunchError(f"{', '.join(late)} still running {LINGER_S:g} s after "
+                                      "the shim ended (frozen?): stopped")
             bad = []
             for i in infos:
                 if not program_failed(i):

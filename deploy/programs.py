@@ -83,7 +83,7 @@ def fleet_programs(info: RunInfo, vehicle_ids: Sequence[int]) -> tuple[Program, 
         Program("logger", Role.LOGGER, 0, "cpf.recorder.logger", rd, 100),
     ]
     progs += [
-        Program(f"vehicle-{i}", Role.VEHICLE, i, "cpf.agents.process",
+        Program(f"vehicle-{i}", Role.VEHICLE, i, VEHICLE_MODULE,
                 (*rd, "--vehicle", str(i)), 300)
         for i in sorted(vehicle_ids)
     ]
@@ -128,6 +128,8 @@ def import_root() -> Path:
     return Path(cpf.__file__).parent.parent
 
 
+#: The vehicle process (it checkpoints, so supervisord may restart it).
+VEHICLE_MODULE = "cpf.agents.process"
 #: Exit status of a vehicle restarted too often (see cpf.agents.process).
 EXIT_GAVE_UP = 6
 
@@ -136,7 +138,7 @@ def restartable(info: RunInfo, prog: Program) -> bool:
     """Whether supervisord restarts ``prog`` when it dies: vehicles (they resume from
     their checkpoint; in lockstep the shim grants them again, in realtime it hands them
     the clock and the topology)."""
-    return prog.role is Role.VEHICLE
+    return prog.role is Role.VEHICLE and prog.module == VEHICLE_MODULE
 
 
 #: umask of a program that runs as its own user: what it creates is its own alone.

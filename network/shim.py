@@ -59,6 +59,7 @@ from cpf.messages import (
     Heartbeat,
     KeyKind,
     Keys,
+    LoggerDone,
     NetEvent,
     RejectRecord,
     Role,
@@ -67,6 +68,7 @@ from cpf.messages import (
     Start,
     TopologyAnnouncement,
     decode_ack,
+    decode_logger_done,
     encode_grant,
     encode_inbox,
     encode_net_event,
@@ -151,12 +153,19 @@ class Request:
 
 
 @dataclass(frozen=True)
+class LoggerStatus:
+    """The logger's end-of-trace message (raw)."""
+
+    raw: bytes
+
+
+@dataclass(frozen=True)
 class AliveChange:
     key: str
     alive: bool
 
 
-Event = Sample | Reply | ReplyDone | Request | AliveChange
+Event = Sample | Reply | ReplyDone | Request | AliveChange | LoggerStatus
 
 
 class Inbound:
@@ -227,6 +236,9 @@ class Shim:
         self.grants = 0
         self.ending = False
         self.faults: list[str] = []
+        #: the logger's end-of-trace message, once it came
+        self.logger_done: LoggerDone | None = None
+        self._ended: bytes | None = None
         self._lost: set[int] = set()
         self._pending_control: list[Request] = []
         self._acks: dict[tuple[int, int], Reply] = {}
@@ -359,6 +371,11 @@ class Shim:
                 self._acks[(ev.vid, ev.n)] = ev
         elif isinstance(ev, ReplyDone):
             self._done.add((ev.vid, ev.n))
+        elif isinstance(ev, LoggerStatus):
+            try:
+                self.logger_done = decode_logger_done(ev.raw)
+            except MessageError as exc:
+                self.log(f"shim: a bad logger status was ignored: {exc}")
         elif isinstance(ev, AliveChange):
             # the tracker is fed here, by the thread that owns the shim, so the shim's view
             # of who is alive changes only between its own steps
@@ -402,7 +419,8 @@ class Shim:
             info = self.keys.parse(key)
         except MessageError:
             return
-        if info.role is Role.LOGGER and not self.ending:
+        if info.role is Role.LOGGER and self.logger_done is None and (
+                not self.ending or self._ended is None):
             raise ShimError("the logger left before the end of the run: the trace is "
                             "incomplete")
         if info.role is not Role.VEHICLE or info.ident is None or self.ending:
@@ -422,6 +440,12 @@ class Shim:
         try:
             info = self.keys.parse(key)
         except MessageError:
+            return
+        if info.role is Role.LOGGER and self._ended is not None and self.logger_done is None:
+            # the logger came back (it was frozen and lost its link) after the end was
+            # announced: tell it again (what it missed meanwhile, it will report missing)
+            self.log("shim: the logger reconnected after the end; announcing it again")
+            self.ports.put(self.keys.net_status, self._ended)
             return
         if info.role is not Role.VEHICLE or info.ident not in self.ids:
             return
@@ -661,12 +685,18 @@ class Shim:
         self.rejects.flush()
         expected = {k: self._seen(k) for k in {*self.ingress.last, *self._ack_seqs}}
         expected[self.keys.net_event] = self.core.last_event_seq
-        self.ports.put(self.keys.net_status,
-                       encode_status(self.status(RunState.ENDED, expected=expected)))
+        self._ended = encode_status(self.status(RunState.ENDED, expected=expected))
+        self.ports.put(self.keys.net_status, self._ended)
         self.log(f"shim: run ended at t = {self.t:.3f} s; waiting for the logger to finish")
-        logger = self.keys.alive(Role.LOGGER, 0)
-        self._wait(lambda: logger not in self.liveness.alive,
-                   lambda: "the logger did not finish")
+        # the logger is finished when it says so: its token also goes when it freezes
+        self._wait(lambda: self.logger_done is not None,
+                   lambda: "the logger did not say it finished the trace")
+        done = self.logger_done
+        assert done is not None
+        if done.end != "ended":
+            self.faults.append(f"the trace is incomplete: {done.missing} keys miss messages")
+        self.log(f"shim: the logger finished ({done.end}): received {done.received}, "
+                 f"written {done.written}, rejected {done.rejected}")
 
     def _seen(self, key: str) -> int:
         """The last sequence number received on ``key`` (-1: none)."""
@@ -746,6 +776,8 @@ def declare_inputs(session: Any, keys: Keys, inbound: Inbound) -> list[Any]:
         session.declare_subscriber(keys.all_vehicles(KeyKind.CHI), on_vehicle),
         session.declare_subscriber(keys.all_vehicles(KeyKind.STATE), on_vehicle),
         session.declare_subscriber(keys.all_vehicles(KeyKind.HEARTBEAT), on_vehicle),
+        session.declare_subscriber(
+            keys.logger_status, lambda s: inbound.put(LoggerStatus(s.payload.to_bytes()[:4096]))),
         session.liveliness().declare_subscriber(keys.alive_of(), on_alive, history=True),
         session.declare_queryable(keys.control_status,
                                   lambda q: inbound.put(Request(KeyKind.CONTROL_STATUS, q))),

@@ -288,7 +288,8 @@ def vehicle_rules(fleet: str, vehicle_id: int) -> tuple[AclRule, ...]:
 
 
 def logger_rules(fleet: str, *, username: str = LOGGER_USER) -> tuple[AclRule, ...]:
-    """The logger: subscribe to ``cpf/F/**``, watch ``alive/**``, token ``alive/logger/0``."""
+    """The logger: subscribe to ``cpf/F/**``, watch ``alive/**``, token ``alive/logger/0``,
+    put its end-of-trace message on ``logger/status``."""
     k = fleet_keys(fleet)
     ing, eg = (AclFlow.INGRESS,), (AclFlow.EGRESS,)
     m = AclMessage
@@ -297,6 +298,7 @@ def logger_rules(fleet: str, *, username: str = LOGGER_USER) -> tuple[AclRule, .
         AclRule(username, (m.DECLARE_SUBSCRIBER,), everything, ing),
         AclRule(username, (m.PUT, m.DELETE), everything, eg),
         AclRule(username, (m.LIVELINESS_TOKEN,), (k.alive(Role.LOGGER, 0),), ing),
+        AclRule(username, (m.PUT,), (k.logger_status,), ing),
         AclRule(username, (m.DECLARE_LIVELINESS_SUBSCRIBER, m.LIVELINESS_QUERY), alive, ing),
         AclRule(username, (m.LIVELINESS_TOKEN,), alive, eg),
     )

@@ -56,6 +56,7 @@ from cpf.fleet import Fleet
 from cpf.messages import (
     KeyKind,
     Keys,
+    LoggerDone,
     Reason,
     RejectRecord,
     ReplayFilter,
@@ -65,11 +66,13 @@ from cpf.messages import (
     decode_chi,
     decode_heartbeat,
     decode_inbox,
+    decode_logger_done,
     decode_net_event,
     decode_reject,
     decode_status,
     decode_telemetry,
     decode_topology,
+    encode_logger_done,
     encode_reject,
     user_name,
 )
@@ -176,6 +179,8 @@ def validate(keys: Keys, key: str, payload: bytes, ingress: Ingress | None = Non
             expected = dict(st.expected)
     elif kind in (KeyKind.NET_REJECT, KeyKind.LOGGER_REJECT):
         t = decode_reject(payload).t
+    elif kind is KeyKind.LOGGER_STATUS:
+        decode_logger_done(payload)
     else:
         raise MessageError(Reason.KEY.value, f"the logger does not record {key[:120]}")
     if t is not None and t * 1e9 >= _MCAP_TIME_LIMIT_NS:
@@ -459,6 +464,13 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
                 sink.close(end, run_metadata=meta, scenario_toml=fleet.scenario.source_text)
             say(f"logger: {end.value}; received {sink.received}, written {sink.written}, "
                 f"rejected {sink.rejected_total} {sink.rejected or ''}; trace {run.out}")
+            if session is not None and end in (EndReason.ENDED, EndReason.INCOMPLETE):
+                # the trace is finished: tell the shim (it waits for this, not for our
+                # token to disappear, which a frozen logger's token does too)
+                session.put(keys.logger_status, encode_logger_done(LoggerDone(
+                    end=end.value, received=sink.received, written=sink.written,
+                    rejected=sink.rejected_total, missing=len(sink.missing()))),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
         finally:
             if token is not None:
                 token.undeclare()

@@ -247,3 +247,35 @@ def test_killed_vehicle_in_realtime_is_restarted_and_rejoins(cpf: CpfCli) -> Non
     last = {vid: [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/vehicle/{vid}/state"])][-1]
             for vid in (1, 2, 3)}
     assert abs(last[1]["chi"] - last[2]["chi"]) < 1.0 and abs(last[2]["chi"] - last[3]["chi"]) < 1.0
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_frozen_logger_is_never_taken_as_finished(cpf: CpfCli) -> None:
+    """SIGSTOP of the logger for 12 s in lockstep (its Zenoh lease expires: its token
+    goes as if it had left): the shim does not take that as the logger's end; when the
+    logger comes back the shim announces the end again, the logger reports what it
+    missed, and the run fails with the counts, without hanging."""
+    import sys
+
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.scenarios import line_fleet_toml
+
+    scn = cpf.cwd / "line3.toml"
+    scn.write_text(line_fleet_toml(3, duration=2000.0, fleet="line3"))
+    rd, out = cpf.cwd / "run", cpf.cwd / "lf.mcap"
+    run = cpf.start("run", str(scn), "--out", str(out), "--run-dir", str(rd))
+    run.wait_line(r"t = \d+(\.\d+)? s \(\d+ %\)", 120)
+    _frozen_for(_pid(rd, "logger"), 12.0)
+    rc, stdout = run.wait(240)
+    assert rc == 1, stdout
+    progs = _results(rd)
+    assert progs["logger"]["exitstatus"] in (0, 3), stdout  # 3: incomplete, with counts
+    if progs["logger"]["exitstatus"] == 3:
+        log = (rd / "logs" / "logger.log").read_text()
+        assert "keys are incomplete" in log
+        assert progs["shim"]["exitstatus"] == 5, stdout
+        meta = read_metadata(out)["cpf.logger"]
+        assert meta["end"] == "incomplete" and json.loads(meta["missing_at_end"])
+    shim_log = (rd / "logs" / "shim.log").read_text()
+    assert "the logger finished" in shim_log or "the logger did not say" in shim_log

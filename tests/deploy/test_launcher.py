@@ -83,8 +83,15 @@ def test_supervisord_config_is_what_supervisord_reads(tmp_path: Path) -> None:
     opts.realize(["-c", str(tmp_path / "run" / CONF_FILE)])
     progs = {p.name: p for g in opts.process_group_configs for p in g.process_configs}
     assert set(progs) == {"shim", "logger", "vehicle-1", "vehicle-2", "vehicle-3"}
+    from supervisor.datatypes import RestartWhenExitUnexpected
+
     for name, p in progs.items():
-        assert (p.autostart, p.autorestart, p.startsecs) == (False, False, 0)
+        # a vehicle that dies is restarted (it resumes from its checkpoint) unless it gave
+        # up itself (exit 6, too many restarts); nothing else is ever restarted
+        vehicle = name.startswith("vehicle-")
+        assert (p.autostart, p.startsecs, p.startretries) == (False, 0, 0)
+        assert p.autorestart is (RestartWhenExitUnexpected if vehicle else False)
+        assert p.exitcodes == ([0, 6] if vehicle else [0])
         assert (p.stopasgroup, p.killasgroup, p.stopsignal) == (True, True, signal.SIGTERM)
         assert (p.stopwaitsecs, p.redirect_stderr) == (STOP_WAIT_S, True) == (2, True)
         assert p.stdout_logfile == str(info.logs_dir / f"{name}.log")
@@ -288,23 +295,26 @@ def test_cpf_up_status_down_leaves_nothing(fleet_dir: Path, cpf: CpfCli,
 @pytest.mark.timeout(240)
 def test_killed_vehicle_fails_the_run_and_leaves_nothing(fleet_dir: Path, cpf: CpfCli,
                                                          short_scenario: ShortScenario) -> None:
+    """A vehicle killed mid-run is restarted by supervisord and rejoins; the run still
+    fails (a fault happened), says so, and leaves nothing behind."""
     scn = short_scenario(300.0)
     rd = fleet_dir / "run"
     run = cpf.start("run", str(scn), "--out", str(fleet_dir / "t.mcap"), "--mode", "realtime",
-                    "--run-dir", str(rd))
+                    "--speed", "20", "--run-dir", str(rd))
     run.wait_line(r"all 5 processes alive", START_S)
     procs = {p["program"]: p["pid"] for p in json.loads((rd / "processes.json").read_text())}
     os.kill(procs["vehicle-2"], signal.SIGKILL)
-    rc, out = run.wait(120)
+    rc, out = run.wait(150)
     assert rc == 1, "".join(run.err) + out
-    assert "vehicle-2 failed" in out
+    assert "vehicle-2 was restarted" in "".join(run.err)
     result = json.loads((rd / "result.json").read_text())
-    v2 = next(p for p in result["programs"] if p["program"] == "vehicle-2")
-    assert (v2["failed"], v2["exitstatus"]) == (True, -1) and "SIGKILL" in v2["message"]
-    assert result["ok"] is False and v2["log"] in result["failed_logs"]
+    assert result["restarts"] == {"vehicle-2": 1} and result["ok"] is False
+    shim = next(p for p in result["programs"] if p["program"] == "shim")
+    assert (shim["failed"], shim["exitstatus"]) == (True, 5)  # completed with a fault
+    assert shim["log"] in result["failed_logs"]
+    assert "vehicle 2 restarted" in Path(shim["log"]).read_text()
     assert leftovers(fleet_dir) == []
-    # the logger was stopped with SIGTERM and still finished the trace
-    assert read_metadata(fleet_dir / "t.mcap")["cpf.logger"]["end"] == "signal"
+    assert read_metadata(fleet_dir / "t.mcap")["cpf.logger"]["end"] == "ended"
 
 
 @pytest.mark.integration
