@@ -744,7 +744,9 @@ class ZenohPorts:
         def on_reply(reply: Any) -> None:
             ok = reply.ok
             if ok is not None:
-                inbound.put(Reply(vid, n, ok.payload.to_bytes()[:LIMITS.ack + 1], None))
+                # an oversized ack is not copied: it becomes an empty (bad) one
+                big = len(ok.payload) > LIMITS.ack
+                inbound.put(Reply(vid, n, b"" if big else ok.payload.to_bytes(), None))
             else:
                 err = reply.err.payload.to_bytes()[:512].decode(errors="replace")
                 inbound.put(Reply(vid, n, None, err))
@@ -777,7 +779,9 @@ def declare_inputs(session: Any, keys: Keys, inbound: Inbound) -> list[Any]:
         session.declare_subscriber(keys.all_vehicles(KeyKind.STATE), on_vehicle),
         session.declare_subscriber(keys.all_vehicles(KeyKind.HEARTBEAT), on_vehicle),
         session.declare_subscriber(
-            keys.logger_status, lambda s: inbound.put(LoggerStatus(s.payload.to_bytes()[:4096]))),
+            keys.logger_status,
+            lambda s: inbound.put(LoggerStatus(s.payload.to_bytes() if len(s.payload) <= 4096
+                                               else b""))),
         session.liveliness().declare_subscriber(keys.alive_of(), on_alive, history=True),
         session.declare_queryable(keys.control_status,
                                   lambda q: inbound.put(Request(KeyKind.CONTROL_STATUS, q))),
