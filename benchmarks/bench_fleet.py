@@ -61,6 +61,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.scenarios import line_fleet_toml  # noqa: E402
+from cpf.messages import KeyKind  # noqa: E402
 
 TARGET_RATIO = 1.5
 TARGET_STARTUP_S = 2.0
@@ -217,6 +218,7 @@ class FleetRun:
     cpu_series: tuple[tuple[float, dict[str, float]], ...]  # (wall s since spawn, CPU s/role)
     run_dir: Path
     out: Path
+    failure: str = ""  # rc != 0 (allow_failure): what failed, in brief
 
     @property
     def after_alive(self) -> float:
@@ -230,7 +232,17 @@ def _machine_busy() -> float:
 
 
 class BenchError(RuntimeError):
-    """A benchmark run failed (its logs are quoted)."""
+    """A benchmark run failed (its logs are quoted; ``brief``: a few lines of them)."""
+
+    def __init__(self, message: str, brief: str | None = None) -> None:
+        super().__init__(message)
+        self.brief = brief if brief is not None else message.splitlines()[0]
+
+
+def _tail(text: str, lines: int = 3, width: int = 300) -> str:
+    """The last ``lines`` lines of ``text``, each cut to ``width`` characters."""
+    return " | ".join(s if len(s) <= width else s[:width] + " ..."
+                      for s in text.strip().splitlines()[-lines:])
 
 
 def _reader(stream: Iterator[str], t0: float, lines: list[tuple[float, str]],
@@ -245,11 +257,14 @@ def _reader(stream: Iterator[str], t0: float, lines: list[tuple[float, str]],
 def run_fleet(scenario: Path, run_dir: Path, out: Path, *, mode: str = "lockstep",
               speed: float = 1.0, label: str = "", sample: bool = True,
               interval: float = SAMPLE_S,
-              on_line: Callable[[str], None] | None = None) -> FleetRun:
+              on_line: Callable[[str], None] | None = None,
+              allow_failure: bool = False) -> FleetRun:
     """One ``cpf run`` of ``scenario`` in ``run_dir``, measured (see the module docstring).
 
     ``on_line`` is called (in a reader thread) with each line ``cpf run`` prints, as
-    it prints it.
+    it prints it.  A run that fails raises BenchError, unless ``allow_failure`` and the
+    run got through its run phase (the shim printed its grants line): then the figures
+    are returned with ``rc`` and ``failure`` set.
     """
     cmd = [sys.executable, "-m", "cpf.cli", "run", str(scenario), "--out", str(out),
            "--run-dir", str(run_dir), "--mode", mode, "--speed", repr(speed)]
@@ -282,9 +297,11 @@ def run_fleet(scenario: Path, run_dir: Path, out: Path, *, mode: str = "lockstep
     shim_text = shim_log.read_text(errors="replace") if shim_log.exists() else ""
     m_alive = next(((t, _ALIVE_RE.search(s)) for t, s in lines if _ALIVE_RE.search(s)), None)
     m_shim = _SHIM_RE.search(shim_text)
-    if proc.returncode != 0 or m_alive is None or m_shim is None:
+    brief = (f"cpf run {label} failed (rc {proc.returncode}) after {wall_total:.1f} s; "
+             f"{_tail(text, 1)}; shim.log ends: {_tail(shim_text)}")
+    if (proc.returncode != 0 and not allow_failure) or m_alive is None or m_shim is None:
         raise BenchError(f"cpf run {label} failed (rc {proc.returncode}):\n{text}\n"
-                         f"--- shim.log ---\n{shim_text}")
+                         f"--- shim.log ---\n{shim_text}", brief=brief)
     t_alive, ma = m_alive
     assert ma is not None
     steps = {m.group(1): float(m.group(2)) for _, s in lines for m in [_STEP_RE.search(s)] if m}
@@ -300,6 +317,7 @@ def run_fleet(scenario: Path, run_dir: Path, out: Path, *, mode: str = "lockstep
         cpu_by_role_at_alive=sampler.cpu_at(t_alive),
         cpu_by_role_at_run_end=sampler.cpu_at(t_alive + float(m_shim.group(4))),
         cpu_series=tuple(sampler.series), run_dir=run_dir, out=out,
+        failure=brief if proc.returncode != 0 else "",
     )
 
 
@@ -406,11 +424,12 @@ class Observer:
 
     Attributes:
         run_dir: the run directory of the run to observe.
-        keys: key expressions below ``cpf/F/`` to subscribe to.
+        keys: the kinds of key to subscribe to (a vehicle leaf: that leaf of every
+            vehicle; otherwise the fleet-wide key), spelled by ``cpf.messages.Keys``.
     """
 
     run_dir: Path
-    keys: tuple[str, ...]
+    keys: tuple[KeyKind, ...]
     got: list[tuple[str, bytes, int]] = field(default_factory=list)
     error: str | None = None
     _session: Any = None
@@ -430,11 +449,12 @@ class Observer:
     def _open(self) -> None:
         import zenoh
 
-        from cpf.messages import Role, user_name
+        from cpf.messages import Keys, Role, user_name
         from cpf.network.zenoh_config import client_config
         from cpf.rundir import RunInfo, read_secret
 
         run = RunInfo.load(self.run_dir)
+        keys = Keys(run.fleet)
         user = user_name(Role.LOGGER)
         self._session = zenoh.open(
             client_config(run.router_port, user=user, password=read_secret(run, user)))
@@ -444,8 +464,10 @@ class Observer:
             now = time.time_ns()
             got.append((str(sample.key_expr), sample.payload.to_bytes(), now))
 
-        for k in self.keys:
-            self._subs.append(self._session.declare_subscriber(f"cpf/{run.fleet}/{k}", cb))
+        for kind in self.keys:
+            expr = (keys.all_vehicles(kind) if kind in (KeyKind.CHI, KeyKind.STATE, KeyKind.INBOX)
+                    else keys.of(kind))
+            self._subs.append(self._session.declare_subscriber(expr, cb))
 
     def records(self) -> list[Record]:
         return [(k, json.loads(p), t) for k, p, t in self.got]
@@ -492,7 +514,7 @@ def bench_compare(work: Path, repeats: int) -> None:
     tls = [grant_timeline(mcap_records(f.out)) for f in fleets]
     # One more run, with an observer client, to time the grant phases without the
     # logger's GIL in the receive stamps (not used for the figures above).
-    obs = Observer(work / "paper-observed", ("vehicle/*/chi", "vehicle/*/state", "net/event"))
+    obs = Observer(work / "paper-observed", (KeyKind.CHI, KeyKind.STATE, KeyKind.NET_EVENT))
     try:
         fo = run_fleet(scn, work / "paper-observed", work / "paper-observed.mcap",
                        label="paper observed", on_line=obs.on_line)
@@ -558,7 +580,8 @@ def print_series(f: FleetRun, every: float) -> None:
             nxt = t + every
 
 
-def bench_scale(work: Path, sizes: Sequence[int], series: float | None) -> None:
+def bench_scale(work: Path, sizes: Sequence[int], series: float | None) -> list[int]:
+    """Benchmark 2; returns the sizes whose run failed (each is reported, the others go on)."""
     print(f"== 2. scale: line_fleet_toml(n), ring, h = 10 s, 300 s simulated, lockstep, "
           f"once per n ({os.cpu_count()} cores)")
     print(f"{'n':>4s} {'total':>7s} {'spawn->alive':>12s} {'launcher':>8s} "
@@ -566,11 +589,17 @@ def bench_scale(work: Path, sizes: Sequence[int], series: float | None) -> None:
           f"{'programs':>9s} {'PSS':>8s} {'procs':>5s} {'sim run':>8s} {'sim CPU':>7s} "
           f"{'phase/sim':>9s}")
     results: list[tuple[int, FleetRun, SimRun]] = []
+    failed: list[int] = []
     for n in sizes:
         scn = work / f"line{n}.toml"
         scn.write_text(line_fleet_toml(n, duration=300.0, fleet=f"line{n}"))
-        f = run_fleet(scn, work / f"line{n}-fleet", work / f"line{n}-fleet.mcap",
-                      label=f"line {n}")
+        try:
+            f = run_fleet(scn, work / f"line{n}-fleet", work / f"line{n}-fleet.mcap",
+                          label=f"line {n}", allow_failure=True)
+        except BenchError as exc:
+            print(f"{n:4d} FAILED: {exc.brief}", flush=True)
+            failed.append(n)
+            continue
         s = run_simulate(scn, work / f"line{n}-sim.mcap")
         results.append((n, f, s))
         if series is not None:
@@ -582,6 +611,9 @@ def bench_scale(work: Path, sizes: Sequence[int], series: float | None) -> None:
               f"{f.peak_rss_programs_mb:7.0f}MB {f.peak_pss_mb:6.0f}MB {f.peak_procs:5d} "
               f"{s.wall_run:8.2f} "
               f"{s.cpu_total:7.2f} {f.run_phase / s.wall_run:9.2f}")
+        if f.rc != 0:
+            print(f"     ^ FAILED (figures measured anyway): {f.failure}", flush=True)
+            failed.append(n)
     for n, f, _sim in results:
         alive = f.cpu_by_role_at_alive
         per_veh_start = alive["vehicle"] / n
@@ -601,8 +633,11 @@ def bench_scale(work: Path, sizes: Sequence[int], series: float | None) -> None:
     big = [(n, f) for n, f, _ in results if n == 100]
     for _, f in big:
         verdict = "meets" if f.wall_total <= TARGET_100_WALL_S else "MISSES"
-        print(f"100 vehicles: {f.wall_total:.1f} s wall including start-up: {verdict} the "
-              f"target of {TARGET_100_WALL_S:g} s (ratio {f.wall_total / TARGET_100_WALL_S:.2f})")
+        failed_run = f"the run FAILED (rc {f.rc}); " if f.rc != 0 else ""
+        print(f"100 vehicles: {failed_run}{f.wall_total:.1f} s wall including start-up: "
+              f"{verdict} the target of {TARGET_100_WALL_S:g} s "
+              f"(ratio {f.wall_total / TARGET_100_WALL_S:.2f})")
+    return failed
 
 
 @contextlib.contextmanager
@@ -632,12 +667,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"bench_fleet: {time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} cores, "
           f"python {sys.version.split()[0]}, load average {os.getloadavg()[0]:.2f}")
     t0 = time.perf_counter()
+    failed: list[int] = []
     with workdir(args.keep) as work:
         if not args.skip_compare:
             bench_compare(work, args.repeats)
         if not args.skip_scale:
-            bench_scale(work, sizes, args.series)
+            failed = bench_scale(work, sizes, args.series)
     print(f"bench_fleet: done in {time.perf_counter() - t0:.0f} s")
+    if failed:
+        print(f"bench_fleet: the runs of {', '.join(map(str, failed))} vehicles failed",
+              file=sys.stderr)
+        return 1
     return 0
 
 

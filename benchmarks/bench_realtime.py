@@ -34,13 +34,18 @@ B. **Micro-benchmark** (one process, no fleet): a router session and two client
    router-side session forwarded it (A -> router session subscriber -> put on another
    key -> router -> B), in three variants: forwarded inline in the Zenoh callback (Zenoh's
    own cost), through a queue and a forwarding thread (the shim's structure), and the
-   same with the shim's per-message work (decode and validate the transmission, route it
-   (:class:`EdgeRouter`: one Delivery and one NetEvent per edge, as the shim's router
-   builds), encode and put the net event and the delivery).  And C: a burst like one
-   realtime instant (n chi at once over the complete graph) through the shim's loop
-   structure, in four orders of the puts.  Pings are
-   sequential (the next put waits for the previous receipt) and the variants are
-   interleaved; latencies are ``perf_counter_ns`` differences in one process.
+   same with the shim's per-message work: the real ``cpf.network.shim.Shim.on_sample``
+   (``Ingress.accept``: strict decoding and the scenario's bounds; ``NetworkCore.route``;
+   ``encode_net_event`` and its put; ``Shim.dispatch``: ``NetworkCore.due`` and
+   ``encode_inbox``, put to the receiver's inbox) of a 2-vehicle realtime fleet whose
+   ports are the router session's publishers.  And C: a burst like one realtime instant
+   (n chi at once over the complete graph) drained by one forwarding thread, through
+   ``Shim.on_sample`` (the shim's order) and through the same pure parts (``Ingress``,
+   ``NetworkCore``, the encoders) in four other orders of the puts.  In both, the shim's
+   clock is held at 1e9 s: every chi is in its past and every (ideal, zero-delay)
+   delivery is due at once.  Pings are sequential (the next put waits for the previous
+   receipt) and the variants are interleaved; latencies are ``perf_counter_ns``
+   differences in one process.
 
 Figures printed: p50/p99 (ms) and the ratios against the targets.  The machine is
 shared and noisy: quote the medians/percentiles of one invocation.
@@ -69,6 +74,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_fleet import BenchError, Observer, Record, run_fleet  # noqa: E402
 from benchmarks.scenarios import line_fleet_toml  # noqa: E402
+from cpf.messages import KeyKind, Keys, parse_key  # noqa: E402
 
 TARGET_ADDED_P50_MS = 0.3
 TARGET_ADDED_P99_MS = 1.5
@@ -98,7 +104,9 @@ class Received:
 
 
 def _vid(key: str) -> int:
-    return int(key.split("/")[3])
+    vid = parse_key(key).vehicle
+    assert vid is not None, key
+    return vid
 
 
 def collect(records: Sequence[Record]) -> Received:
@@ -220,7 +228,7 @@ def bench_fleet_realtime(work: Path, n: int, duration: float, speed: float,
         print(f"   with a TDMA frame: vehicle k sends at t_k + (k - 1) {tdma_slot:g} s")
     scn.write_text(text)
     run_dir = work / "rt-run"
-    obs = Observer(run_dir, ("vehicle/*/chi", "vehicle/*/inbox"))
+    obs = Observer(run_dir, (KeyKind.CHI, KeyKind.INBOX))
     reniced: list[str] = []
 
     def on_line(line: str) -> None:
@@ -284,20 +292,24 @@ class Variant:
     DIRECT = "direct: A -> router -> B"
     INLINE = "forwarded inline in the router-side callback"
     THREAD = "forwarded via queue + thread (the shim's structure)"
-    SHIM = "queue + thread + decode/route/net event/delivery (the shim's work)"
+    SHIM = "queue + thread + Shim.on_sample (accept/route/net event/dispatch)"
 
 
 VARIANTS = (Variant.DIRECT, Variant.INLINE, Variant.THREAD, Variant.SHIM)
 
 
 class Order:
-    SHIM = "shim's order: drain all, route each (net events), then all deliveries"
+    SHIM = ("the shim's (Shim.on_sample per chi): per tx its net events, then its "
+            "deliveries encoded once")
+    OLD_SHIM = ("the shim's before the refactor: drain all, route each (net events), then "
+                "all deliveries")
     DELIVERIES_FIRST = "per tx: its deliveries, then its net events"
     EVENTS_LAST = "all deliveries of the batch, then all net events"
     ENCODE_ONCE = "as above, each tx's delivery JSON encoded once for all receivers"
 
 
-ORDERS = (Order.SHIM, Order.DELIVERIES_FIRST, Order.EVENTS_LAST, Order.ENCODE_ONCE)
+ORDERS = (Order.SHIM, Order.OLD_SHIM, Order.DELIVERIES_FIRST, Order.EVENTS_LAST,
+          Order.ENCODE_ONCE)
 
 
 def _variant_keys(k: int) -> tuple[str, str]:
@@ -309,35 +321,61 @@ def _burst_fleet(order_index: int) -> str:
     return f"burst{order_index}"
 
 
-@dataclass
-class EdgeRouter:
-    """The shim's routing work over an ideal link: one delivery and one net event per edge.
+#: The shim's clock in the micro-benchmarks, s: after every chi (see the module docstring).
+SHIM_NOW = 1e9
 
-    (The same dataclasses as the shim's router builds, without depending on its class.)
-    """
 
-    receivers: dict[int, tuple[int, ...]]
-    event_seq: int = 0
+class _Clock:
+    """The shim's wall clock: 0 when it starts, then ``SHIM_NOW`` (speed 1)."""
 
-    @classmethod
-    def of(cls, family: str, n: int) -> EdgeRouter:
-        from cpf.graphs import Digraph, Family
+    def __init__(self) -> None:
+        self.now = 0.0
 
-        g = Digraph.family(Family.parse(family), range(1, n + 1))
-        return cls({j: tuple(sorted(i for jj, i in g.edges if jj == j)) for j in g.ids})
+    def __call__(self) -> float:
+        return self.now
 
-    def route(self, tx: Any) -> list[tuple[int, Any, Any]]:
-        from cpf.agent import Delivery
-        from cpf.messages import NetEvent, Outcome
 
-        out = []
-        for dst in self.receivers[tx.src]:
-            dl = Delivery(t_deliver=tx.t, src=tx.src, chi=tx.chi, t_send=tx.t, seq=tx.seq)
-            ev = NetEvent(seq=self.event_seq, src=tx.src, dst=dst, tx_seq=tx.seq,
-                          t_send=tx.t, outcome=Outcome.DELIVERED, t_deliver=tx.t, delay=0.0)
-            self.event_seq += 1
-            out.append((dst, dl, ev))
-        return out
+class ShimPorts:
+    """The shim's ports over the router session's publishers, by key."""
+
+    def __init__(self, pubs: dict[str, Any]) -> None:
+        self.pubs = pubs
+
+    def put(self, key: str, data: bytes) -> None:
+        pub = self.pubs.get(key)
+        if pub is None:  # a reject record: the payload is a benchmark bug
+            print(f"router side: unexpected put on {key}: {data[:300]!r}", file=sys.stderr,
+                  flush=True)
+            return
+        pub.put(data)
+
+    def grant(self, vid: int, n: int, data: bytes) -> None:
+        raise BenchError("no grants in realtime")
+
+
+def bench_fleet_of(n: int, topology: str, name: str) -> Any:
+    """A realtime fleet of n vehicles (h = 1 s) for the micro-benchmarks."""
+    from cpf.fleet import build_fleet
+    from cpf.scenario import parse_scenario
+
+    return build_fleet(parse_scenario(line_fleet_toml(n, duration=60.0, h=1.0,
+                                                      topology=topology, mode="realtime",
+                                                      fleet=name)))
+
+
+def make_shim(fleet: Any, name: str, pubs: dict[str, Any]) -> Any:
+    """The real :class:`cpf.network.shim.Shim` of ``fleet`` under fleet name ``name``,
+    running until stopped, its ports ``pubs`` (key -> publisher), its clock at SHIM_NOW."""
+    from cpf.network.shim import Inbound, Shim
+    from cpf.rundir import Mode, RunInfo
+
+    run = RunInfo(run_id=f"bench-{name}", fleet=name, scenario_path="", mode=Mode.REALTIME,
+                  speed=1.0, forever=True, router_port=7447, out="", run_dir="")
+    clock = _Clock()
+    shim = Shim(run, fleet, ShimPorts(pubs), Inbound(), threading.Event(),
+                lambda line: print(line, file=sys.stderr, flush=True), clock=clock)
+    clock.now = SHIM_NOW
+    return shim
 
 
 class RouterSide:
@@ -345,10 +383,11 @@ class RouterSide:
 
     Variant pings (benchmark B): ``bench/src/v<k>`` is forwarded to ``bench/dst/v<k>``
     inline in the callback (INLINE) or through a queue and a forwarding thread (THREAD,
-    SHIM).  Bursts (benchmark C): ``cpf/burst<o>/vehicle/<i>/chi`` is routed over the
-    complete graph of ``n`` vehicles to ``cpf/burst<o>/vehicle/<dst>/inbox`` plus one
-    ``cpf/burst<o>/net/event`` per edge, in the order ``ORDERS[o]``, batch by batch as
-    ``Shim.run_realtime`` drains its queue.
+    SHIM: ``Shim.on_sample`` of a 2-vehicle fleet ``benchb``, its inbox of vehicle 2
+    published on ``bench/dst/v3``).  Bursts (benchmark C): ``cpf/burst<o>/vehicle/<i>/chi``
+    is routed over the complete graph of ``n`` vehicles to the inboxes
+    ``cpf/burst<o>/vehicle/<dst>/inbox`` plus one ``cpf/burst<o>/net/event`` per edge, in
+    the order ``ORDERS[o]``, batch by batch as ``Shim.run_realtime`` drains its queue.
     """
 
     def __init__(self, port: int, n: int) -> None:
@@ -360,12 +399,22 @@ class RouterSide:
         rs = self.session
         self.fwd = {k: _publisher(rs, _variant_keys(k)[1]) for k in range(1, len(VARIANTS))}
         self.pub_ev = _publisher(rs, "bench/event")
-        self.inbox = {(o, i): _publisher(rs, f"cpf/{_burst_fleet(o)}/vehicle/{i}/inbox")
+        self.inbox = {(o, i): _publisher(rs, Keys(_burst_fleet(o)).inbox(i))
                       for o in range(len(ORDERS)) for i in range(1, n + 1)}
-        self.burst_ev = {o: _publisher(rs, f"cpf/{_burst_fleet(o)}/net/event")
+        self.burst_ev = {o: _publisher(rs, Keys(_burst_fleet(o)).net_event)
                          for o in range(len(ORDERS))}
-        self.edges = EdgeRouter.of("ring", 2)
-        self.complete = EdgeRouter.of("complete", n)
+        kb = Keys("benchb")
+        self.shim_b = make_shim(bench_fleet_of(2, "ring", "benchb"), "benchb",
+                                {kb.inbox(2): self.fwd[len(VARIANTS) - 1],
+                                 kb.net_event: self.pub_ev})
+        self.key_b = kb.chi(1)
+        complete = bench_fleet_of(n, "complete", "burst")
+        self.shims = {}
+        for o in range(len(ORDERS)):
+            ko = Keys(_burst_fleet(o))
+            pubs = {ko.inbox(i): self.inbox[(o, i)] for i in range(1, n + 1)}
+            pubs[ko.net_event] = self.burst_ev[o]
+            self.shims[o] = make_shim(complete, _burst_fleet(o), pubs)
         self.n = n
         self.q: queue.Queue[tuple[str, bytes] | None] = queue.Queue()
         self.busy: list[tuple[int, int, float, float]] = []  # (order, txs, ms to last dl, ms)
@@ -385,14 +434,8 @@ class RouterSide:
             self.q.put((key, sample.payload.to_bytes()))
 
     def _forwarder(self) -> None:
-        from cpf.messages import (
-            delivery_to_wire,
-            dumps,
-            loads,
-            net_event_to_wire,
-            transmission_from_wire,
-            vehicle_id_from_key,
-        )
+        from cpf.messages import encode_inbox, encode_net_event
+        from cpf.network.shim import Sample
 
         while True:
             item = self.q.get()
@@ -415,40 +458,53 @@ class RouterSide:
                     if k == 2:
                         self.fwd[2].put(raw)
                         continue
-                    tx = transmission_from_wire(loads(raw), key_id=1)
-                    for _dst, dl, ev in self.edges.route(tx):
-                        self.pub_ev.put(dumps(net_event_to_wire(ev)))
-                        self.fwd[k].put(dumps(delivery_to_wire(dl)))
+                    self.shim_b.on_sample(Sample(self.key_b, raw, len(raw)))
                 else:
                     o = int(key.split("/")[1].removeprefix("burst"))
                     by_order.setdefault(o, []).append((key, raw))
             for o, batch in by_order.items():
-                pending: list[tuple[int, Any]] = []
-                events: list[Any] = []
+                shim = self.shims[o]
+                order = ORDERS[o]
                 pub_ev = self.burst_ev[o]
-                for key, raw in batch:
-                    tx = transmission_from_wire(loads(raw), key_id=vehicle_id_from_key(key))
-                    routed = self.complete.route(tx)
-                    if ORDERS[o] == Order.SHIM:
+                if order == Order.SHIM:
+                    for key, raw in batch:
+                        shim.on_sample(Sample(key, raw, len(raw)))
+                    t_dl = time.perf_counter_ns()  # its last put is a delivery
+                    self.busy.append((o, len(batch), (t_dl - t_start) / 1e6,
+                                      (t_dl - t_start) / 1e6))
+                    continue
+                core = shim.core
+                txs = [tx for key, raw in batch
+                       if (tx := shim.ingress.accept(key, raw, SHIM_NOW)) is not None]
+                events: list[Any] = []
+                if order == Order.OLD_SHIM:
+                    for tx in txs:
+                        for _dst, _dl, ev in core.route(tx):
+                            pub_ev.put(encode_net_event(ev))
+                    for dst, dl in core.due(SHIM_NOW):
+                        self.inbox[(o, dst)].put(encode_inbox(dl))
+                elif order == Order.DELIVERIES_FIRST:
+                    for tx in txs:
+                        routed = core.route(tx)
+                        for dst, dl in core.due(SHIM_NOW):
+                            self.inbox[(o, dst)].put(encode_inbox(dl))
                         for _dst, _dl, ev in routed:
-                            pub_ev.put(dumps(net_event_to_wire(ev)))
-                        pending += [(dst, dl) for dst, dl, _ev in routed]
-                    elif ORDERS[o] == Order.DELIVERIES_FIRST:
-                        for dst, dl, _ev in routed:
-                            self.inbox[(o, dst)].put(dumps(delivery_to_wire(dl)))
-                        for _dst, _dl, ev in routed:
-                            pub_ev.put(dumps(net_event_to_wire(ev)))
-                    else:
-                        once = dumps(delivery_to_wire(routed[0][1])) if routed else b""
-                        for dst, dl, _ev in routed:
-                            self.inbox[(o, dst)].put(once if ORDERS[o] == Order.ENCODE_ONCE
-                                                     else dumps(delivery_to_wire(dl)))
-                        events += [ev for _dst, _dl, ev in routed]
-                for dst, dl in pending:
-                    self.inbox[(o, dst)].put(dumps(delivery_to_wire(dl)))
+                            pub_ev.put(encode_net_event(ev))
+                else:
+                    for tx in txs:
+                        events += [ev for _dst, _dl, ev in core.route(tx)]
+                    cache: dict[tuple[int, int], bytes] = {}
+                    for dst, dl in core.due(SHIM_NOW):
+                        if order == Order.ENCODE_ONCE:
+                            data = cache.get((dl.src, dl.seq))
+                            if data is None:
+                                data = cache[(dl.src, dl.seq)] = encode_inbox(dl)
+                        else:
+                            data = encode_inbox(dl)
+                        self.inbox[(o, dst)].put(data)
                 t_dl = time.perf_counter_ns()
                 for ev in events:
-                    pub_ev.put(dumps(net_event_to_wire(ev)))
+                    pub_ev.put(encode_net_event(ev))
                 self.busy.append((o, len(batch), (t_dl - t_start) / 1e6,
                                   (time.perf_counter_ns() - t_start) / 1e6))
 
@@ -516,7 +572,7 @@ def bench_micro(count: int, paced: int, gap: float, *, in_process: bool) -> None
     import zenoh
 
     from cpf.agent import Transmission
-    from cpf.messages import dumps, transmission_to_wire
+    from cpf.messages import ChiMessage, encode_chi
     from cpf.network.zenoh_config import client_config
 
     where = "one process" if in_process else "router side in its own process (as the shim)"
@@ -537,17 +593,18 @@ def bench_micro(count: int, paced: int, gap: float, *, in_process: bool) -> None
     subs = [b.declare_subscriber(_variant_keys(k)[1], on_b) for k in range(len(VARIANTS))]
     sink = b.declare_subscriber("bench/event", lambda s: None)
 
-    def payload(seq: int) -> bytes:
-        obj = transmission_to_wire(Transmission(src=1, seq=seq, t=float(seq), chi=0.1 * seq))
-        obj["wall_ns"] = time.time_ns()
-        return dumps(obj)
+    seqs = [0] * len(VARIANTS)  # one sequence per variant: the shim's checks them per key
+
+    def payload(k: int) -> bytes:
+        seqs[k] += 1
+        seq = seqs[k]
+        tx = Transmission(src=1, seq=seq, t=float(seq), chi=0.1 * seq)  # h = 1 s, t0 = 0
+        return encode_chi(ChiMessage(tx, wall_ns=time.time_ns()))
 
     # Declarations propagate asynchronously: ping each path until it answers.
-    seq = 0
     for k, pub in enumerate(pubs):
         for _ in range(200):
-            seq += 1
-            if _ping(got, t_recv, pub, payload(seq), 0.05) is not None:
+            if _ping(got, t_recv, pub, payload(k), 0.05) is not None:
                 break
         else:
             raise BenchError(f"micro-benchmark: variant {VARIANTS[k]!r} never answered")
@@ -557,8 +614,7 @@ def bench_micro(count: int, paced: int, gap: float, *, in_process: bool) -> None
         lat: dict[str, list[float]] = {v: [] for v in VARIANTS}
         for _ in range(reps):
             for k, pub in enumerate(pubs):
-                seq += 1
-                x = _ping(got, t_recv, pub, payload(seq), 2.0)
+                x = _ping(got, t_recv, pub, payload(k), 2.0)
                 if x is None:
                     raise BenchError(f"micro-benchmark: no receipt for {VARIANTS[k]!r}")
                 lat[VARIANTS[k]].append(x)
@@ -581,19 +637,29 @@ def bench_micro(count: int, paced: int, gap: float, *, in_process: bool) -> None
             print(f"   {v:68s} p50 {pct(xs, 50):6.3f}  p99 {pct(xs, 99):6.3f} ms{extra}")
 
 
+def _src(msg: Any) -> int:
+    """The sender of a delivery decoded from an inbox."""
+    from cpf.agent import Delivery
+
+    if not isinstance(msg, Delivery):
+        raise BenchError(f"burst: not a delivery on an inbox: {msg!r}")
+    return msg.src
+
+
 def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:
     """Benchmark C: bursts like one realtime instant t_k through the shim's loop structure.
 
     Client A puts n transmissions (src 1..n) back to back; the router side's forwarding
-    thread does what ``Shim.run_realtime`` does per loop (drain the queue, decode, route
-    over the complete graph, one net event per edge, one delivery per edge on
-    ``.../vehicle/<dst>/inbox``) in each of four orders of the puts; client B stamps every
-    delivery.  Latency of a delivery = its receipt - the put of its chi.
+    thread does what ``Shim.run_realtime`` does per loop (drain the queue, then per chi
+    ``Shim.on_sample``: accept, route over the complete graph, one net event per edge,
+    dispatch one delivery per edge to ``.../vehicle/<dst>/inbox``), and the same pure
+    parts in four other orders of the puts; client B stamps every delivery.  Latency of a
+    delivery = its receipt - the put of its chi.
     """
     import zenoh
 
     from cpf.agent import Transmission
-    from cpf.messages import dumps, transmission_to_wire
+    from cpf.messages import ChiMessage, decode_inbox, encode_chi
     from cpf.network.zenoh_config import client_config
 
     where = "one process" if in_process else "router side in its own process"
@@ -603,7 +669,7 @@ def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:
     a = zenoh.open(client_config(side.port, user=None, password=None))
     b = zenoh.open(client_config(side.port, user=None, password=None))
     ids = tuple(range(1, n + 1))
-    pubs = {(o, i): _publisher(a, f"cpf/{_burst_fleet(o)}/vehicle/{i}/chi")
+    pubs = {(o, i): _publisher(a, Keys(_burst_fleet(o)).chi(i))
             for o in range(len(ORDERS)) for i in ids}
     expect = n * (n - 1)
     done = threading.Event()
@@ -615,8 +681,10 @@ def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:
         if len(recv) >= expect:
             done.set()
 
-    subs = [b.declare_subscriber("cpf/*/vehicle/*/inbox", on_b),
-            b.declare_subscriber("cpf/*/net/event", lambda s: None)]
+    subs = [b.declare_subscriber(Keys(_burst_fleet(o)).all_vehicles(KeyKind.INBOX), on_b)
+            for o in range(len(ORDERS))]
+    subs += [b.declare_subscriber(Keys(_burst_fleet(o)).net_event, lambda s: None)
+             for o in range(len(ORDERS))]
     res: dict[int, tuple[list[float], list[float]]] = {o: ([], []) for o in range(len(ORDERS))}
     warm = 5
     for k in range(bursts + warm):
@@ -625,7 +693,7 @@ def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:
             done.clear()
             sent: dict[int, int] = {}
             for i in ids:
-                payload = dumps(transmission_to_wire(
+                payload = encode_chi(ChiMessage(
                     Transmission(src=i, seq=k, t=float(k), chi=0.5 * i + k)))
                 sent[i] = time.perf_counter_ns()
                 pubs[(o, i)].put(payload)
@@ -634,7 +702,7 @@ def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:
                     continue
                 raise BenchError(f"burst {k}: {len(recv)} of {expect} deliveries arrived")
             if k >= warm:
-                lat = [(t - sent[int(json.loads(p)["src"])]) / 1e6 for p, t in recv]
+                lat = [(t - sent[_src(decode_inbox(p))]) / 1e6 for p, t in recv]
                 res[o][0].extend(lat)
                 res[o][1].append(max(t for _, t in recv) / 1e6 - min(sent.values()) / 1e6)
             if gap:
