@@ -182,8 +182,9 @@ class Checkpoint:
 
 
 def state_dir(run: RunInfo, vid: int) -> Path:
-    """The vehicle's private directory of the run (created if missing)."""
-    d = run.path / "state" / f"vehicle-{vid}"
+    """The vehicle's private directory of the run (the launcher creates it, owned by the
+    vehicle's user; created here too when the process is started by hand)."""
+    d = run.state_dir(vid)
     d.mkdir(parents=True, exist_ok=True, mode=0o700)
     return d
 

@@ -552,8 +552,9 @@ class Heartbeat:
     wall_ns: int
 
 
-#: Wall seconds between two heartbeats of a vehicle.
-HEARTBEAT_PERIOD_S = 0.25
+#: Wall seconds between two heartbeats of a vehicle (the shim's freeze bound is at
+#: least 2 s: four missed heartbeats).
+HEARTBEAT_PERIOD_S = 0.5
 
 
 def encode_heartbeat(hb: Heartbeat) -> bytes:
@@ -1251,8 +1252,8 @@ class ReplayFilter:
     def remember(self, key: str, seq: int, raw: bytes) -> None:
         seen = self._seen.setdefault(key, {})
         seen[seq] = hash(raw)
-        if len(seen) > self.depth:
-            del seen[min(seen)]
+        if len(seen) > self.depth:  # sequence numbers only increase: the first is oldest
+            del seen[next(iter(seen))]
 
     @property
     def total(self) -> int:

@@ -1,12 +1,23 @@
 """The run directory shared by the launcher and every fleet process.
 
-Layout (see also ARCHITECTURE.md, "Fleet runs"):
+Layout (see also docs/design.md, "The run directory and start-up", and "Security model"):
 
 * ``run.json``        -- :class:`RunInfo`, written by the launcher before anything starts
+* ``scenario.toml``, ``gains.json``, ``processes.json`` -- the frozen scenario, the shared
+  gain design, the process list (role, id, pid, host) once all are running
 * ``secrets/<user>``  -- one Zenoh password per user (mode 0600)
 * ``credentials.txt`` -- the router's usrpwd dictionary (``user:password`` lines, mode 0600)
-* ``processes.json``  -- the process list (role, id, pid, host), once all are running
+* ``state/<program>/`` -- each program's private writable directory (mode 0700);
+  ``state/vehicle-<i>/`` (:meth:`RunInfo.state_dir`) holds vehicle i's checkpoints
 * ``logs/``           -- per-process logs; ``result.json`` -- the launcher's verdict
+
+Who may read what.  The files every process reads (``run.json``, ``scenario.toml``,
+``gains.json``, ``processes.json``) are written mode 0644 in a directory every process
+can enter.  When the launcher runs as root (``cpf.deploy.accounts``) every program runs
+as its own system user and the launcher passes ``owners`` here: ``secrets/`` is then 0711
+(enterable, not listable) and each secret 0600 owned by its user, ``credentials.txt``
+0600 owned by the shim's user, and each ``state/<program>/`` owned by its program's
+user; otherwise everything belongs to the user who started the run (as before).
 """
 
 from __future__ import annotations
@@ -25,6 +36,11 @@ from cpf.errors import CpfError
 RUN_FILE = "run.json"
 PROCESSES_FILE = "processes.json"
 RESULT_FILE = "result.json"
+STATE_DIR = "state"
+#: Mode of the files every process of the run reads.
+SHARED_MODE = 0o644
+#: (uid, gid) of the system user that owns a file or directory of the run.
+Owner = tuple[int, int]
 #: Upper bound of the realtime pacing factor (sim seconds per wall second).
 MAX_SPEED = 1e6
 
@@ -39,6 +55,7 @@ class Mode(enum.Enum):
 
 
 _FLEET_RE = re.compile(r"^[a-z0-9_-]+$")
+_PROGRAM_RE = re.compile(r"^(shim|logger|vehicle-[1-9][0-9]*)$")
 
 
 @dataclass(frozen=True)
@@ -96,6 +113,23 @@ class RunInfo:
     def logs_dir(self) -> Path:
         return self.path / "logs"
 
+    @property
+    def state_root(self) -> Path:
+        """``RUN/state``: holds one private directory per program."""
+        return self.path / STATE_DIR
+
+    def private_dir(self, program: str) -> Path:
+        """``RUN/state/<program>/``: the private writable directory (mode 0700, owned by
+        the program's user) of the program ``shim``, ``logger`` or ``vehicle-<i>``."""
+        if not _PROGRAM_RE.match(program):
+            raise RunDirError(f"no private directory for program {program!r}")
+        return self.state_root / program
+
+    def state_dir(self, vid: int) -> Path:
+        """``RUN/state/vehicle-<vid>/``: vehicle ``vid``'s private writable directory (its
+        checkpoints); mode 0700, owned by the vehicle's user; created by the launcher."""
+        return self.private_dir(f"vehicle-{int(vid)}")
+
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d["mode"] = self.mode.value
@@ -106,9 +140,7 @@ class RunInfo:
 
     def save(self) -> None:
         self.path.mkdir(parents=True, exist_ok=True)
-        tmp = self.path / (RUN_FILE + ".tmp")
-        tmp.write_text(json.dumps(self.to_json(), indent=2, sort_keys=True))
-        tmp.replace(self.path / RUN_FILE)
+        write_shared(self.path / RUN_FILE, json.dumps(self.to_json(), indent=2, sort_keys=True))
 
     @classmethod
     def load(cls, run_dir: str | Path) -> RunInfo:
@@ -137,23 +169,64 @@ class RunInfo:
             raise RunDirError(f"{p}: {exc}") from None
 
 
-def write_credentials(info: RunInfo, users: Iterable[str]) -> dict[str, str]:
-    """Generate a random password per user; write secrets/ and the router dictionary."""
+def write_shared(path: Path, text: str) -> None:
+    """Write ``path`` atomically (``<name>.tmp``, then rename), mode 0644 whatever the
+    umask: a file of the run every process reads."""
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, SHARED_MODE)
+    with os.fdopen(fd, "w") as f:
+        os.fchmod(f.fileno(), SHARED_MODE)
+        f.write(text)
+    tmp.replace(path)
+
+
+def write_credentials(info: RunInfo, users: Iterable[str], *,
+                      owners: Mapping[str, Owner] | None = None,
+                      router_owner: Owner | None = None) -> dict[str, str]:
+    """Generate a random password per user; write secrets/ and the router dictionary.
+
+    Without ``owners`` everything belongs to the caller and ``secrets/`` is 0700.  With
+    ``owners`` (Zenoh user -> (uid, gid), one per user; the launcher running as root)
+    ``secrets/`` is 0711, so a process can open its own secret by name but list none,
+    each ``secrets/<user>`` is 0600 owned by ``owners[user]``, and ``credentials.txt``
+    (0600) is owned by ``router_owner`` (the shim's user, whose router reads it).
+    """
     from cpf.network.zenoh_config import generate_credentials, write_credentials_file
 
+    users = list(users)
+    if owners is not None and set(users) - set(owners):
+        raise RunDirError(f"no owner for the secrets of {sorted(set(users) - set(owners))}")
     creds = generate_credentials(users)
     info.secrets_dir.mkdir(parents=True, exist_ok=True)
-    os.chmod(info.secrets_dir, 0o700)
+    os.chmod(info.secrets_dir, 0o700 if owners is None else 0o711)
     for user, pw in creds.items():
-        _write_private(info.secrets_dir / user, pw)
+        _write_private(info.secrets_dir / user, pw, None if owners is None else owners[user])
     write_credentials_file(creds, info.credentials_file)
+    if router_owner is not None:
+        os.chown(info.credentials_file, *router_owner, follow_symlinks=False)
     return creds
 
 
-def _write_private(path: Path, text: str) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+def _write_private(path: Path, text: str, owner: Owner | None = None) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o600)
     with os.fdopen(fd, "w") as f:
+        os.fchmod(f.fileno(), 0o600)
+        if owner is not None:
+            os.fchown(f.fileno(), *owner)
         f.write(text)
+
+
+def make_private_dirs(info: RunInfo, owners: Mapping[str, Owner | None]) -> None:
+    """Create ``RUN/state/`` (0755) and ``RUN/state/<program>/`` (0700) for every program
+    of ``owners`` (program -> (uid, gid), or None: the caller's)."""
+    info.state_root.mkdir(exist_ok=True)
+    os.chmod(info.state_root, 0o755)
+    for program, owner in owners.items():
+        d = info.private_dir(program)
+        d.mkdir(mode=0o700)
+        os.chmod(d, 0o700)
+        if owner is not None:
+            os.chown(d, *owner, follow_symlinks=False)
 
 
 def read_secret(info: RunInfo, user: str) -> str:
@@ -165,9 +238,8 @@ def read_secret(info: RunInfo, user: str) -> str:
 
 
 def write_processes(info: RunInfo, processes: Iterable[Mapping[str, Any]]) -> None:
-    tmp = info.path / (PROCESSES_FILE + ".tmp")
-    tmp.write_text(json.dumps(list(processes), indent=2, sort_keys=True))
-    tmp.replace(info.path / PROCESSES_FILE)
+    write_shared(info.path / PROCESSES_FILE, json.dumps(list(processes), indent=2,
+                                                        sort_keys=True))
 
 
 def read_processes(info: RunInfo) -> list[dict[str, Any]]:
@@ -184,10 +256,7 @@ DESIGN_FILE = "gains.json"
 
 def write_run_design(info: RunInfo, design: Mapping[str, Any]) -> None:
     """The shim's gain design (gains + scheduled topology versions), shared with the run."""
-    p = info.path / DESIGN_FILE
-    tmp = p.with_suffix(".tmp")
-    tmp.write_text(json.dumps(design, sort_keys=True))
-    tmp.replace(p)
+    write_shared(info.path / DESIGN_FILE, json.dumps(design, sort_keys=True))
 
 
 def load_run_fleet(info: RunInfo) -> Any:

@@ -13,7 +13,13 @@ Modules: :mod:`cpf.deploy.programs` (the programs, supervisord.conf),
 :mod:`cpf.deploy.supervision` (XML-RPC client, bounded stop, process hygiene),
 :mod:`cpf.deploy.report` (results, exit codes, result.json),
 :mod:`cpf.deploy.launcher` (``run``/``up``), :mod:`cpf.deploy.fleetctl`
-(``status``/``down``), :mod:`cpf.deploy.operator` (``topology``).
+(``status``/``down``), :mod:`cpf.deploy.operator` (``topology``),
+:mod:`cpf.deploy.accounts` (as root: one system user per program, who owns what) and
+:mod:`cpf.deploy.fsview` (the file system as those users see it).
+
+Run as root, every program of a run runs as its own unprivileged system user (created
+when missing) and can read only its own credentials; run by anyone else, every program
+runs as that user, as the launcher does.
 """
 
 from __future__ import annotations

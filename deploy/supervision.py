@@ -32,6 +32,8 @@ from typing import Any
 
 import psutil
 
+from cpf.deploy.fsview import Mask
+from cpf.deploy.fsview import command as fsview_command
 from cpf.deploy.programs import (
     CONF_FILE,
     PID_FILE,
@@ -140,12 +142,16 @@ def die_with_parent() -> Callable[[], None] | None:
     return preexec
 
 
-def spawn_supervisord(run_dir: Path, python: str, *, detach: bool) -> subprocess.Popen[bytes]:
+def spawn_supervisord(run_dir: Path, python: str, *, detach: bool,
+                      masks: Sequence[Mask] = ()) -> subprocess.Popen[bytes]:
     """Start ``supervisord -n`` for the run (own session: a terminal's Ctrl-C reaches the
-    launcher only); without ``detach`` it gets SIGTERM if the launcher dies."""
+    launcher only); without ``detach`` it gets SIGTERM if the launcher dies.  With
+    ``masks`` it and its programs run in the fleet's view of the file system
+    (:mod:`cpf.deploy.fsview`; same process: it executes supervisord once set up)."""
+    argv = [python, "-m", "supervisor.supervisord", "-n", "-c", str(run_dir / CONF_FILE)]
     with open(run_dir / SUPERVISORD_OUT, "ab") as out:
         return subprocess.Popen(
-            [python, "-m", "supervisor.supervisord", "-n", "-c", str(run_dir / CONF_FILE)],
+            fsview_command(masks, python, argv),
             stdin=subprocess.DEVNULL,
             stdout=out,
             stderr=subprocess.STDOUT,

@@ -179,6 +179,11 @@ class Inbound:
         self._q: queue.Queue[Event] = queue.Queue(maxsize)
         self._lock = threading.Lock()
         self.overflow = 0
+        #: when a heartbeat last arrived, by key (monotonic s), stamped in the callback:
+        #: the freeze watchdog must not mistake the main loop's backlog for a frozen
+        #: vehicle.  (One dict item set per heartbeat; only vehicle i can publish on
+        #: its heartbeat key, so a forged stamp can only hide its own freeze.)
+        self.beats: dict[str, float] = {}
 
     def put(self, ev: Event) -> None:
         try:
@@ -246,6 +251,9 @@ class Shim:
         # seen from it when it was sent) and the tokens seen per vehicle; when a vehicle
         # left (simulated time), until it comes back
         self._grants: dict[int, tuple[int, bytes, int]] = {}
+        #: lockstep: the vehicles the shim is waiting for (the freeze watchdog watches
+        #: these only: a vehicle nobody waits for may be descheduled on a busy machine)
+        self._awaiting: set[int] = set()
         self._joins: dict[int, int] = {}
         self._left_at: dict[int, float] = {}
         self._done: set[tuple[int, int]] = set()
@@ -347,15 +355,22 @@ class Shim:
 
     def watch_heartbeats(self) -> None:
         """Report each vehicle whose heartbeats stopped for longer than the freeze
-        bound (checked at most ten times a wall second)."""
+        bound (checked at most ten times a wall second); in lockstep only the vehicles
+        the shim is waiting for."""
         now = time.monotonic()
         if now < self._next_watch or not self._beat:
             return
         self._next_watch = now + 0.1
-        for vid, last in self._beat.items():
-            if (vid in self._frozen or vid in self._lost
-                    or now - last <= self.freeze_bound_s
-                    or self.keys.alive(Role.VEHICLE, vid) not in self.liveness.alive):
+        alive = self.liveness.alive
+        lockstep = self.run.mode is Mode.LOCKSTEP
+        for vid, seen in self._beat.items():
+            if vid in self._frozen or vid in self._lost or now - seen <= self.freeze_bound_s:
+                continue
+            if lockstep and vid not in self._awaiting:
+                continue  # nobody waits for it: a scheduling gap of a busy machine
+            last = max(seen, self.inbound.beats.get(self.keys.heartbeat(vid), seen))
+            if (now - last <= self.freeze_bound_s
+                    or self.keys.alive(Role.VEHICLE, vid) not in alive):
                 continue
             self._frozen[vid] = self.t
             self.log(f"shim: vehicle {vid} frozen: no heartbeat for {now - last:.1f} s "
@@ -545,6 +560,7 @@ class Shim:
         """Send grant ``n`` (encoded) to ``vid``; kept until acknowledged, to be sent again
         to a restarted vehicle."""
         self._grants[vid] = (n, data, self._joins.get(vid, 0))
+        self._awaiting.add(vid)
         self.ports.grant(vid, n, data)
 
     def await_ack(self, vid: int, n: int) -> Ack:
@@ -575,6 +591,7 @@ class Shim:
             self.pump(min(left, POLL_S))
         rep = self._acks.pop((vid, n))
         self._done.discard((vid, n))
+        self._awaiting.discard(vid)
         assert rep.ok is not None
         try:
             ack = decode_ack(rep.ok, vid, n)
@@ -668,11 +685,14 @@ class Shim:
         def have(vid: int) -> bool:  # the samples themselves, not only their acks
             return all(self.ingress.last.get(k, -1) >= v for k, v in want[vid].items())
 
+        self._awaiting = set(want)
+
         def tell() -> bool:
             for vid in want:
                 if vid not in told and have(vid):
                     self.ports.put(self.keys.inbox(vid), encode_inbox(End(t=self.t)))
                     told.add(vid)
+                    self._awaiting.discard(vid)
             return len(told) == len(want)
 
         self._wait(tell, lambda: "last messages missing from " + ", ".join(
@@ -683,7 +703,9 @@ class Shim:
                    lambda: "vehicles still alive after the end: "
                    + ", ".join(sorted(vehicles & self.liveness.alive)))
         self.rejects.flush()
-        expected = {k: self._seen(k) for k in {*self.ingress.last, *self._ack_seqs}}
+        # what the trace must hold (heartbeats are liveness, not part of the trace)
+        expected = {k: self._seen(k) for k in {*self.ingress.last, *self._ack_seqs}
+                    if self.keys.parse(k).kind is not KeyKind.HEARTBEAT}
         expected[self.keys.net_event] = self.core.last_event_seq
         self._ended = encode_status(self.status(RunState.ENDED, expected=expected))
         self.ports.put(self.keys.net_status, self._ended)
@@ -769,6 +791,8 @@ def declare_inputs(session: Any, keys: Keys, inbound: Inbound) -> list[Any]:
         limit = (LIMITS.state if key.endswith("/state") else
                  LIMITS.heartbeat if key.endswith("/heartbeat") else LIMITS.chi)
         raw = payload.to_bytes() if size <= limit else b""
+        if limit == LIMITS.heartbeat:
+            inbound.beats[key] = time.monotonic()
         inbound.put(Sample(key, raw, size))
 
     def on_alive(sample: Any) -> None:
@@ -808,7 +832,10 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
         fleet = load_run_fleet(run)
     else:
         fleet = build_fleet(load_scenario(run.scenario_path))
-        write_run_design(run, fleet.design_json())
+        try:
+            write_run_design(run, fleet.design_json())
+        except OSError as exc:  # a shim started by hand, as a user who cannot write RUN
+            say(f"shim: the design stays in memory (cannot write it: {exc.strerror})")
     stop = threading.Event()
 
     def handler(signum: int, frame: FrameType | None) -> None:

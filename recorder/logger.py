@@ -210,6 +210,8 @@ class LogSink:
         self.ingress = ingress
         self.tracker = SequenceTracker(window=SEQ_WINDOW)
         self.replays = ReplayFilter()
+        #: heartbeats received (not written: liveness, not data)
+        self.heartbeats = 0
         self.received = 0
         self.written = 0
         self.rejected: dict[str, int] = {}
@@ -288,6 +290,7 @@ class LogSink:
             "written": str(self.written),
             "rejected_total": str(self.rejected_total),
             "replays": json.dumps(dict(sorted(self.replays.replays.items()))),
+            "heartbeats": str(self.heartbeats),
             "rejected": json.dumps(dict(sorted(self.rejected.items()))),
             "rejected_by_key": json.dumps(dict(sorted(self.rejected_by_key.items()))),
             "end": end.value,
@@ -408,10 +411,16 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
 
     rx: queue.Queue[Item] = queue.Queue()
 
+    heartbeats = [0]
+
     def on_sample(sample: Any) -> None:
+        key = str(sample.key_expr)
+        if key.endswith("/heartbeat"):
+            # liveness, not data: the shim watches them and records freezes; counted here
+            heartbeats[0] += 1
+            return
         payload = sample.payload
-        rx.put((str(sample.key_expr), payload.to_bytes() if payload is not None else b"",
-                time.time_ns()))
+        rx.put((key, payload.to_bytes() if payload is not None else b"", time.time_ns()))
 
     keys = Keys(run.fleet)
     bounds = Bounds.of(fleet.configs, math.inf if run.forever else fleet.t_end)
@@ -461,6 +470,7 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
                 meta.update(run_fleet=run.fleet, run_id=run.run_id, speed=repr(run.speed),
                             forever=json.dumps(run.forever))
             finally:
+                sink.heartbeats = heartbeats[0]
                 sink.close(end, run_metadata=meta, scenario_toml=fleet.scenario.source_text)
             say(f"logger: {end.value}; received {sink.received}, written {sink.written}, "
                 f"rejected {sink.rejected_total} {sink.rejected or ''}; trace {run.out}")
