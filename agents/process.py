@@ -448,8 +448,10 @@ class Heartbeats:
     def __init__(self, session: Any, keys: Keys, core: AgentCore) -> None:
         import zenoh
 
+        # DROP: a heartbeat must never block the process (the next comes 0.5 s later and
+        # the shim's freeze bound is four periods)
         self._pub = session.declare_publisher(
-            keys.heartbeat(core.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK,
+            keys.heartbeat(core.vehicle_id), congestion_control=zenoh.CongestionControl.DROP,
             express=True)
         self._core = core
         self._done = threading.Event()
@@ -473,7 +475,7 @@ class Heartbeats:
 
     def __exit__(self, *exc: object) -> None:
         self._done.set()
-        self._thread.join(timeout=5.0)
+        self._thread.join(timeout=1.0)
         self._pub.undeclare()
 
 
@@ -550,4 +552,10 @@ def _cli(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(_cli())
+    code = _cli()
+    # The session is closed and every output flushed by now: skip the interpreter's
+    # teardown of numpy, scipy and the Zenoh runtime, which on a loaded machine made a
+    # stopped vehicle overrun supervisord's 2 s stop window.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

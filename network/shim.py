@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import queue
 import signal
 import sys
@@ -910,4 +911,9 @@ def _cli(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(_cli())
+    code = _cli()
+    # everything is closed and flushed: skip the interpreter's slow teardown (numpy,
+    # scipy, the Zenoh runtime), which could overrun supervisord's 2 s stop window
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

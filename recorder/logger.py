@@ -40,6 +40,7 @@ import argparse
 import enum
 import json
 import math
+import os
 import queue
 import signal
 import sys
@@ -507,4 +508,9 @@ def _cli(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(_cli())
+    code = _cli()
+    # everything is closed and flushed: skip the interpreter's slow teardown (numpy,
+    # scipy, the Zenoh runtime), which could overrun supervisord's 2 s stop window
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
