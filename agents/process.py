@@ -61,7 +61,7 @@ from cpf.messages import (
     encode_telemetry,
     user_name,
 )
-from cpf.rundir import Mode, RunInfo, load_run_fleet, read_secret
+from cpf.rundir import Mode, RunInfo, exit_process, load_run_fleet, read_secret
 from cpf.scenario import load_scenario
 from cpf.sim import ack_of, apply_grant
 
@@ -552,10 +552,4 @@ def _cli(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    code = _cli()
-    # The session is closed and every output flushed by now: skip the interpreter's
-    # teardown of numpy, scipy and the Zenoh runtime, which on a loaded machine made a
-    # stopped vehicle overrun supervisord's 2 s stop window.
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
+    exit_process(_cli())

@@ -26,10 +26,11 @@ import enum
 import json
 import os
 import re
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from cpf.errors import CpfError
 
@@ -276,3 +277,13 @@ def load_run_fleet(info: RunInfo) -> Any:
     if not isinstance(design, dict):
         raise RunDirError(f"{p}: the shared design is not a JSON object")
     return build_fleet_from_design(scn, design)
+
+
+def exit_process(code: int) -> NoReturn:
+    """End a fleet process (shim, logger, vehicle) once its session is closed and its
+    outputs flushed: ``os._exit`` skips the interpreter's teardown of numpy, scipy and
+    the Zenoh runtime, which on a loaded machine made a stopped process overrun
+    supervisord's 2 s stop window."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import queue
 import signal
 import sys
@@ -80,7 +79,7 @@ from cpf.messages import (
 from cpf.network.control import ControlPlane, remaining_graph_report
 from cpf.network.ingress import Bounds, Ingress, RejectLog
 from cpf.network.liveness import Liveness
-from cpf.rundir import DESIGN_FILE, Mode, RunInfo, load_run_fleet, write_run_design
+from cpf.rundir import DESIGN_FILE, Mode, RunInfo, exit_process, load_run_fleet, write_run_design
 from cpf.scenario import load_scenario
 from cpf.sim import NetworkCore, Record, RecordKind, drive_lockstep
 
@@ -911,9 +910,4 @@ def _cli(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    code = _cli()
-    # everything is closed and flushed: skip the interpreter's slow teardown (numpy,
-    # scipy, the Zenoh runtime), which could overrun supervisord's 2 s stop window
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
+    exit_process(_cli())

@@ -40,7 +40,6 @@ import argparse
 import enum
 import json
 import math
-import os
 import queue
 import signal
 import sys
@@ -78,7 +77,7 @@ from cpf.messages import (
     user_name,
 )
 from cpf.network.ingress import SEQ_WINDOW, Bounds, Ingress, RejectLog
-from cpf.rundir import RunInfo, load_run_fleet, read_processes, read_secret
+from cpf.rundir import RunInfo, exit_process, load_run_fleet, read_processes, read_secret
 from cpf.trace import METADATA_RUN, TraceWriter, seconds_to_ns
 
 #: Wall seconds to wait, after the shim's "ended", for the expected sequence numbers.
@@ -508,9 +507,4 @@ def _cli(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    code = _cli()
-    # everything is closed and flushed: skip the interpreter's slow teardown (numpy,
-    # scipy, the Zenoh runtime), which could overrun supervisord's 2 s stop window
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
+    exit_process(_cli())
