@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from cpf.agent import AgentConfig, AgentCore, PlantConfig
+from cpf.agent import AgentConfig, AgentCore, PlantConfig, next_update_instant
 from cpf.errors import CoordinationParameterError, ScenarioError
 from cpf.formation import FormationSchedule, Transition
 from cpf.graphs import EXPLICIT, Digraph, TopologyError, topology_graph
@@ -185,12 +185,6 @@ def graph_announcement(
     return announcement(scn, graph, gains, version, t_effective)
 
 
-def first_update_instant_at_or_after(t0: float, h: float, t: float) -> float:
-    """min { t_k = t0 + k h : t_k >= t } (s), tolerant to rounding of t."""
-    k = math.ceil((t - t0) / h - 1e-9)
-    return t0 + max(k, 0) * h
-
-
 def announcement(
     scn: Scenario, graph: Digraph, gains: Gains, version: int, t_effective: float
 ) -> TopologyAnnouncement:
@@ -310,7 +304,7 @@ def build_fleet(
     topology = announcement(scn, graph, gains, 1, scn.time.t0)
     planned: list[TopologyAnnouncement] = []
     for k, ev in enumerate(scn.events if scheduled is None else ()):
-        t_eff = first_update_instant_at_or_after(scn.time.t0, scn.time.h, ev.t)
+        t_eff = next_update_instant(scn.time.t0, scn.time.h, ev.t, strict=False)
         if t_eff <= scn.time.t0 or (planned and t_eff <= planned[-1].t_effective):
             raise ScenarioError(
                 f"events[{k}].t", f"takes effect at update instant {t_eff:g} s, which is not "

@@ -18,7 +18,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import psutil
 import pytest
@@ -30,6 +30,17 @@ P = TypeVar("P")
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
+
+
+def line_fleet(path: Path, n: int, **kw: Any) -> Path:
+    """Write ``benchmarks.scenarios.line_fleet_toml(n, **kw)`` (n paper vessels on
+    parallel lines) to ``path`` and return it: the fleets the chaos tests break."""
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    from benchmarks.scenarios import line_fleet_toml
+
+    path.write_text(line_fleet_toml(n, **kw))
+    return path
 GOLDEN = Path(__file__).resolve().parent / "cpf" / "analysis" / "golden"
 
 

@@ -13,7 +13,7 @@ from typing import Any
 
 import psutil
 import pytest
-from conftest import ROOT, CpfCli, leftovers
+from conftest import ROOT, CpfCli, leftovers, line_fleet
 
 from cpf.rundir import RunInfo
 from cpf.trace import iter_messages, read_metadata
@@ -165,13 +165,7 @@ def test_killed_vehicle_in_lockstep_is_restarted_and_the_trace_is_unchanged(
     """kill -9 of vehicle 2 mid-run in lockstep: supervisord restarts it, it resumes from
     its checkpoint, the shim grants it again; every topic of the trace equals the
     simulator's, and the result and the trace record the restart."""
-    import sys
-
-    sys.path.insert(0, str(ROOT))
-    from benchmarks.scenarios import line_fleet_toml
-
-    scn = cpf.cwd / "line3.toml"
-    scn.write_text(line_fleet_toml(3, duration=2000.0, fleet="line3"))
+    scn = line_fleet(cpf.cwd / "line3.toml", 3, duration=2000.0, fleet="line3")
     rd, out = cpf.cwd / "run", cpf.cwd / "ls.mcap"
     run = cpf.start("run", str(scn), "--out", str(out), "--run-dir", str(rd))
     run.wait_line(r"t = \d+(\.\d+)? s \(\d+ %\)", 120)  # a progress line: mid-run
@@ -256,13 +250,7 @@ def test_frozen_logger_is_never_taken_as_finished(cpf: CpfCli) -> None:
     goes as if it had left): the shim does not take that as the logger's end; when the
     logger comes back the shim announces the end again, the logger reports what it
     missed, and the run fails with the counts, without hanging."""
-    import sys
-
-    sys.path.insert(0, str(ROOT))
-    from benchmarks.scenarios import line_fleet_toml
-
-    scn = cpf.cwd / "line3.toml"
-    scn.write_text(line_fleet_toml(3, duration=2000.0, fleet="line3"))
+    scn = line_fleet(cpf.cwd / "line3.toml", 3, duration=2000.0, fleet="line3")
     rd, out = cpf.cwd / "run", cpf.cwd / "lf.mcap"
     run = cpf.start("run", str(scn), "--out", str(out), "--run-dir", str(rd))
     run.wait_line(r"t = \d+(\.\d+)? s \(\d+ %\)", 120)

@@ -10,21 +10,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import ROOT, CpfCli
+from conftest import ROOT, CpfCli, line_fleet
 
 from cpf.rundir import RunInfo, read_secret
 from cpf.trace import iter_messages, read_metadata
-
-
-def _line_fleet(tmp: Path, n: int, **kw: Any) -> Path:
-    import sys
-
-    sys.path.insert(0, str(ROOT))
-    from benchmarks.scenarios import line_fleet_toml
-
-    p = tmp / "fleet.toml"
-    p.write_text(line_fleet_toml(n, **kw))
-    return p
 
 
 def _results(rd: Path) -> dict[str, dict[str, Any]]:
@@ -37,7 +26,7 @@ def test_complete_graph_of_10_at_speed_60_does_not_hang(cpf: CpfCli) -> None:
     """10 vehicles, complete graph, h = 1 s, realtime at 60 x: this hung the shim (a
     callback holding the shim's lock while its own subscriber's queue filled).  Every
     transmission must be routed and recorded: 121 per vehicle x 9 receivers."""
-    scn = _line_fleet(cpf.cwd, 10, duration=120.0, h=1.0, topology="complete",
+    scn = line_fleet(cpf.cwd / "fleet.toml", 10, duration=120.0, h=1.0, topology="complete",
                       mode="realtime")
     rd, out = cpf.cwd / "run", cpf.cwd / "rt.mcap"
     res = cpf.run("run", str(scn), "--out", str(out), "--run-dir", str(rd), "--mode",

@@ -8,7 +8,7 @@ import json
 from collections import Counter, defaultdict
 
 import pytest
-from conftest import ROOT, CpfCli
+from conftest import CpfCli, line_fleet
 
 from cpf.rundir import RunInfo
 from cpf.trace import iter_messages, read_metadata
@@ -22,16 +22,10 @@ N = 10
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_soak_every_transmission_is_accounted_for(cpf: CpfCli) -> None:
-    import sys
-
-    sys.path.insert(0, str(ROOT))
-    from benchmarks.scenarios import line_fleet_toml
-
-    text = line_fleet_toml(N, duration=DURATION, h=1.0, topology="complete", mode="realtime")
-    text += ("[network]\n[network.loss]\nmodel = \"bernoulli\"\np = 0.1\n"
-             "[network.duplicate]\np = 0.05\n")
-    scn = cpf.cwd / "soak.toml"
-    scn.write_text(text)
+    scn = line_fleet(cpf.cwd / "soak.toml", N, duration=DURATION, h=1.0,
+                     topology="complete", mode="realtime")
+    scn.write_text(scn.read_text() + "[network]\n[network.loss]\nmodel = \"bernoulli\"\n"
+                   "p = 0.1\n[network.duplicate]\np = 0.05\n")
     rd, out = cpf.cwd / "run", cpf.cwd / "soak.mcap"
     res = cpf.run("run", str(scn), "--out", str(out), "--run-dir", str(rd), "--mode",
                   "realtime", "--speed", SPEED, timeout=280)
