@@ -42,6 +42,7 @@ from typing import Any
 
 from cpf.agent import AgentCore, Delivery, Telemetry, TopologySwitch, Transmission
 from cpf.errors import CpfError, MessageError
+from cpf.lockstep import ack_of, apply_grant
 from cpf.messages import (
     HEARTBEAT_PERIOD_S,
     LIMITS,
@@ -61,9 +62,15 @@ from cpf.messages import (
     encode_telemetry,
     user_name,
 )
-from cpf.rundir import Mode, RunInfo, exit_process, load_run_fleet, read_secret
-from cpf.scenario import load_scenario
-from cpf.sim import ack_of, apply_grant
+from cpf.rundir import (
+    Mode,
+    RunInfo,
+    VehicleSetup,
+    exit_process,
+    load_run_fleet,
+    load_vehicle_setup,
+    read_secret,
+)
 
 #: How often a blocked main loop wakes to check for SIGTERM, s (wall).
 POLL_S = 0.1
@@ -103,12 +110,26 @@ class Counters:
                   file=sys.stderr, flush=True)
 
 
-def load_core(run: RunInfo, vehicle: int) -> AgentCore:
-    """The agent core of ``vehicle`` from the run's scenario and shared gains."""
+def load_setup(run: RunInfo, vehicle: int) -> VehicleSetup:
+    """Vehicle ``vehicle``'s setup: the launcher's setup file or, when there is none (a
+    vehicle started by hand), one built from the run's scenario and shared gains (which
+    imports the scenario loader and numpy)."""
+    setup = load_vehicle_setup(run, vehicle)
+    if setup is not None:
+        return setup
+    from cpf.scenario import load_scenario
+
     fleet = load_run_fleet(run)
     if vehicle not in fleet.configs:
         raise CpfError(f"vehicle {vehicle} is not in scenario {run.scenario_path}")
-    return AgentCore(fleet.configs[vehicle])
+    cfg = fleet.configs[vehicle]
+    return VehicleSetup(config=cfg,
+                        t_end=cfg.t0 + load_scenario(run.scenario_path).time.duration)
+
+
+def load_core(run: RunInfo, vehicle: int) -> AgentCore:
+    """The agent core of ``vehicle`` at the start of the run."""
+    return AgentCore(load_setup(run, vehicle).config)
 
 
 @dataclass
@@ -493,7 +514,8 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
         say(f"vehicle {vehicle}: error: restarted more than {MAX_RESTARTS} times in this "
             "run; giving up")
         return EXIT_GAVE_UP
-    core = load_core(run, vehicle) if resume is None else resume.core
+    setup = load_setup(run, vehicle)
+    core = AgentCore(setup.config) if resume is None else resume.core
     if resume is not None:
         after = f"grant {resume.n}" if resume.n >= 0 else "its last transmission"
         say(f"vehicle {vehicle}: restarted; resuming after {after} "
@@ -503,7 +525,7 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
     counters = Counters()
     user = user_name(Role.VEHICLE, vehicle)
     cfg = client_config(run.router_port, user=user, password=read_secret(run, user))
-    scn_end = core.config.t0 + load_scenario(run.scenario_path).time.duration
+    scn_end = setup.t_end
     with zenoh.open(cfg) as session:
         say(f"vehicle {vehicle}: connected to {run.router_endpoint} as {user} ({run.mode.value})")
         try:

@@ -29,17 +29,17 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from cpf.errors import ControlParameterError
 from cpf.paths import PathSample
 from cpf.vehicle import Vec3, VesselModel
 
+if TYPE_CHECKING:  # numpy only for the verification path (the vehicle process runs without it)
+    import numpy as np
+
 __all__ = [
     "PAPER_PF_GAINS",
-    "S_MATRIX",
     "PFGains",
     "PFTerms",
     "lyapunov",
@@ -52,9 +52,24 @@ __all__ = [
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 
-S_MATRIX = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-"""The skew matrix with ``J_dot = r J S`` (read-only use)."""
-S_MATRIX.setflags(write=False)
+
+
+def _s_matrix() -> np.ndarray:
+    """The skew matrix with ``J_dot = r J S`` (read-only), ``S_MATRIX``."""
+    import numpy as np
+
+    S = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    S.setflags(write=False)
+    return S
+
+
+def __getattr__(name: str) -> Any:
+    # S_MATRIX is built on first use: importing this module must not import numpy
+    if name == "S_MATRIX":
+        S = _s_matrix()
+        globals()["S_MATRIX"] = S
+        return S
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def wrap_angle(a: float) -> float:
@@ -242,6 +257,9 @@ def pf_terms(
 
     Not for the hot path; used to cross-check the unrolled code and the derivation.
     """
+    import numpy as np
+
+    S_MATRIX = _s_matrix()
     eta_a = np.asarray(eta, dtype=float)
     nu_a = np.asarray(nu, dtype=float)
     smp = np.asarray(sample, dtype=float)

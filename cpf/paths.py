@@ -22,10 +22,14 @@ import math
 from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-
-import numpy as np
+from numbers import Integral, Real
+from typing import TYPE_CHECKING
 
 from cpf.errors import PathDiscontinuityError, PathError
+
+# numpy is imported only where an array is made (a vehicle process runs without it)
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "JOINT_TOLERANCE",
@@ -54,7 +58,7 @@ _KIND_ARC = 1
 
 
 def _finite(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+    if isinstance(value, bool) or not isinstance(value, Real):
         raise PathError(f"{name} must be a real number, got {value!r}")
     x = float(value)
     if not math.isfinite(x):
@@ -63,7 +67,7 @@ def _finite(name: str, value: object) -> float:
 
 
 def _point(name: str, value: object) -> tuple[float, float]:
-    if not isinstance(value, Sequence | np.ndarray) or len(value) != 2:
+    if (not isinstance(value, Sequence) and not hasattr(value, "__array__")) or len(value) != 2:
         raise PathError(f"{name} must be a pair (x, y), got {value!r}")
     return (_finite(f"{name}[0]", value[0]), _finite(f"{name}[1]", value[1]))
 
@@ -317,6 +321,8 @@ class CompositePath:
 
 def sample_path(path: CompositePath, gammas: Sequence[float] | np.ndarray) -> np.ndarray:
     """Convenience (not hot): ``path.eval`` at each gamma, as an ``(N, 9)`` array."""
+    import numpy as np
+
     return np.array([path.eval(float(g)) for g in np.asarray(gammas, dtype=float).ravel()])
 
 
@@ -535,7 +541,7 @@ def u_path(
         line_start_x: x (m) where the first line starts, < 55.
         exit_length: length (m) of the last line, > 0.
     """
-    if isinstance(i, bool) or not isinstance(i, int | np.integer) or i < 1:
+    if isinstance(i, bool) or not isinstance(i, Integral) or i < 1:
         raise PathError(f"u_path: vehicle index must be an integer >= 1, got {i!r}")
     x0 = _finite("line_start_x", line_start_x)
     if not x0 < 55.0:

@@ -23,8 +23,10 @@ user; otherwise everything belongs to the user who started the run (as before).
 from __future__ import annotations
 
 import enum
+import io
 import json
 import os
+import pickle
 import re
 import sys
 from collections.abc import Iterable, Mapping
@@ -277,6 +279,81 @@ def load_run_fleet(info: RunInfo) -> Any:
     if not isinstance(design, dict):
         raise RunDirError(f"{p}: the shared design is not a JSON object")
     return build_fleet_from_design(scn, design)
+
+
+#: ``RUN/setup/vehicle-<id>.pkl``: each vehicle's :class:`VehicleSetup`, written by the
+#: launcher once the gains are designed, so that a vehicle process starts without loading
+#: the scenario, designing anything or importing numpy.
+SETUP_DIR = "setup"
+#: Version of the setup files' contents.
+SETUP_VERSION = 1
+
+
+@dataclass(frozen=True)
+class VehicleSetup:
+    """What one vehicle process needs to start: its agent configuration and the end of
+    the run on the simulated clock (s)."""
+
+    config: Any  # cpf.agent.AgentConfig (not imported here: this module stays light)
+    t_end: float
+
+
+class _SetupUnpickler(pickle.Unpickler):
+    """Loads only the project's own classes (and functools.partial): a setup file is
+    written by the launcher, but nothing else should ever be instantiated from it."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        if module == "cpf" or module.startswith("cpf.") or (module, name) == (
+                "functools", "partial"):
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"{module}.{name} is not allowed in a setup file")
+
+
+def setup_path(info: RunInfo, vid: int) -> Path:
+    return info.path / SETUP_DIR / f"vehicle-{int(vid)}.pkl"
+
+
+def write_vehicle_setups(info: RunInfo, configs: Mapping[int, Any], duration: float) -> None:
+    """Write every vehicle's setup (mode 0644: the configuration is no secret); the run
+    ends ``duration`` s after each configuration's t0."""
+    d = info.path / SETUP_DIR
+    d.mkdir(exist_ok=True)
+    os.chmod(d, 0o755)
+    for vid, cfg in configs.items():
+        data = pickle.dumps({"v": SETUP_VERSION, "vid": int(vid),
+                             "setup": VehicleSetup(config=cfg, t_end=cfg.t0 + float(duration))},
+                            protocol=pickle.HIGHEST_PROTOCOL)
+        path = setup_path(info, vid)
+        tmp = path.with_name(path.name + ".tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, SHARED_MODE)
+        with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), SHARED_MODE)
+            f.write(data)
+        tmp.replace(path)
+
+
+def load_vehicle_setup(info: RunInfo, vid: int) -> VehicleSetup | None:
+    """Vehicle ``vid``'s setup, or None when the launcher wrote none (a vehicle started
+    by hand on a run directory of an older version)."""
+    path = setup_path(info, vid)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise RunDirError(f"{path}: cannot read the vehicle's setup: {exc.strerror}") from None
+    try:
+        obj = _SetupUnpickler(io.BytesIO(raw)).load()
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ValueError,
+            TypeError, IndexError, KeyError) as exc:
+        raise RunDirError(f"{path}: damaged setup file: {exc}") from None
+    if (not isinstance(obj, dict) or obj.get("v") != SETUP_VERSION or obj.get("vid") != vid
+            or not isinstance(obj.get("setup"), VehicleSetup)):
+        raise RunDirError(f"{path}: not a setup of vehicle {vid}")
+    setup: VehicleSetup = obj["setup"]
+    if getattr(setup.config, "vehicle_id", None) != vid:
+        raise RunDirError(f"{path}: not a setup of vehicle {vid}")
+    return setup
 
 
 def exit_process(code: int) -> NoReturn:

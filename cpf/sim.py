@@ -36,6 +36,7 @@ from cpf.agent import (
 )
 from cpf.errors import CpfError
 from cpf.links import LinkContext, LinkDecision
+from cpf.lockstep import ack_of, apply_grant
 from cpf.messages import Ack, Grant, NetEvent, Outcome, TopologyAnnouncement
 
 Position = tuple[float, float] | None
@@ -338,24 +339,6 @@ def make_grant(n: int, T: float, final: bool, events: Sequence[Delivery | Topolo
     return Grant(n=n, T=T, final=final,
                  deliveries=tuple(e for e in events if isinstance(e, Delivery)),
                  switches=tuple(e for e in events if isinstance(e, TopologySwitch)))
-
-
-def apply_grant(agent: AgentCore, grant: Grant) -> list[Telemetry | Transmission]:
-    """What a vehicle does with a grant: queue its events (all or nothing), integrate to
-    T; returns the outputs in time order (the vehicle process and the simulator both
-    call this)."""
-    agent.queue_all([*grant.deliveries, *grant.switches])
-    return agent.advance(grant.T)
-
-
-def ack_of(agent: AgentCore, n: int, txs: Sequence[Transmission]) -> Ack:
-    """The acknowledgement of grant ``n`` by ``agent`` after it applied it."""
-    return Ack(vid=agent.vehicle_id, n=n, t=agent.t, next_send=agent.next_send_time(),
-               state_seq=agent.last_telemetry_seq, chi_seq=agent.last_transmission_seq,
-               transmissions=tuple(txs), p=agent.position(),
-               p_send=agent.position_at_last_send(),
-               non_neighbour=agent.non_neighbour_deliveries, stale=agent.stale_deliveries,
-               unapplied=agent.causality_rejects)
 
 
 @dataclass

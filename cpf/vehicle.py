@@ -19,12 +19,10 @@ only when a model is constructed (validation, inverse of ``M``).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from types import MappingProxyType
-
-import numpy as np
 
 from cpf.errors import ModelError, UnknownPresetError
 
@@ -184,6 +182,8 @@ class VesselModel:
     M_inv_flat: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        import numpy as np  # here only: a vehicle process unpickles its model without numpy
+
         M = _as_mat3(self.M)
         A = np.array(M, dtype=float)
         scale = float(np.max(np.abs(A)))
@@ -223,7 +223,30 @@ class VesselModel:
         return ((a, b, c), (d, e, f), (g, h, i))
 
 
-PRESETS: Mapping[str, VesselModel] = MappingProxyType({"paper-vessel": VesselModel.paper()})
+class _Presets(Mapping[str, VesselModel]):
+    """Named vehicle models (read-only), each built (and validated with numpy) on first
+    use, so that importing this module does not import numpy."""
+
+    _makers: Mapping[str, Callable[[], VesselModel]] = MappingProxyType(
+        {"paper-vessel": VesselModel.paper})
+
+    def __init__(self) -> None:
+        self._built: dict[str, VesselModel] = {}
+
+    def __getitem__(self, name: str) -> VesselModel:
+        model = self._built.get(name)
+        if model is None:
+            model = self._built[name] = self._makers[name]()
+        return model
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._makers)
+
+    def __len__(self) -> int:
+        return len(self._makers)
+
+
+PRESETS: Mapping[str, VesselModel] = _Presets()
 """Named vehicle models (read-only)."""
 
 

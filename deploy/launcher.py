@@ -84,6 +84,7 @@ from cpf.deploy.programs import (
     render_config,
     socket_path,
     stop_order,
+    warm_bytecode,
 )
 from cpf.deploy.report import (
     ProgramResult,
@@ -234,6 +235,8 @@ def prepare(
         write_credentials(info, users, owners=accounts.secret_owners(programs),
                           router_owner=accounts.programs["shim"].owner)
         make_private_dirs(info, {n: a.owner for n, a in accounts.programs.items()})
+    if os.path.realpath(python) == os.path.realpath(sys.executable):
+        warm_bytecode()  # ~100 programs must not each compile cpf at start-up
     conf = render_config(info, programs, python=python, pythonpath=str(import_root()),
                          users=None if accounts is None else accounts.users)
     (rd / CONF_FILE).write_text(conf)
@@ -391,10 +394,13 @@ class Launcher:
         """Write the run's shared design (gains, scheduled topology versions)."""
         from cpf.errors import CpfError
         from cpf.fleet import build_fleet
-        from cpf.rundir import write_run_design
+        from cpf.rundir import write_run_design, write_vehicle_setups
 
         try:
-            write_run_design(self.info, build_fleet(self.scenario).design_json())
+            fleet = build_fleet(self.scenario)
+            write_run_design(self.info, fleet.design_json())
+            # each vehicle starts from its own setup file: no scenario, SOCP or numpy
+            write_vehicle_setups(self.info, fleet.configs, self.scenario.time.duration)
         except (CpfError, OSError) as exc:
             self._design_error = f"gain design failed: {exc}"
 
@@ -448,6 +454,18 @@ class Launcher:
             ) from None
         self.pids[prog.name] = int(self.rpc.info(prog.name)["pid"])
 
+    def _start_many(self, progs: Sequence[Program]) -> None:
+        failed = self.rpc.start_many([p.name for p in progs])
+        for prog in progs:
+            if prog.name in failed:
+                tail = log_tail(prog.log_file(self.info), 1)
+                raise LaunchError(
+                    f"{prog.name} failed to start ({failed[prog.name]}); see "
+                    f"{self._rel(prog.log_file(self.info))}" + (f": {tail[0]}" if tail else ""))
+        infos = {i["name"]: i for i in self.rpc.all_info()}
+        for prog in progs:
+            self.pids[prog.name] = int(infos[prog.name]["pid"])
+
     def _connect(self, shim: Program, deadline: float) -> None:
         """Open the operator's Zenoh session to the shim's router (retried until it listens)."""
         import zenoh
@@ -500,16 +518,13 @@ class Launcher:
         self._connect(shim, t0 + self.start_timeout)
         self._wait_alive([shim], t0)
         t = time.monotonic()
-        self.say("starting logger ...", end="")
-        self._start(logger)
-        self._wait_alive([logger], t)
-        t = time.monotonic()
-        self.say(f"starting {len(vehicles)} vehicles ({', '.join(v.name for v in vehicles)}) ...",
-                 end="")
-        for v in vehicles:
-            self._start(v)
+        # the logger and the vehicles start together (the shim waits for all of them
+        # before the run begins); supervisord spawns them in one request
+        self.say(f"starting the logger and {len(vehicles)} vehicles ("
+                 f"{', '.join(v.name for v in vehicles)}) ...", end="")
+        self._start_many([logger, *vehicles])
         self.write_processes()
-        self._wait_alive(vehicles, t)
+        self._wait_alive([logger, *vehicles], t)
         self.say(f"all {len(self.programs)} processes alive in {time.monotonic() - t0:.1f} s: "
                  f"fleet {self.info.fleet}, run dir {self._rel(self.info.run_dir)}")
 

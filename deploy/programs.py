@@ -128,6 +128,52 @@ def import_root() -> Path:
     return Path(cpf.__file__).parent.parent
 
 
+def _pyc_current(src: str, pyc: str) -> bool:
+    """Whether ``pyc`` is what the interpreter would accept for ``src``: its header
+    (PEP 552, timestamp-based) names this interpreter's magic, src's mtime and size."""
+    import importlib.util
+
+    try:
+        st = os.stat(src)
+        with open(pyc, "rb") as f:
+            head = f.read(16)
+    except OSError:
+        return False
+    return (len(head) == 16 and head[:4] == importlib.util.MAGIC_NUMBER
+            and int.from_bytes(head[4:8], "little") == 0
+            and int.from_bytes(head[8:12], "little") == int(st.st_mtime) & 0xFFFFFFFF
+            and int.from_bytes(head[12:16], "little") == st.st_size & 0xFFFFFFFF)
+
+
+def warm_bytecode(root: Path | None = None) -> int:
+    """Byte-compile the ``cpf`` package (its symlinked sub-packages included) where a
+    ``.pyc`` is missing or stale, so that no fleet process compiles at start-up: as
+    root the programs run as users who cannot write ``__pycache__``, and would compile
+    every module on every start.  Returns the number of files (re)compiled; a tree the
+    caller cannot write is left as it is."""
+    import importlib.util
+    import py_compile
+
+    pkg = (root or import_root()) / "cpf"
+    n = 0
+    for dirpath, _dirs, files in os.walk(pkg, followlinks=True):
+        if "__pycache__" in dirpath:
+            continue
+        for name in files:
+            if not name.endswith(".py"):
+                continue
+            src = os.path.join(dirpath, name)
+            pyc = importlib.util.cache_from_source(src)
+            if _pyc_current(src, pyc):
+                continue
+            try:
+                py_compile.compile(src, cfile=pyc, doraise=True)
+                n += 1
+            except (OSError, py_compile.PyCompileError):
+                continue  # not ours to write: the process compiles in memory
+    return n
+
+
 #: The vehicle process (it checkpoints, so supervisord may restart it).
 VEHICLE_MODULE = "cpf.agents.process"
 #: Exit status of a vehicle restarted too often (see cpf.agents.process).

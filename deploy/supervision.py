@@ -103,6 +103,19 @@ class Supervisor:
     def start(self, name: str) -> None:
         self._call("startProcess", name, True)
 
+    def start_many(self, names: Sequence[str]) -> dict[str, str]:
+        """Start ``names`` in one request (supervisord spawns them all in one pass, not
+        one round trip each); the fault message of each that failed to start, by name."""
+        calls = [{"methodName": "supervisor.startProcess", "params": [n, False]}
+                 for n in names]
+        try:
+            results = self._proxy.system.multicall(calls)
+        except RPC_DOWN:
+            self._transport.close()
+            raise
+        return {n: str(r.get("faultString", r)) for n, r in zip(names, results, strict=True)
+                if isinstance(r, dict)}
+
     def stop(self, name: str, wait: bool = True) -> bool:
         """Stop ``name`` (TERM to its group; with ``wait`` until it stopped, supervisord
         escalating to KILL after stopwaitsecs); False if it was not running."""

@@ -76,3 +76,71 @@ def test_a_grant_with_one_event_in_the_past_is_refused_whole() -> None:
     apply_grant(b, Grant(n=0, T=10.0, final=False))
     apply_grant(b, Grant(n=1, T=20.0, final=False, deliveries=(ok,)))
     assert a.chi == b.chi and a.t == b.t
+
+
+# --------------------------------------------------------------------------- start-up
+def test_a_vehicle_process_imports_neither_numpy_nor_the_scenario_loader() -> None:
+    """What a vehicle imports is its start-up cost on every one of ~100 processes
+    (issue 10): the plain-float agent core, the wire and Zenoh, nothing else."""
+    import subprocess
+    import sys
+
+    code = ("import sys, cpf.agents.process, cpf.network.zenoh_config\n"
+            "heavy = [m for m in ('numpy', 'scipy', 'cvxpy', 'cpf.scenario', 'cpf.links',"
+            " 'cpf.sim', 'tomllib') if m in sys.modules]\n"
+            "print(','.join(heavy))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=60)
+    assert out.stdout.strip() == "", out.stdout
+
+
+def _run_info(tmp_path: Path) -> Any:
+    from cpf.rundir import Mode, RunInfo
+
+    return RunInfo(run_id="r", fleet="f-000000", scenario_path=str(tmp_path / "s.toml"),
+                   mode=Mode.LOCKSTEP, speed=1.0, forever=False, router_port=1,
+                   out=str(tmp_path / "t.mcap"), run_dir=str(tmp_path))
+
+
+def test_vehicle_setups_round_trip_and_build_the_same_core(tmp_path: Path) -> None:
+    import pickle
+
+    from cpf.agent import AgentCore
+    from cpf.rundir import load_vehicle_setup, write_vehicle_setups
+
+    scn = load_scenario(ROOT / "scenarios" / "paper.toml")
+    fleet = build_fleet(scn)
+    info = _run_info(tmp_path)
+    write_vehicle_setups(info, fleet.configs, scn.time.duration)
+    for vid, cfg in fleet.configs.items():
+        setup = load_vehicle_setup(info, vid)
+        assert setup is not None
+        # (the model's f is a functools.partial: equal by content, not by ==)
+        assert pickle.dumps(setup.config) == pickle.dumps(cfg)
+        assert setup.t_end == cfg.t0 + scn.time.duration
+        a, b = AgentCore(cfg), AgentCore(setup.config)
+        # the same integration, bit for bit (plain floats survive pickling exactly)
+        outs_a, outs_b = a.advance(20.0), b.advance(20.0)
+        assert outs_a and outs_a == outs_b
+    assert load_vehicle_setup(info, 99) is None
+
+
+def test_a_setup_file_may_hold_only_the_projects_classes(tmp_path: Path) -> None:
+    import os
+    import pickle
+
+    from cpf.rundir import RunDirError, load_vehicle_setup, setup_path
+
+    info = _run_info(tmp_path)
+    path = setup_path(info, 1)
+    path.parent.mkdir()
+    # a pickle that would run a command when loaded
+    path.write_bytes(pickle.dumps({"v": 1, "vid": 1, "setup": os.system}))
+    with pytest.raises(RunDirError, match="posix.system is not allowed|is not allowed"):
+        load_vehicle_setup(info, 1)
+    path.write_bytes(b"\x80\x05garbage")
+    with pytest.raises(RunDirError, match="damaged setup file"):
+        load_vehicle_setup(info, 1)
+    path.write_bytes(pickle.dumps({"v": 1, "vid": 2, "setup": None}))
+    with pytest.raises(RunDirError, match="not a setup of vehicle 1"):
+        load_vehicle_setup(info, 1)
