@@ -23,7 +23,7 @@ from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from numbers import Integral, Real
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from cpf.errors import PathDiscontinuityError, PathError
 
@@ -67,9 +67,13 @@ def _finite(name: str, value: object) -> float:
 
 
 def _point(name: str, value: object) -> tuple[float, float]:
-    if (not isinstance(value, Sequence) and not hasattr(value, "__array__")) or len(value) != 2:
+    # a sequence or an array (numpy is not imported here: anything with __array__)
+    if not isinstance(value, Sequence) and not hasattr(value, "__array__"):
         raise PathError(f"{name} must be a pair (x, y), got {value!r}")
-    return (_finite(f"{name}[0]", value[0]), _finite(f"{name}[1]", value[1]))
+    pair: Any = value
+    if len(pair) != 2:
+        raise PathError(f"{name} must be a pair (x, y), got {value!r}")
+    return (_finite(f"{name}[0]", pair[0]), _finite(f"{name}[1]", pair[1]))
 
 
 @dataclass(frozen=True, slots=True)

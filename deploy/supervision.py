@@ -109,7 +109,7 @@ class Supervisor:
         calls = [{"methodName": "supervisor.startProcess", "params": [n, False]}
                  for n in names]
         try:
-            results = self._proxy.system.multicall(calls)
+            results: list[Any] = list(self._proxy.system.multicall(calls))  # type: ignore[arg-type]
         except RPC_DOWN:
             self._transport.close()
             raise

@@ -136,7 +136,7 @@ def test_a_setup_file_may_hold_only_the_projects_classes(tmp_path: Path) -> None
     path.parent.mkdir()
     # a pickle that would run a command when loaded
     path.write_bytes(pickle.dumps({"v": 1, "vid": 1, "setup": os.system}))
-    with pytest.raises(RunDirError, match="posix.system is not allowed|is not allowed"):
+    with pytest.raises(RunDirError, match=r"posix\.system is not allowed in a setup file"):
         load_vehicle_setup(info, 1)
     path.write_bytes(b"\x80\x05garbage")
     with pytest.raises(RunDirError, match="damaged setup file"):
