@@ -70,6 +70,7 @@ from cpf.rundir import (
     load_run_fleet,
     load_vehicle_setup,
     read_secret,
+    run_profiled,
 )
 
 #: How often a blocked main loop wakes to check for SIGTERM, s (wall).
@@ -574,4 +575,4 @@ def _cli(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    exit_process(_cli())
+    exit_process(run_profiled(_cli, "vehicle"))

@@ -319,11 +319,39 @@ def _bounded_int(text: str) -> int:
 
 
 def _depth_ok(obj: Any, limit: int) -> bool:
-    if isinstance(obj, dict):
-        return limit > 0 and all(_depth_ok(v, limit - 1) for v in obj.values())
-    if isinstance(obj, list):
-        return limit > 0 and all(_depth_ok(v, limit - 1) for v in obj)
+    """Whether the container ``obj`` nests at most ``limit`` levels (scalars are not
+    visited: only containers can make a value deep)."""
+    if limit <= 0:
+        return False
+    values = obj.values() if type(obj) is dict else obj
+    for v in values:
+        tv = type(v)
+        if (tv is dict or tv is list) and not _depth_ok(v, limit - 1):
+            return False
     return True
+
+
+#: A payload without a run of 20 digits and without a three-digit exponent holds no
+#: integer of more than 19 digits and no float literal that overflows (at most 19
+#: integer digits times 10**99): it is decoded by the C parser without per-number
+#: hooks (:data:`_FAST_JSON`).  Any other payload takes the strict path, number by
+#: number (:data:`_STRICT_JSON`); both give the same result or the same error.
+_NUMBER_CLASSES = bytes(
+    0x30 if 0x30 <= b <= 0x39 else 0x65 if b in (0x45, 0x65) else 0x2B if b == 0x2B else 0x20
+    for b in range(256))  # digits -> "0", e/E -> "e", "+" stays, anything else -> " "
+
+
+def _number_risk(data: bytes) -> bool:
+    """Whether ``data`` may hold an integer of more than 19 digits or an overflowing
+    float literal (a run of 20 digits, or a three-digit non-negative exponent); two
+    passes in C, not a regular expression."""
+    t = data.translate(_NUMBER_CLASSES)
+    return b"00000000000000000000" in t or b"e000" in t or b"e+000" in t
+
+
+_FAST_JSON = json.JSONDecoder(parse_constant=_reject_constant)
+_STRICT_JSON = json.JSONDecoder(parse_constant=_reject_constant, parse_float=_finite_float,
+                                parse_int=_bounded_int)
 
 
 def parse(raw: bytes | bytearray | memoryview | str, *, max_bytes: int) -> dict[str, Any]:
@@ -339,13 +367,10 @@ def parse(raw: bytes | bytearray | memoryview | str, *, max_bytes: int) -> dict[
         raw = raw.encode("utf-8", errors="surrogatepass")
     if len(raw) > max_bytes:
         raise MessageError(Reason.SIZE.value, f"{len(raw)} bytes, more than {max_bytes}")
+    data = bytes(raw)
     try:
-        obj = json.loads(
-            bytes(raw),
-            parse_constant=_reject_constant,
-            parse_float=_finite_float,
-            parse_int=_bounded_int,
-        )
+        decoder = _STRICT_JSON if _number_risk(data) else _FAST_JSON
+        obj = decoder.decode(data.decode("utf-8"))
     except MessageError:
         raise
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
@@ -353,7 +378,9 @@ def parse(raw: bytes | bytearray | memoryview | str, *, max_bytes: int) -> dict[
     if not isinstance(obj, dict):
         raise MessageError(Reason.TYPE.value, f"message is a JSON {type(obj).__name__}, "
                                               "not an object")
-    if not _depth_ok(obj, MAX_DEPTH):
+    # fewer brackets than levels: shallow enough without a walk
+    if (data.count(b"[") + data.count(b"{") > MAX_DEPTH
+            and not _depth_ok(obj, MAX_DEPTH)):
         raise MessageError(Reason.DEPTH.value, f"nested deeper than {MAX_DEPTH}")
     v = obj.get("v")
     if isinstance(v, bool) or not isinstance(v, int) or v != SCHEMA_VERSION:
@@ -362,10 +389,13 @@ def parse(raw: bytes | bytearray | memoryview | str, *, max_bytes: int) -> dict[
     return obj
 
 
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+
+
 def dumps(obj: Mapping[str, Any]) -> bytes:
     """Compact JSON; refuses NaN/inf so nothing non-finite goes on the wire."""
     try:
-        return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+        return _ENCODER.encode(obj).encode()
     except ValueError as exc:
         raise MessageError(Reason.NONFINITE.value, f"cannot encode: {exc}") from None
 
@@ -378,7 +408,11 @@ def _get(obj: Mapping[str, Any], name: str) -> Any:
 
 
 def _num(obj: Mapping[str, Any], name: str) -> float:
-    val = _get(obj, name)
+    val = obj[name] if name in obj else _get(obj, name)
+    if type(val) is float:  # the common case, first
+        if val - val == 0.0:  # finite (inf - inf and nan - nan are nan)
+            return val
+        raise MessageError(Reason.NONFINITE.value, f"field {name!r} is not finite")
     if isinstance(val, bool) or not isinstance(val, int | float):
         raise MessageError(Reason.TYPE.value, f"field {name!r} is not a number")
     f = float(val)
@@ -460,7 +494,9 @@ def _vec(obj: Mapping[str, Any], name: str, n: int) -> tuple[float, ...] | None:
         return None
     if not isinstance(val, list) or len(val) != n:
         raise MessageError(Reason.TYPE.value, f"field {name!r} is not a list of {n} numbers")
-    return tuple(_num({"x": x}, "x") for x in val)
+    if all(type(x) is float and x - x == 0.0 for x in val):  # finite floats: the common case
+        return tuple(val)
+    return tuple(_num({name: x}, name) for x in val)
 
 
 def _vec3(obj: Mapping[str, Any], name: str) -> tuple[float, float, float] | None:

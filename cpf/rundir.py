@@ -22,6 +22,7 @@ user; otherwise everything belongs to the user who started the run (as before).
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import io
 import json
@@ -29,7 +30,7 @@ import os
 import pickle
 import re
 import sys
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, NoReturn
@@ -354,6 +355,26 @@ def load_vehicle_setup(info: RunInfo, vid: int) -> VehicleSetup | None:
     if getattr(setup.config, "vehicle_id", None) != vid:
         raise RunDirError(f"{path}: not a setup of vehicle {vid}")
     return setup
+
+
+#: Environment variable: a directory where every fleet process (shim, logger, vehicle)
+#: writes a cProfile of its whole run, ``<program>-<pid>.prof`` (for benchmarks).
+PROFILE_ENV = "CPF_PROFILE_DIR"
+
+
+def run_profiled(main: Callable[[], int], program: str) -> int:
+    """``main()``, under cProfile when :data:`PROFILE_ENV` names a directory."""
+    where = os.environ.get(PROFILE_ENV)
+    if not where:
+        return main()
+    import cProfile
+
+    prof = cProfile.Profile()
+    try:
+        return prof.runcall(main)
+    finally:
+        with contextlib.suppress(OSError):
+            prof.dump_stats(os.path.join(where, f"{program}-{os.getpid()}.prof"))
 
 
 def exit_process(code: int) -> NoReturn:

@@ -79,7 +79,15 @@ from cpf.messages import (
 from cpf.network.control import ControlPlane, remaining_graph_report
 from cpf.network.ingress import Bounds, Ingress, RejectLog
 from cpf.network.liveness import Liveness
-from cpf.rundir import DESIGN_FILE, Mode, RunInfo, exit_process, load_run_fleet, write_run_design
+from cpf.rundir import (
+    DESIGN_FILE,
+    Mode,
+    RunInfo,
+    exit_process,
+    load_run_fleet,
+    run_profiled,
+    write_run_design,
+)
 from cpf.scenario import load_scenario
 from cpf.sim import NetworkCore, Record, RecordKind, drive_lockstep
 
@@ -910,4 +918,4 @@ def _cli(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    exit_process(_cli())
+    exit_process(run_profiled(_cli, "shim"))

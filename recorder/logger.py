@@ -77,7 +77,14 @@ from cpf.messages import (
     user_name,
 )
 from cpf.network.ingress import SEQ_WINDOW, Bounds, Ingress, RejectLog
-from cpf.rundir import RunInfo, exit_process, load_run_fleet, read_processes, read_secret
+from cpf.rundir import (
+    RunInfo,
+    exit_process,
+    load_run_fleet,
+    read_processes,
+    read_secret,
+    run_profiled,
+)
 from cpf.trace import METADATA_RUN, TraceWriter, seconds_to_ns
 
 #: Wall seconds to wait, after the shim's "ended", for the expected sequence numbers.
@@ -507,4 +514,4 @@ def _cli(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    exit_process(_cli())
+    exit_process(run_profiled(_cli, "logger"))
