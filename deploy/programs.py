@@ -31,9 +31,13 @@ SUPERVISORD_OUT = "supervisord.out"
 SUPERVISORD_LOG = "supervisord.log"
 RUNS_DIR = "runs"
 DEFAULT_TRACE = "trace.mcap"
-#: Wall seconds a program may take to exit after SIGTERM before it is killed (SIGKILL to
-#: its process group): supervisord's ``stopwaitsecs`` and the launcher's own deadline.
+#: Wall seconds a program may take to exit after SIGTERM before the launcher (or
+#: ``cpf down``) kills it (SIGKILL to its process group).
 STOP_WAIT_S = 2
+#: supervisord's own ``stopwaitsecs``: a later backstop, for a stop nobody watches (the
+#: launcher gone).  Were it STOP_WAIT_S, supervisord and the launcher would race to
+#: kill a stubborn program, and the launcher would report it as having stopped.
+SUPERVISORD_STOP_WAIT_S = STOP_WAIT_S + 2
 
 #: Longest unix socket path we bind (sun_path is 108 bytes with its NUL).
 _SUN_PATH_MAX = 100
@@ -228,7 +232,7 @@ def render_config(
             command=_conf_value(cmd, "command"),
             run_dir=rd,
             priority=prog.priority,
-            stopwaitsecs=STOP_WAIT_S,
+            stopwaitsecs=SUPERVISORD_STOP_WAIT_S,
             # a vehicle that dies is restarted by supervisord and resumes from its
             # checkpoint; anything else that dies fails the run
             autorestart="unexpected" if restartable(info, prog) else "false",

@@ -12,7 +12,7 @@ what it returns.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from cpf.errors import CpfError, MessageError
@@ -35,14 +35,15 @@ class ControlPlane:
         self.accepted = 0
         self.rejected = 0
 
-    def topology(self, raw: bytes, now: float, role: str = "operator"
-                 ) -> tuple[bytes, TopologyAnnouncement | None]:
-        """The reply to one request received at ``now`` (s), and the scheduled version
-        (None when refused).  Never raises: a bad request is a refusal with a reason."""
+    def topology(self, raw: bytes, now: float | Callable[[], float], role: str = "operator",
+                 lead: float | None = None) -> tuple[bytes, TopologyAnnouncement | None]:
+        """The reply to one request received at ``now`` (s, or a clock read after the
+        gain design), and the scheduled version (None when refused).  Never raises: a
+        bad request is a refusal with a reason."""
         try:
             req = decode_topology_request(raw)
             ann = topology_request(self.fleet, self.core, req.as_spec(), now,
-                                   requested_by=role)
+                                   requested_by=role, lead=lead)
             self.core.schedule(ann)
         except (MessageError, TopologyRejected) as exc:
             self.rejected += 1
@@ -59,35 +60,48 @@ class ControlPlane:
 
 
 def topology_request(
-    fleet: Fleet, core: NetworkCore, req: Mapping[str, Any], now: float, *,
-    requested_by: str | None = None,
+    fleet: Fleet, core: NetworkCore, req: Mapping[str, Any], now: float | Callable[[], float],
+    *, requested_by: str | None = None, lead: float | None = None,
 ) -> TopologyAnnouncement:
     """Validate a topology request and build its announcement (gains by the scenario's rule).
 
     ``req``: {"edges": "j->i,..."} or {"family": NAME, "leader": ID, "p": P, "seed": S},
     checked by exactly the rules of a scenario's ``[topology]``
     (:func:`cpf.fleet.graph_for_request`).  The change holds from the first update
-    instant after now + h/2 (so every agent hears of it before it takes effect).
+    instant after now + ``lead`` (default h/2), so every agent hears of it before it
+    takes effect.  ``now`` (s) may be a clock: it is then read after the gain design,
+    which takes a noticeable wall time (realtime runs go on meanwhile).
 
     Raises:
         TopologyRejected: unknown vehicle, bad syntax, no globally reachable vertex, the
             run ends first, gains too fast for the integration step, ...
     """
     from cpf.errors import GraphError, ScenarioError
-    from cpf.fleet import graph_announcement, graph_for_request
+    from cpf.fleet import announcement, check_integration_step, compute_gains, graph_for_request
 
+    scn = fleet.scenario
     try:
         graph = graph_for_request(fleet, req)
     except GraphError as exc:
         raise TopologyRejected(str(exc)) from None
-    t_eff = core.next_update_instant(now + 0.5 * fleet.scenario.time.h)
+
+    def first_instant() -> float:
+        t = now() if callable(now) else now
+        return core.next_update_instant(t + (0.5 * scn.time.h if lead is None else lead))
+
+    if first_instant() >= core.t_end:  # before designing anything
+        raise TopologyRejected(f"the run ends at {core.t_end:g} s, before the next update "
+                               f"instant {first_instant():g} s")
+    try:
+        gains = compute_gains(scn, graph)
+        check_integration_step(scn, graph, gains.Kc)
+    except ScenarioError as exc:
+        raise TopologyRejected(f"gains of this topology: {exc.message}") from None
+    t_eff = first_instant()
     if t_eff >= core.t_end:
         raise TopologyRejected(f"the run ends at {core.t_end:g} s, before the next update "
                                f"instant {t_eff:g} s")
-    try:
-        ann = graph_announcement(fleet.scenario, graph, core.latest.version + 1, t_eff)
-    except ScenarioError as exc:
-        raise TopologyRejected(f"gains of this topology: {exc.message}") from None
+    ann = announcement(scn, graph, gains, core.latest.version + 1, t_eff)
     return dataclasses.replace(ann, requested_by=requested_by)
 
 

@@ -106,6 +106,9 @@ POLL_S = 0.1
 #: Least wall seconds without a heartbeat before a vehicle counts as frozen (the bound
 #: is max(2 h / speed, this); lockstep: this).
 FREEZE_MIN_S = 2.0
+#: Realtime: least wall seconds between the announcement of a live topology change and
+#: the instant it holds from (the inbox switch must reach every vehicle before that).
+SWITCH_LEAD_WALL_S = 1.0
 #: Exit status: the run failed (a vehicle stopped answering, the logger left, ...).
 EXIT_FAULT = 1
 #: Exit status: the run completed but faults happened (a vehicle froze, was lost or
@@ -511,12 +514,21 @@ class Shim:
         return self.t >= self.core.t_end - slack
 
     def handle_control(self, now: float) -> None:
-        """Answer the topology requests received so far (main thread, round boundary)."""
+        """Answer the topology requests received so far (main thread, round boundary).
+
+        Lockstep: a change holds from the first update instant after the frontier
+        ``now`` + h/2 (deterministic).  Realtime: from the first after the clock, read
+        once the gains are designed, plus max(h/2, SWITCH_LEAD_WALL_S of wall time), so
+        every vehicle hears of it in time on a busy machine."""
         pending, self._pending_control = self._pending_control, []
+        realtime = self.run.mode is Mode.REALTIME
+        lead = (max(0.5 * self.fleet.scenario.time.h, SWITCH_LEAD_WALL_S * self.run.speed)
+                if realtime else None)
         for req in pending:
             payload = req.query.payload
             raw = payload.to_bytes() if payload is not None else b""
-            reply, ann = self.control.topology(raw, now, role=Role.OPERATOR.value)
+            reply, ann = self.control.topology(raw, self.now_sim if realtime else now,
+                                               role=Role.OPERATOR.value, lead=lead)
             if ann is None:
                 self.log("shim: topology request rejected")
             req.query.reply(req.query.key_expr, reply)

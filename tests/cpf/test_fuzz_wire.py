@@ -42,13 +42,14 @@ def test_the_fast_decoding_path_agrees_with_the_strict_one(
     from cpf import messages
     from cpf.errors import MessageError
 
-    def outcome(raw: bytes) -> object:
+    def outcome(raw: bytes) -> tuple[str, object]:
         try:
             return ("ok", messages.parse(raw, max_bytes=1 << 20))
         except MessageError as exc:
             return ("error", exc.reason)
 
-    corpus = fuzz.payloads(np.random.default_rng(7), 4000) + [
+    corpus = [
+        *fuzz.payloads(np.random.default_rng(7), 4000),
         b'{"v":1,"x":' + b"9" * 19 + b"}", b'{"v":1,"x":' + b"9" * 20 + b"}",
         b'{"v":1,"x":1e308}', b'{"v":1,"x":1e309}', b'{"v":1,"x":1.5e-400}',
         b'{"v":1,"x":-' + b"1" * 400 + b'.0}', b'{"v":1,"x":NaN}', b"[" * 100000,
