@@ -50,6 +50,30 @@ What happens to ``tx`` (sent at ``tx.t``) on edge j->i, in this order:
    lo + k (hi - lo) / (2^b - 1), k = 0 .. 2^b - 1, and q is clamped into [lo, hi]
    first; with ``chi_resolution`` = s the levels are the multiples of s.
 
+The sonar model (``[network.acoustic] model = "sonar"``, :mod:`cpf.acoustics` and
+docs/acoustics.md) replaces steps 1 and the acoustic parts of 2:
+
+* the sender's modem is the vehicle's one acoustic modem (``bitrate``, ``frame_bits``
+  of ``[network.acoustic]``, FIFO, no queue limit); every transmission of a vehicle with
+  a position goes on the air (:meth:`NetworkModel.transmit`, called by the network
+  core for each transmission whatever the topology), on air over
+  [t_on, t_off] = [t + wait, t + wait + airtime] at the sender and over
+  [t_on + d / c, t_off + d / c] at every other vehicle with a position, received there
+  at SL - TL(d);
+* instead of "out-of-range" and "range-loss": the frame is lost ("frame-error") with
+  probability p_loss = 1 - (1 - BER(Eb/N0(SNR(d))))^frame_bits, one keyed draw;
+* a delivered frame is then held by the network core until every frame that could
+  overlap its reception is known, and :meth:`NetworkModel.verdict` drops it with
+  "half-duplex" when the receiver's own frame was on air during the reception, or
+  "collision" when another frame's reception overlaps it at the receiver (whoever
+  sent it, whatever the topology) unless it is stronger than each overlapping frame by
+  ``capture_db``.  Overlaps are of open intervals, up to TIME_TOL.
+
+Every decision of an edge with both positions known under ``[network.acoustic]``
+carries ``range_m`` (distance at the send instant), ``p_loss`` (range model: the
+range-loss probability, 1 out of range; sonar: the frame-loss probability) and, with
+the sonar model, ``snr_db``; the network core copies them into the net event.
+
 Delay models (``DelayModel``; draws before correlation):
 
 * constant: d = mean;  uniform: d ~ U[min, max);
@@ -98,13 +122,15 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from statistics import NormalDist
 
+from cpf.acoustics import AcousticMedium, Arrival, SonarLink
 from cpf.agent import TIME_TOL, Transmission
 from cpf.errors import CpfError
 from cpf.netspec import (
+    AcousticModel,
     AcousticSpec,
     CapacitySpec,
     DelayModel,
@@ -147,6 +173,9 @@ class DropReason(enum.StrEnum):
     LOSS_BURST = "loss-burst"  #: a loss-burst window drew a loss
     LOSS = "loss"  #: the loss model (Bernoulli or Gilbert-Elliott) drew a loss
     RANGE_LOSS = "range-loss"  #: the acoustic range-dependent loss drew a loss
+    FRAME_ERROR = "frame-error"  #: sonar model: bit errors (p_loss from the SNR) lost it
+    HALF_DUPLEX = "half-duplex"  #: sonar model: it arrived while the receiver transmitted
+    COLLISION = "collision"  #: sonar model: another frame's reception overlapped it
 
 
 @dataclass(frozen=True)
@@ -159,12 +188,24 @@ class LinkDecision:
         reason: a :class:`DropReason` value when dropped, None when delivered.
         chi: the chi the receiver gets (m of xi): the sent chi, or its quantised value;
             None when dropped.
+        range_m: acoustic edge: distance sender-receiver at the send instant, m.
+        snr_db: sonar model: SNR at the receiver, dB.
+        p_loss: acoustic edge: the loss probability of the channel's draw (range-loss or
+            frame-error; 1 out of range).
+        rx_start, rx_end: sonar model, delivered: the reception interval at the receiver
+            (s); the frame still awaits :meth:`NetworkModel.verdict` (half-duplex,
+            collision).  None otherwise.
     """
 
     delivered: bool
     delay: float = 0.0
     reason: str | None = None
     chi: float | None = None
+    range_m: float | None = None
+    snr_db: float | None = None
+    p_loss: float | None = None
+    rx_start: float | None = None
+    rx_end: float | None = None
 
 
 @dataclass(frozen=True)
@@ -189,6 +230,7 @@ class Purpose(enum.IntEnum):
     DUPLICATE_DELAY = 5
     REORDER = 6
     RANGE_LOSS = 7
+    FRAME_ERROR = 8
     WINDOW = 16  #: + the window's index in ``NetworkSpec.windows``
 
 
@@ -425,11 +467,82 @@ class NetworkModel:
         self._acoustic = spec.acoustic
         self._edges: dict[tuple[int, int], _Edge] = {}
         self._modems: dict[int, _Channel] = {}
+        ac = spec.acoustic
+        sonar = ac.sonar if ac is not None and ac.model is AcousticModel.SONAR else None
+        self._sonar: SonarLink | None = None if sonar is None else sonar.link()
+        self._modem_cap = (None if sonar is None else
+                           CapacitySpec(bitrate=sonar.bitrate, frame_bits=sonar.frame_bits))
+        self._medium = (None if sonar is None else
+                        AcousticMedium(capture_db=sonar.capture_db, tol=TIME_TOL))
 
     @property
     def needs_positions(self) -> bool:
         """True when decisions depend on :class:`LinkContext` positions (acoustic channel)."""
         return self._acoustic is not None
+
+    @property
+    def shares_medium(self) -> bool:
+        """True with the sonar model: frames interfere (half-duplex, collisions), so the
+        network core calls :meth:`transmit` for every transmission and holds delivered
+        frames until :meth:`verdict` can be asked."""
+        return self._medium is not None
+
+    def _sonar_modem(self, src: int) -> _Channel:
+        channel = self._modems.get(src)
+        if channel is None:
+            assert self._modem_cap is not None
+            channel = self._modems[src] = _Channel(self._modem_cap)
+        return channel
+
+    def transmit(self, tx: Transmission,
+                 positions: Mapping[int, tuple[float, float] | None]) -> None:
+        """Put the frame of ``tx`` on the acoustic medium (sonar model; else nothing).
+
+        Its on-air interval at the sender (after the modem's queue) and its arrival
+        interval and received level SL - TL(d) at every other vehicle with a position
+        (``positions``: x, y m at the send instant).  A sender without a position (a
+        virtual vehicle) does not use the acoustic medium.
+        """
+        medium, sonar, ac = self._medium, self._sonar, self._acoustic
+        if medium is None or sonar is None or ac is None:
+            return
+        src_xy = positions.get(tx.src)
+        if src_xy is None:
+            return
+        if tx.seq < 0:
+            raise LinkModelError(f"sender {tx.src}: negative seq {tx.seq}")
+        chan = self._sonar_modem(tx.src)
+        cd = chan.frame(f"sender {tx.src}", tx.seq, tx.t)
+        assert cd is not None  # no queue limit
+        t_off = tx.t + cd
+        t_on = t_off - chan.airtime
+        arrivals: list[Arrival] = []
+        c = ac.c
+        for vid, xy in positions.items():
+            if vid == tx.src or xy is None:
+                continue
+            d = math.hypot(xy[0] - src_xy[0], xy[1] - src_xy[1])
+            prop = d / c
+            arrivals.append(Arrival(dst=vid, start=t_on + prop, end=t_off + prop,
+                                    level_db=sonar.received_level_db(d)))
+        medium.transmit(tx.src, tx.seq, t_on, t_off, arrivals)
+
+    def verdict(self, src: int, dst: int, seq: int) -> DropReason | None:
+        """Half-duplex or collision of frame ``seq`` of ``src`` at ``dst`` (None: received).
+
+        Only once every frame that could overlap its reception has been transmitted
+        (:meth:`transmit`): the network core asks when its horizon has passed rx_end.
+        """
+        if self._medium is None:
+            return None
+        v = self._medium.verdict(src, seq, dst)
+        return None if v is None else DropReason(v.value)
+
+    def forget(self, before: float) -> None:
+        """Drop medium intervals ending before ``before`` (s): no frame still to be judged
+        starts earlier."""
+        if self._medium is not None:
+            self._medium.forget(before)
 
     def _edge(self, src: int, dst: int) -> _Edge:
         link = self.spec.link(src, dst)
@@ -440,7 +553,9 @@ class NetworkModel:
         )
         channel: _Channel | None = None
         cap = link.capacity
-        if cap is not None and cap.bitrate is not None:
+        if self._sonar is not None:
+            channel = self._sonar_modem(src)
+        elif cap is not None and cap.bitrate is not None:
             if link.dedicated:
                 channel = _Channel(cap)
             else:
@@ -489,35 +604,52 @@ class NetworkModel:
             else:
                 chan_delay = cd
 
+        # the acoustic channel's view of the edge (annotates every decision)
+        prop = 0.0
+        distance: float | None = None
+        snr: float | None = None
+        p_ch = 0.0
+        out_of_range = False
+        ac = self._acoustic
+        sonar = self._sonar
+        if ac is not None and ctx is not None and ctx.src_xy is not None and ctx.dst_xy is not None:
+            distance = math.hypot(ctx.dst_xy[0] - ctx.src_xy[0], ctx.dst_xy[1] - ctx.src_xy[1])
+            prop = distance / ac.c
+            if sonar is not None:
+                snr = sonar.snr_db(distance)
+                p_ch = sonar.loss_probability(snr)
+            elif ac.max_range is not None and distance > ac.max_range:
+                out_of_range = True
+                p_ch = 1.0
+            else:
+                p_ch = acoustic_loss_probability(distance, ac)
+        ann = _Annotation(distance, snr, None if distance is None else p_ch)
+
         # 2. drops, in order of precedence
         for w in e.blocking:
             if w.t_start - TIME_TOL <= t < w.t_end - TIME_TOL:
-                return [_drop(DropReason(w.kind.value))]
+                return [ann.drop(DropReason(w.kind.value))]
         if modem_drop:
-            return [_drop(DropReason.CAPACITY)]
-        prop = 0.0
-        distance: float | None = None
-        ac = self._acoustic
-        if ac is not None and ctx is not None and ctx.src_xy is not None and ctx.dst_xy is not None:
-            distance = math.hypot(ctx.dst_xy[0] - ctx.src_xy[0], ctx.dst_xy[1] - ctx.src_xy[1])
-            if ac.max_range is not None and distance > ac.max_range:
-                return [_drop(DropReason.OUT_OF_RANGE)]
-            prop = distance / ac.c
+            return [ann.drop(DropReason.CAPACITY)]
+        if out_of_range:
+            return [ann.drop(DropReason.OUT_OF_RANGE)]
         for w, purpose in e.bursts:
             if w.t_start - TIME_TOL <= t < w.t_end - TIME_TOL and _u(key, purpose) < w.p:
-                return [_drop(DropReason.LOSS_BURST)]
+                return [ann.drop(DropReason.LOSS_BURST)]
         loss = e.link.loss
         if loss.model is LossModel.BERNOULLI:
             if _u(key, Purpose.LOSS) < loss.p:
-                return [_drop(DropReason.LOSS)]
+                return [ann.drop(DropReason.LOSS)]
         elif loss.model is LossModel.GILBERT_ELLIOTT:
             p = loss.loss_bad if e.ge_state_bad(seq, key) else loss.loss_good
             if _u(key, Purpose.LOSS) < p:
-                return [_drop(DropReason.LOSS)]
-        if distance is not None and ac is not None:
-            p_range = acoustic_loss_probability(distance, ac)
-            if p_range > 0.0 and _u(key, Purpose.RANGE_LOSS) < p_range:
-                return [_drop(DropReason.RANGE_LOSS)]
+                return [ann.drop(DropReason.LOSS)]
+        if distance is not None and p_ch > 0.0:
+            if sonar is not None:
+                if _u(key, Purpose.FRAME_ERROR) < p_ch:
+                    return [ann.drop(DropReason.FRAME_ERROR)]
+            elif _u(key, Purpose.RANGE_LOSS) < p_ch:
+                return [ann.drop(DropReason.RANGE_LOSS)]
 
         # 3.-5. delivered: delay, quantised chi, duplicate
         link = e.link
@@ -529,15 +661,29 @@ class NetworkModel:
         chi = tx.chi
         if e.quant is not None:
             chi = quantize_chi(chi, t, self.v_L, e.quant)
-        out = [LinkDecision(True, fixed + d_model, None, chi)]
+        rx_start = rx_end = None
+        if sonar is not None and distance is not None and e.channel is not None:
+            rx_end = t + fixed  # the frame's last bit reaches the receiver
+            rx_start = rx_end - e.channel.airtime
+        out = [LinkDecision(True, fixed + d_model, None, chi, ann.range_m, ann.snr_db,
+                            ann.p_loss, rx_start, rx_end)]
         if link.duplicate > 0.0 and _u(key, Purpose.DUPLICATE) < link.duplicate:
             d_dup = e.sample(_u(key, Purpose.DUPLICATE_DELAY))
-            out.append(LinkDecision(True, fixed + d_dup, None, chi))
+            out.append(LinkDecision(True, fixed + d_dup, None, chi, ann.range_m, ann.snr_db,
+                                    ann.p_loss, rx_start, rx_end))
         return out
 
 
-def _drop(reason: DropReason) -> LinkDecision:
-    return LinkDecision(False, 0.0, reason, None)
+@dataclass(frozen=True)
+class _Annotation:
+    """What an acoustic edge's decisions carry (see :class:`LinkDecision`)."""
+
+    range_m: float | None
+    snr_db: float | None
+    p_loss: float | None
+
+    def drop(self, reason: DropReason) -> LinkDecision:
+        return LinkDecision(False, 0.0, reason, None, self.range_m, self.snr_db, self.p_loss)
 
 
 def build_link_model(spec: NetworkSpec, seed: int, *, v_L: float) -> NetworkModel:

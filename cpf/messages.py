@@ -831,6 +831,11 @@ class NetEvent:
     Attributes:
         seq: shim's event counter.  t_send s; t_deliver s (None when dropped);
         delay s (None when dropped); reason: None when delivered.
+        range_m: acoustic edge: sender-receiver distance at the send instant, m, in
+            [0, MAX_RANGE_M].  snr_db: sonar model: SNR at the receiver, dB, |snr| <=
+            MAX_ABS_SNR_DB.  p_loss: acoustic edge: the loss probability the channel's
+            draw was made against, in [0, 1].  Each None (and absent from the JSON) when
+            it does not apply.
     """
 
     seq: int
@@ -842,13 +847,37 @@ class NetEvent:
     t_deliver: float | None = None
     delay: float | None = None
     reason: str | None = None
+    range_m: float | None = None
+    snr_db: float | None = None
+    p_loss: float | None = None
+
+
+#: Bounds of the acoustic fields of a net event (a decoder refuses values beyond them).
+MAX_RANGE_M = 1e9
+MAX_ABS_SNR_DB = 1e4
 
 
 def net_event_obj(ev: NetEvent) -> dict[str, Any]:
-    """The JSON object of a net event (also what the simulator's trace holds)."""
-    return {"v": SCHEMA_VERSION, "seq": ev.seq, "t": ev.t_send, "src": ev.src, "dst": ev.dst,
-            "tx_seq": ev.tx_seq, "t_send": ev.t_send, "outcome": ev.outcome.value,
-            "t_deliver": ev.t_deliver, "delay": ev.delay, "reason": ev.reason}
+    """The JSON object of a net event (also what the simulator's trace holds); the
+    acoustic fields only when set."""
+    obj: dict[str, Any] = {
+        "v": SCHEMA_VERSION, "seq": ev.seq, "t": ev.t_send, "src": ev.src, "dst": ev.dst,
+        "tx_seq": ev.tx_seq, "t_send": ev.t_send, "outcome": ev.outcome.value,
+        "t_deliver": ev.t_deliver, "delay": ev.delay, "reason": ev.reason}
+    if ev.range_m is not None:
+        obj["range_m"] = ev.range_m
+    if ev.snr_db is not None:
+        obj["snr_db"] = ev.snr_db
+    if ev.p_loss is not None:
+        obj["p_loss"] = ev.p_loss
+    return obj
+
+
+def _opt_bounded(obj: Mapping[str, Any], name: str, lo: float, hi: float) -> float | None:
+    x = _opt_num(obj, name)
+    if x is not None and not lo <= x <= hi:
+        raise MessageError(Reason.RANGE.value, f"field {name!r} = {x!r} outside [{lo}, {hi}]")
+    return x
 
 
 def encode_net_event(ev: NetEvent) -> bytes:
@@ -865,7 +894,10 @@ def decode_net_event(raw: bytes | str) -> NetEvent:
         return NetEvent(seq=_int(obj, "seq"), src=_int(obj, "src", 1), dst=_int(obj, "dst", 1),
                         tx_seq=_int(obj, "tx_seq"), t_send=_num(obj, "t_send"), outcome=outcome,
                         t_deliver=_opt_num(obj, "t_deliver"), delay=_opt_num(obj, "delay"),
-                        reason=_opt_str(obj, "reason", 64))
+                        reason=_opt_str(obj, "reason", 64),
+                        range_m=_opt_bounded(obj, "range_m", 0.0, MAX_RANGE_M),
+                        snr_db=_opt_bounded(obj, "snr_db", -MAX_ABS_SNR_DB, MAX_ABS_SNR_DB),
+                        p_loss=_opt_bounded(obj, "p_loss", 0.0, 1.0))
 
     return _decode(raw, LIMITS.event, build)
 

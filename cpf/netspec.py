@@ -60,11 +60,29 @@ Full example (every table and every key with a default is optional):
     order = [1, 2, 3]         # default: vehicle ids ascending
 
     [network.acoustic]        # needs the vehicles' positions (virtual vehicles: none)
+    model = "range"           # "range" (default, the keys below) | "sonar" (see below)
     c = 1500.0                # m/s (default 1500); propagation delay = distance / c
     max_range = 2000.0        # m; beyond: dropped "out-of-range" (default: no limit)
     base_loss = 0.0           # p_loss(d) = base_loss (default 0)
     loss_at_range = 0.5       #   + (loss_at_range - base_loss) (d / max_range)^loss_exponent
     loss_exponent = 2.0       # (defaults 0 and 2; both need max_range)
+
+    # or, the sonar equation with half-duplex modems and collisions (docs/acoustics.md):
+    # [network.acoustic]
+    # model = "sonar"
+    # c = 1500.0              # m/s
+    # frequency_khz = 25.0    # carrier, kHz, in [0.1, 1000] (Thorp's absorption)
+    # bandwidth_hz = 5000.0   # B, Hz, in [1, 1e6] and <= 2000 frequency_khz
+    # bitrate = 500.0         # R, bit/s, in (0, 1e6]
+    # frame_bits = 256        # bits per frame (airtime frame_bits / bitrate, s)
+    # source_level_db = 170.0 # SL, dB re 1 uPa at 1 m, in [100, 250]
+    # spreading = 1.5         # k in [1, 2] (default 1.5)
+    # modulation = "bpsk"     # "bpsk" (default) | "bfsk" (non-coherent)
+    # noise = "constant"      # "constant" (default: noise_level_db) | "wenz"
+    # noise_level_db = 50.0   # NL, dB re 1 uPa^2/Hz, in [0, 140] (noise = "constant")
+    # shipping = 0.5          # in [0, 1]    (noise = "wenz", required)
+    # wind_speed = 5.0        # m/s, [0, 50] (noise = "wenz", required)
+    # capture_db = 10.0       # dB in [0, 100]; default: no capture (overlaps drop both)
 
     [network.edges."2->1"]    # per-edge overrides: whole sub-tables replace the defaults
     delay = { model = "constant", mean = 1.5 }
@@ -102,6 +120,13 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+from cpf.acoustics import (
+    Modulation,
+    SonarLink,
+    noise_band_db,
+    thorp_db_per_km,
+    wenz_noise_db,
+)
 from cpf.errors import GraphError, ScenarioError
 from cpf.graphs import MAX_VEHICLE_ID, parse_edge, parse_edges
 from cpf.tomlcheck import at_most as _at_most
@@ -148,6 +173,20 @@ class LossModel(enum.Enum):
     NONE = "none"
     BERNOULLI = "bernoulli"
     GILBERT_ELLIOTT = "gilbert-elliott"
+
+
+class AcousticModel(enum.Enum):
+    """How the acoustic channel decides losses."""
+
+    RANGE = "range"  #: p_loss a polynomial of distance (max_range, base_loss, ...)
+    SONAR = "sonar"  #: the sonar equation, half-duplex modems and collisions
+
+
+class NoiseModel(enum.Enum):
+    """Ambient noise of the sonar model."""
+
+    CONSTANT = "constant"  #: a constant spectral level noise_level_db
+    WENZ = "wenz"  #: Wenz-style turbulence + shipping + wind + thermal at the carrier
 
 
 class WindowKind(enum.Enum):
@@ -351,6 +390,67 @@ class TdmaSpec:
 
 
 @dataclass(frozen=True)
+class SonarSpec:
+    """The sonar-equation channel (``model = "sonar"``), see :mod:`cpf.acoustics`.
+
+    Attributes:
+        frequency_khz: carrier frequency f, kHz (Thorp's absorption, Wenz noise).
+        bandwidth_hz: receiver band B, Hz.
+        bitrate: R, bit/s; with ``frame_bits`` the modem's airtime frame_bits / R, s.
+        frame_bits: n, bits per frame (frame loss 1 - (1 - BER)^n).
+        source_level_db: SL, dB re 1 uPa at 1 m.
+        spreading: k, 1 (cylindrical) .. 2 (spherical).
+        modulation: BPSK (coherent) or BFSK (non-coherent).
+        noise: constant or Wenz.
+        noise_level_db: NL, dB re 1 uPa^2/Hz (constant noise).
+        shipping: shipping activity in [0, 1] (Wenz).  wind_speed: m/s (Wenz).
+        capture_db: a frame overlapping others at a receiver survives when its received
+            level exceeds each of theirs by at least this many dB; None: no capture
+            (every overlapping frame is lost).
+    """
+
+    frequency_khz: float
+    bandwidth_hz: float
+    bitrate: float
+    frame_bits: int
+    source_level_db: float
+    spreading: float = 1.5
+    modulation: Modulation = Modulation.BPSK
+    noise: NoiseModel = NoiseModel.CONSTANT
+    noise_level_db: float | None = None
+    shipping: float | None = None
+    wind_speed: float | None = None
+    capture_db: float | None = None
+
+    @property
+    def airtime(self) -> float:
+        """Duration of one frame on the medium, frame_bits / bitrate (s)."""
+        return self.frame_bits / self.bitrate
+
+    @property
+    def noise_psd_db(self) -> float:
+        """Noise spectral level at the carrier, dB re 1 uPa^2/Hz."""
+        if self.noise is NoiseModel.WENZ:
+            assert self.shipping is not None and self.wind_speed is not None
+            return wenz_noise_db(self.frequency_khz, self.shipping, self.wind_speed)
+        assert self.noise_level_db is not None
+        return self.noise_level_db
+
+    def link(self) -> SonarLink:
+        """The distance-independent terms of the sonar equation."""
+        return SonarLink(
+            source_level_db=self.source_level_db,
+            spreading=self.spreading,
+            alpha_db_per_km=thorp_db_per_km(self.frequency_khz),
+            noise_db=noise_band_db(self.noise_psd_db, self.bandwidth_hz),
+            bandwidth_hz=self.bandwidth_hz,
+            bitrate=self.bitrate,
+            frame_bits=self.frame_bits,
+            modulation=self.modulation,
+        )
+
+
+@dataclass(frozen=True)
 class AcousticSpec:
     """Underwater acoustic channel between vehicles with known positions.
 
@@ -361,6 +461,8 @@ class AcousticSpec:
         loss_at_range: loss probability at ``max_range``.
         loss_exponent: > 0; p_loss(d) = base_loss + (loss_at_range - base_loss)
             (d / max_range)^loss_exponent (base_loss alone without ``max_range``).
+        model: range (the four keys above) or sonar (``sonar``).
+        sonar: the sonar-equation parameters (``model = "sonar"``), else None.
     """
 
     c: float = 1500.0
@@ -368,6 +470,8 @@ class AcousticSpec:
     base_loss: float = 0.0
     loss_at_range: float = 0.0
     loss_exponent: float = 2.0
+    model: AcousticModel = AcousticModel.RANGE
+    sonar: SonarSpec | None = None
 
 
 @dataclass(frozen=True)
@@ -725,10 +829,86 @@ def _parse_tdma(raw: object, ids: tuple[int, ...], h: float) -> TdmaSpec:
     return spec
 
 
+_RANGE_KEYS = ("max_range", "base_loss", "loss_at_range", "loss_exponent")
+_SONAR_KEYS = ("frequency_khz", "bandwidth_hz", "bitrate", "frame_bits", "source_level_db",
+               "spreading", "modulation", "noise", "noise_level_db", "shipping", "wind_speed",
+               "capture_db")
+_NOISE_KEYS: dict[NoiseModel, tuple[str, ...]] = {
+    NoiseModel.CONSTANT: ("noise_level_db",),
+    NoiseModel.WENZ: ("shipping", "wind_speed"),
+}
+
+
+def _in_range(value: object, where: str, lo: float, hi: float, unit: str) -> float:
+    """A number in [lo, hi] (``unit`` names it in the message)."""
+    x = _float(value, where)
+    if not lo <= x <= hi:
+        raise ScenarioError(where, f"expected {unit} in [{lo:g}, {hi:g}], found {x!r}")
+    return x
+
+
+def _parse_sonar(tbl: Mapping[str, Any], where: str) -> SonarSpec:
+    def req(key: str) -> Any:
+        return _require(tbl, where, key, ' (with model = "sonar")')
+
+    freq = _in_range(req("frequency_khz"), f"{where}.frequency_khz", 0.1, 1000.0,
+                     "a carrier frequency (kHz)")
+    band = _in_range(req("bandwidth_hz"), f"{where}.bandwidth_hz", 1.0, 1e6,
+                     "a bandwidth (Hz)")
+    if band > 2000.0 * freq:
+        raise ScenarioError(
+            f"{where}.bandwidth_hz",
+            f"expected a band of at most 2 x the carrier ({2000.0 * freq:g} Hz for "
+            f"frequency_khz = {freq!r}: the band cannot reach below 0 Hz), found {band!r}",
+        )
+    bitrate = _positive(req("bitrate"), f"{where}.bitrate")
+    if bitrate > 1e6:
+        raise ScenarioError(f"{where}.bitrate",
+                            f"expected a bit rate (bit/s) in (0, 1e+06], found {bitrate!r}")
+    frame_bits = _at_most(_int(req("frame_bits"), f"{where}.frame_bits", minimum=1),
+                          f"{where}.frame_bits", MAX_FRAME_BITS)
+    sl = _in_range(req("source_level_db"), f"{where}.source_level_db", 100.0, 250.0,
+                   "a source level (dB re 1 uPa at 1 m)")
+    spreading = _in_range(tbl.get("spreading", 1.5), f"{where}.spreading", 1.0, 2.0,
+                          "a spreading factor k (1 cylindrical, 2 spherical)")
+    modulation = _enum_value(Modulation, tbl.get("modulation", "bpsk"), f"{where}.modulation")
+    noise = _enum_value(NoiseModel, tbl.get("noise", "constant"), f"{where}.noise")
+    for other, keys in _NOISE_KEYS.items():
+        if other is noise:
+            continue
+        for key in keys:
+            if key in tbl:
+                raise ScenarioError(f"{where}.{key}",
+                                    f'only allowed with noise = "{other.value}"')
+    nl = ship = wind = None
+    if noise is NoiseModel.CONSTANT:
+        nl = _in_range(_require(tbl, where, "noise_level_db", ' (with noise = "constant")'),
+                       f"{where}.noise_level_db", 0.0, 140.0,
+                       "a noise spectral level (dB re 1 uPa^2/Hz)")
+    else:
+        why = ' (with noise = "wenz")'
+        ship = _in_range(_require(tbl, where, "shipping", why), f"{where}.shipping", 0.0, 1.0,
+                         "a shipping activity")
+        wind = _in_range(_require(tbl, where, "wind_speed", why), f"{where}.wind_speed",
+                         0.0, 50.0, "a wind speed (m/s)")
+    capture = (_in_range(tbl["capture_db"], f"{where}.capture_db", 0.0, 100.0,
+                         "a capture threshold (dB)")
+               if "capture_db" in tbl else None)
+    return SonarSpec(frequency_khz=freq, bandwidth_hz=band, bitrate=bitrate,
+                     frame_bits=frame_bits, source_level_db=sl, spreading=spreading,
+                     modulation=modulation, noise=noise, noise_level_db=nl, shipping=ship,
+                     wind_speed=wind, capture_db=capture)
+
+
 def _parse_acoustic(raw: object) -> AcousticSpec:
     where = "network.acoustic"
     tbl = _table(raw, where)
-    _keys(tbl, where, ("c", "max_range", "base_loss", "loss_at_range", "loss_exponent"))
+    model = _enum_value(AcousticModel, tbl.get("model", "range"), f"{where}.model")
+    if model is AcousticModel.SONAR:
+        _keys(tbl, where, ("model", "c", *_SONAR_KEYS), ' with model = "sonar"')
+        return AcousticSpec(c=_positive(tbl.get("c", 1500.0), f"{where}.c"), model=model,
+                            sonar=_parse_sonar(tbl, where))
+    _keys(tbl, where, ("model", "c", *_RANGE_KEYS), ' with model = "range"')
     max_range = _opt(tbl, where, "max_range", _positive)
     if max_range is None:
         for key in ("loss_at_range", "loss_exponent"):
@@ -819,6 +999,27 @@ def _check_airtime(cap: CapacitySpec | None, tdma: TdmaSpec | None, where: str) 
         )
 
 
+def _check_sonar_capacity(cap: CapacitySpec | None, sonar: SonarSpec, where: str) -> None:
+    """With the sonar model the modem is [network.acoustic]'s: a capacity table may only
+    quantise chi."""
+    if cap is None:
+        return
+    for key, value in (("bitrate", cap.bitrate), ("frame_bits", cap.frame_bits),
+                       ("queue_limit", cap.queue_limit)):
+        if value is not None:
+            raise ScenarioError(
+                f"{where}.{key}",
+                'not allowed with network.acoustic.model = "sonar" (the modem is '
+                "network.acoustic.bitrate and frame_bits, one per vehicle, no queue limit)",
+            )
+    if cap.chi_bits is not None and cap.chi_bits > sonar.frame_bits:
+        raise ScenarioError(
+            f"{where}.chi_bits",
+            f"expected chi_bits <= network.acoustic.frame_bits = {sonar.frame_bits}, "
+            f"found {cap.chi_bits}",
+        )
+
+
 def parse_network(
     raw: Mapping[str, Any], *, ids: Sequence[int], h: float, t0: float
 ) -> NetworkSpec:
@@ -846,7 +1047,12 @@ def parse_network(
     default = LinkSpec(**_parse_link_tables(tbl, where))
     tdma = _parse_tdma(tbl["tdma"], id_t, h) if "tdma" in tbl else None
     acoustic = _parse_acoustic(tbl["acoustic"]) if "acoustic" in tbl else None
+    sonar = acoustic.sonar if acoustic is not None else None
     _check_airtime(default.capacity, tdma, "network.capacity")
+    if sonar is not None:
+        _check_sonar_capacity(default.capacity, sonar, "network.capacity")
+        _check_airtime(CapacitySpec(bitrate=sonar.bitrate, frame_bits=sonar.frame_bits), tdma,
+                       "network.acoustic")
 
     overrides: list[EdgeOverride] = []
     if "edges" in tbl:
@@ -862,6 +1068,8 @@ def parse_network(
             _keys(et, ew, _LINK_KEYS)
             parts = _parse_link_tables(et, ew)
             _check_airtime(parts.get("capacity"), tdma, f"{ew}.capacity")
+            if sonar is not None:
+                _check_sonar_capacity(parts.get("capacity"), sonar, f"{ew}.capacity")
             overrides.append(EdgeOverride(src=j, dst=i, **parts))
     overrides.sort(key=lambda o: (o.src, o.dst))
 

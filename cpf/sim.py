@@ -17,6 +17,7 @@ core keeps the deliveries in a timer heap (:meth:`NetworkCore.due`).
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import heapq
 import math
@@ -35,7 +36,7 @@ from cpf.agent import (
     next_update_instant,
 )
 from cpf.errors import CpfError
-from cpf.links import LinkContext, LinkDecision
+from cpf.links import LinkContext, LinkDecision, NetworkModel
 from cpf.messages import Ack, Grant, NetEvent, Outcome, TopologyAnnouncement
 
 Position = tuple[float, float] | None
@@ -130,6 +131,9 @@ class NetworkCore:
         # realtime: deliveries waiting for their delivery instant (t_deliver, order, dst)
         self._timers: list[tuple[float, int, int, Delivery]] = []
         self._order = 0
+        # sonar model: frames on air, held until no unseen frame can overlap them
+        self._medium = link if isinstance(link, NetworkModel) and link.shares_medium else None
+        self._on_air: list[tuple[Transmission, int, LinkDecision]] = []
 
     # ------------------------------------------------------------------ queries
     @property
@@ -260,8 +264,14 @@ class NetworkCore:
         return out
 
     def next_due(self) -> float | None:
-        """Realtime: the earliest delivery instant still waiting (None: nothing), s."""
-        return self._timers[0][0] if self._timers else None
+        """Realtime: the earliest delivery instant still waiting, or reception end of a
+        frame on air (sonar model, see :meth:`settle`), s; None: nothing."""
+        nxt = self._timers[0][0] if self._timers else None
+        for _tx, _dst, dec in self._on_air:
+            assert dec.rx_end is not None
+            if nxt is None or dec.rx_end < nxt:
+                nxt = dec.rx_end
+        return nxt
 
     # ------------------------------------------------------------------ routing
     def receivers(self, src: int, t: float) -> tuple[int, ...]:
@@ -276,9 +286,17 @@ class NetworkCore:
         in ``down`` (its process is gone, realtime) gets a dropped event with reason
         ``receiver-down``; the link model still decides, so its random draws do not
         depend on the outage.
+
+        With a shared acoustic medium (sonar model) the frame first goes on the air
+        (heard by every vehicle with a position, whatever the topology), and a delivered
+        frame is held, not returned: :meth:`settle` returns it once no frame still
+        unseen can overlap its reception.
         """
         if src_pos is not None:
             self._positions[tx.src] = src_pos
+        medium = self._medium
+        if medium is not None:
+            medium.transmit(tx, self._positions)
         out: list[tuple[int, Delivery | None, NetEvent]] = []
         for dst in self.receivers(tx.src, tx.t):
             ctx = LinkContext(src_xy=self._positions.get(tx.src),
@@ -287,10 +305,44 @@ class NetworkCore:
             if not decisions:
                 raise CpfError(f"link model returned no decision for {tx.src}->{dst}")
             if dst in down:
-                decisions = (LinkDecision(delivered=False, delay=0.0, chi=None,
-                                          reason=RECEIVER_DOWN),)
+                decisions = (dataclasses.replace(
+                    decisions[0], delivered=False, delay=0.0, chi=None, reason=RECEIVER_DOWN,
+                    rx_start=None, rx_end=None),)
             for dec in decisions:
-                out.append(self._one(tx, dst, dec))
+                if medium is not None and dec.delivered and dec.rx_end is not None:
+                    self._on_air.append((tx, dst, dec))
+                else:
+                    out.append(self._one(tx, dst, dec))
+        return out
+
+    def settle(self, horizon: float) -> list[tuple[int, Delivery | None, NetEvent]]:
+        """Judge the frames on air whose reception ends by ``horizon`` (s), in routing order.
+
+        ``horizon``: no transmission still to be routed starts before it (lockstep: the
+        next grant, inf at the end; realtime: now).  Such a frame cannot overlap a
+        reception that ends by then, so half-duplex and collisions are decided exactly.
+        Returns their deliveries (also queued, see :meth:`take`) or drops, as
+        :meth:`route` does; nothing without a shared medium.
+        """
+        medium = self._medium
+        if medium is None or not self._on_air:
+            return []
+        out: list[tuple[int, Delivery | None, NetEvent]] = []
+        keep: list[tuple[Transmission, int, LinkDecision]] = []
+        for tx, dst, dec in self._on_air:
+            assert dec.rx_end is not None and dec.rx_start is not None
+            if dec.rx_end > horizon + TIME_TOL:
+                keep.append((tx, dst, dec))
+                continue
+            why = medium.verdict(tx.src, dst, tx.seq)
+            if why is not None:
+                dec = dataclasses.replace(dec, delivered=False, delay=0.0, chi=None,
+                                          reason=why.value)
+            out.append(self._one(tx, dst, dec))
+        self._on_air = keep
+        oldest = min((d.rx_start for _t, _d, d in keep if d.rx_start is not None),
+                     default=horizon)
+        medium.forget(min(horizon, oldest))
         return out
 
     def _one(
@@ -303,7 +355,8 @@ class NetworkCore:
             self._dropped += 1
             self._dropped_by_reason[reason] = self._dropped_by_reason.get(reason, 0) + 1
             ev = NetEvent(seq=seq, src=tx.src, dst=dst, tx_seq=tx.seq, t_send=tx.t,
-                          outcome=Outcome.DROPPED, reason=reason)
+                          outcome=Outcome.DROPPED, reason=reason, range_m=dec.range_m,
+                          snr_db=dec.snr_db, p_loss=dec.p_loss)
             return dst, None, ev
         if not (math.isfinite(dec.delay) and dec.delay >= 0.0):
             raise CpfError(f"link model returned bad delay {dec.delay!r}")
@@ -313,7 +366,8 @@ class NetworkCore:
         self._pending[dst].append(dl)
         self._delivered += 1
         ev = NetEvent(seq=seq, src=tx.src, dst=dst, tx_seq=tx.seq, t_send=tx.t,
-                      outcome=Outcome.DELIVERED, t_deliver=t_d, delay=dec.delay)
+                      outcome=Outcome.DELIVERED, t_deliver=t_d, delay=dec.delay,
+                      range_m=dec.range_m, snr_db=dec.snr_db, p_loss=dec.p_loss)
         return dst, dl, ev
 
 
@@ -411,7 +465,8 @@ def drive_lockstep(
     vehicle (by id) its deliveries and switches; collect every ack; the core records
     the grant, each vehicle's next send instant and position; the transmissions of
     the round are routed in the order vehicle id, then time, and their net events go
-    to ``sink``; ``after_round(T, acks)``.  Returns the number of rounds.
+    to ``sink``, then those of the frames on air that the core can now settle
+    (:meth:`NetworkCore.settle`); ``after_round(T, acks)``.  Returns the number of rounds.
     """
     ids = sorted(core.ids)
     announced = 0
@@ -436,6 +491,9 @@ def drive_lockstep(
             for tx in acks[i].transmissions:
                 for _dst, _dl, net_ev in core.route(tx, acks[i].p_send):
                     sink(Record(RecordKind.NET_EVENT, net_ev.t_send, net_ev))
+        # frames on air (sonar model) that nothing sent from the next grant on can touch
+        for _dst, _dl, net_ev in core.settle(math.inf if final else core.next_grant()):
+            sink(Record(RecordKind.NET_EVENT, net_ev.t_send, net_ev))
         n += 1
         if after_round is not None:
             after_round(T, acks)

@@ -125,6 +125,9 @@ SCHEMAS: dict[Kind, dict[str, Any]] = {
             "t_deliver": _NUM_OR_NULL,
             "delay": _NUM_OR_NULL,
             "reason": {"type": ["string", "null"]},
+            "range_m": _NUM,
+            "snr_db": _NUM,
+            "p_loss": _NUM,
         },
     },
     Kind.TOPOLOGY: {

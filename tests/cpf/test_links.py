@@ -378,7 +378,8 @@ def test_acoustic_range_and_range_loss() -> None:
     spec = {"max_range": 2000.0, "base_loss": 0.05, "loss_at_range": 0.5, "loss_exponent": 2.0}
     m = model({"acoustic": spec})
     far = m.decide(1, 2, Transmission(1, 0, 0.0, 0.0), LinkContext((0.0, 0.0), (2000.1, 0.0)))
-    assert far == [LinkDecision(False, 0.0, "out-of-range", None)]
+    # an acoustic edge's decision carries its range and the loss probability (1 out of range)
+    assert far == [LinkDecision(False, 0.0, "out-of-range", None, range_m=2000.1, p_loss=1.0)]
     d = 1500.0
     p = 0.05 + (0.5 - 0.05) * (d / 2000.0) ** 2
     assert_allclose(acoustic_loss_probability(d, AcousticSpec(**spec)), p, rtol=1e-15)
@@ -387,6 +388,7 @@ def test_acoustic_range_and_range_loss() -> None:
     assert {dd[0].reason for dd in decs if not dd[0].delivered} == {"range-loss"}
     assert abs(x.mean() - p) < 4.0 * math.sqrt(p * (1 - p) / N)
     assert all(dd[0].delay == d / 1500.0 for dd in decs if dd[0].delivered)
+    assert all(dd[0].range_m == d and dd[0].p_loss == p and dd[0].snr_db is None for dd in decs)
 
 
 def test_acoustic_without_positions_is_instantaneous_and_lossless() -> None:
