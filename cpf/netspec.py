@@ -75,7 +75,7 @@ Full example (every table and every key with a default is optional):
     # bandwidth_hz = 5000.0   # B, Hz, in [1, 1e6] and <= 2000 frequency_khz
     # bitrate = 500.0         # R, bit/s, in (0, 1e6]
     # frame_bits = 256        # bits per frame (airtime frame_bits / bitrate, s)
-    # source_level_db = 170.0 # SL, dB re 1 uPa at 1 m, in [100, 250]
+    # source_level_db = 170.0 # SL, dB re 1 uPa at 1 m, in [50, 250]
     # spreading = 1.5         # k in [1, 2] (default 1.5)
     # modulation = "bpsk"     # "bpsk" (default) | "bfsk" (non-coherent)
     # noise = "constant"      # "constant" (default: noise_level_db) | "wenz"
@@ -867,7 +867,7 @@ def _parse_sonar(tbl: Mapping[str, Any], where: str) -> SonarSpec:
                             f"expected a bit rate (bit/s) in (0, 1e+06], found {bitrate!r}")
     frame_bits = _at_most(_int(req("frame_bits"), f"{where}.frame_bits", minimum=1),
                           f"{where}.frame_bits", MAX_FRAME_BITS)
-    sl = _in_range(req("source_level_db"), f"{where}.source_level_db", 100.0, 250.0,
+    sl = _in_range(req("source_level_db"), f"{where}.source_level_db", 50.0, 250.0,
                    "a source level (dB re 1 uPa at 1 m)")
     spreading = _in_range(tbl.get("spreading", 1.5), f"{where}.spreading", 1.0, 2.0,
                           "a spreading factor k (1 cylindrical, 2 spherical)")

@@ -375,7 +375,8 @@ def test_acoustic_delay_is_distance_over_c() -> None:
 
 
 def test_acoustic_range_and_range_loss() -> None:
-    spec = {"max_range": 2000.0, "base_loss": 0.05, "loss_at_range": 0.5, "loss_exponent": 2.0}
+    spec: dict[str, Any] = {"max_range": 2000.0, "base_loss": 0.05, "loss_at_range": 0.5,
+                            "loss_exponent": 2.0}
     m = model({"acoustic": spec})
     far = m.decide(1, 2, Transmission(1, 0, 0.0, 0.0), LinkContext((0.0, 0.0), (2000.1, 0.0)))
     # an acoustic edge's decision carries its range and the loss probability (1 out of range)
