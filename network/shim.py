@@ -618,7 +618,10 @@ class Shim:
     # ------------------------------------------------------------------ realtime
     def dispatch(self, now: float) -> None:
         """Deliveries due by now (s) and topology switches to the inboxes; identical
-        deliveries are encoded once for all their receivers."""
+        deliveries are encoded once for all their receivers.  First the frames on air
+        (sonar model) whose reception has ended are judged and their net events sent."""
+        for _dst, _dl, nev in self.core.settle(now):
+            self.ports.put(self.keys.net_event, encode_net_event(nev))
         cache: dict[tuple[int, int, float, float], bytes] = {}
         for dst, ev in self.core.due(now):
             if isinstance(ev, Delivery):

@@ -8,7 +8,9 @@
 * ``coordination_error.png``: ``||e_k||`` at the update instants on a log scale, with the
   theory bound ``C rho^k ||e_0||`` and ``rho^k ||e_0||``; flagged periods in red;
 * ``network_timeline.png``: per edge, deliveries, drops (by reason) and delays against
-  t, with topology and formation changes as vertical lines.
+  t, with topology and formation changes as vertical lines;
+* ``acoustic_snr_range.png`` (acoustic networks): SNR and loss against range
+  (:func:`cpf.analysis.acoustic.acoustic_plot`).
 
 matplotlib is imported inside :func:`make_plots` with the Agg backend (no display).
 Every PNG carries ``Title`` and ``Description`` text chunks (the figure's key numbers)
@@ -23,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from cpf.analysis.acoustic import acoustic_plot
 from cpf.analysis.metrics import along_path_pairs, common_instants
 from cpf.analysis.run import Run
 
@@ -265,4 +268,5 @@ def make_plots(
         f"edges={len(edges)} sent={tot['sent']} delivered={tot['delivered']} "
         f"dropped={tot['dropped_total']}",
     )
+    written += acoustic_plot(run, summary, out)
     return written

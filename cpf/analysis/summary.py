@@ -15,6 +15,8 @@
   topology version in ``versions``;
 * ``network.edges.{"j->i"}``: ``sent``, ``delivered``, ``dropped`` (by reason), delay
   quantiles and age of information at the receiver's update instants;
+* ``acoustic``: per-edge range, SNR and channel-loss statistics of an acoustic network
+  (absent without one; see :mod:`cpf.analysis.acoustic`);
 * ``timing``: transmission jitter per vehicle (realtime runs);
 * ``faults``: lost, frozen and restarted vehicles with their intervals, late deliveries,
   rejected messages, gaps of the trace and the run's failure, if any, with ``clean``
@@ -32,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from cpf.analysis import metrics as mx
+from cpf.analysis.acoustic import acoustic_summary, render_acoustic
 from cpf.analysis.faults import faults as run_faults
 from cpf.analysis.faults import render_faults
 from cpf.analysis.reader import Damage, DamageKind
@@ -506,6 +509,9 @@ def analyze(run: Run, options: AnalysisOptions | None = None) -> dict[str, Any]:
         },
         "warnings": [d.detail for d in damage],
     }
+    acoustic = acoustic_summary(run)
+    if acoustic is not None:
+        summary["acoustic"] = acoustic
     if coordination.get("within_bound") is False:
         n = len(coordination["flagged_periods"])
         summary["warnings"].append(
@@ -620,6 +626,7 @@ def render_text(s: Mapping[str, Any], *, max_rows: int = 12) -> str:
         )
     if len(eds) > max_rows:
         out.append(f"  ... {len(eds) - max_rows} more edges")
+    out.extend(render_acoustic(s.get("acoustic"), max_rows=max_rows))
     tm = s.get("timing")
     if tm:
         out.append(f"timing ({tm['mode']}): max jitter std {_fmt(tm['jitter_std_max'], '.3e')} s")

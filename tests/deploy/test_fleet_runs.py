@@ -72,7 +72,8 @@ def _check_processes(info: RunInfo, n_vehicles: int) -> None:
 @pytest.mark.integration
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize(
-    "name", ["paper.toml", "leader6.toml", "paper-switch.toml", "paper-acoustic.toml"]
+    "name", ["paper.toml", "leader6.toml", "paper-switch.toml", "paper-acoustic.toml",
+             "paper-sonar.toml"]
 )
 def test_lockstep_fleet_equals_simulate(fleet_dir: Path, cpf: CpfCli, name: str) -> None:
     scenario = ROOT / "scenarios" / name
