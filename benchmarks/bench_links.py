@@ -146,22 +146,29 @@ def model_alone(network: str, periods: int) -> float:
     n = 0
     pc = time.perf_counter
     t0 = pc()
-    held: list[tuple[int, int, int]] = []
+    held: list[tuple[int, int, int, float, float]] = []
+    last_k = 0
     for t, j, k in txs:
+        if k != last_k and held:  # once per period, as NetworkCore.settle(t) does
+            keep = []
+            for h in held:
+                if h[4] <= t:
+                    model.verdict(h[0], h[1], h[2])
+                else:
+                    keep.append(h)
+            held = keep
+            model.forget(min([t, *(h[3] for h in held)]))
+            last_k = k
         tx = Transmission(src=j, seq=k, t=t, chi=0.0)
         model.transmit(tx, pos)
         for i in ids:
             if i != j:
                 for dec in model.decide(j, i, tx, ctx[(j, i)]):
                     n += 1
-                    if dec.rx_end is not None:
-                        held.append((j, i, k))
-        if len(held) > 4 * N * N:  # judge what is well past (as settle would)
-            for hj, hi, hk in held[: 2 * N * N]:
-                model.verdict(hj, hi, hk)
-            held = held[2 * N * N:]
-    for hj, hi, hk in held:
-        model.verdict(hj, hi, hk)
+                    if dec.rx_end is not None and dec.rx_start is not None:
+                        held.append((j, i, k, dec.rx_start, dec.rx_end))
+    for h in held:
+        model.verdict(h[0], h[1], h[2])
     return n / (pc() - t0)
 
 
@@ -182,17 +189,27 @@ def shim_rate(network: str, periods: int) -> tuple[float, int, int]:
 def main(repeats: int, periods: int, as_json: bool) -> int:
     doc: dict[str, Any] = {"vehicles": N, "edges": N * (N - 1), "h": H, "periods": periods,
                            "repeats": repeats, "decisions": {}, "shim": {}}
-    for label, net in MODELS.items():
-        runs = [decisions(net, periods) for _ in range(repeats)]
+    # the repeats interleave the models (A B C D A B C D ...): a change of the machine's
+    # load hits every model alike
+    core_runs: dict[str, list[tuple[float, int, dict[str, int]]]] = {m: [] for m in MODELS}
+    alone_runs: dict[str, list[float]] = {m: [] for m in MODELS}
+    for _ in range(repeats):
+        for label, net in MODELS.items():
+            core_runs[label].append(decisions(net, periods))
+            alone_runs[label].append(model_alone(net, periods))
+    for label, runs in core_runs.items():
         rate = statistics.median(r[0] for r in runs)
-        alone = statistics.median(model_alone(net, periods) for _ in range(repeats))
         doc["decisions"][label] = {"per_s": rate, "us": 1e6 / rate, "count": runs[0][1],
-                                   "dropped": runs[0][2], "model_alone_per_s": alone}
+                                   "dropped": runs[0][2],
+                                   "model_alone_per_s": statistics.median(alone_runs[label])}
     ref = doc["decisions"]["range"]["per_s"]
     for d in doc["decisions"].values():
         d["ratio_to_range"] = d["per_s"] / ref
-    for label in ("range", "sonar"):
-        sruns = [shim_rate(MODELS[label], min(periods, 60)) for _ in range(repeats)]
+    shim_runs: dict[str, list[tuple[float, int, int]]] = {"range": [], "sonar": []}
+    for _ in range(repeats):
+        for label, lst in shim_runs.items():
+            lst.append(shim_rate(MODELS[label], min(periods, 60)))
+    for label, sruns in shim_runs.items():
         rate = statistics.median(r[0] for r in sruns)
         doc["shim"][label] = {"msgs_per_s": rate, "required": REQUIRED,
                               "headroom": rate / REQUIRED, "events": sruns[0][1],

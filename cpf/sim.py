@@ -325,7 +325,10 @@ class NetworkCore:
         :meth:`route` does; nothing without a shared medium.
         """
         medium = self._medium
-        if medium is None or not self._on_air:
+        if medium is None:
+            return []
+        if not self._on_air:
+            medium.forget(horizon)  # frames dropped before the medium still occupied it
             return []
         out: list[tuple[int, Delivery | None, NetEvent]] = []
         keep: list[tuple[Transmission, int, LinkDecision]] = []

@@ -36,6 +36,7 @@ CHANNEL_REASONS = frozenset({"frame-error", "range-loss", "out-of-range"})
 #: Drop reasons decided before the channel's draw (the draw was not made).
 EARLIER_REASONS = frozenset({"partition", "link-down", "capacity", "loss-burst", "loss"})
 RANGE_BINS = 8
+_KEY = b'"range_m"'
 
 
 def acoustic_events(run: Run) -> list[dict[str, Any]]:
@@ -43,7 +44,12 @@ def acoustic_events(run: Run) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     for topic in run.by_kind.get(Kind.NET_EVENT, []):
         rows = run.topic_rows[topic]
-        for p in run.raw.payloads(rows):
+        payloads = run.raw.payloads(rows)
+        if not any(_KEY in p for p in payloads):
+            continue  # no acoustic edge: skip the JSON decoding of every event
+        for p in payloads:
+            if _KEY not in p:
+                continue
             try:
                 obj = json.loads(p)
             except (ValueError, UnicodeDecodeError):
