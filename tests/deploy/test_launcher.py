@@ -25,7 +25,14 @@ from conftest import ROOT, SCENARIOS, CpfCli, ShortScenario, leftovers
 from cpf.deploy import cli
 from cpf.deploy.fleetctl import down, status
 from cpf.deploy.launcher import Launcher, prepare_run
-from cpf.deploy.programs import CONF_FILE, STOP_WAIT_S, LaunchError, fleet_programs, socket_path
+from cpf.deploy.programs import (
+    CONF_FILE,
+    STOP_WAIT_S,
+    SUPERVISORD_STOP_WAIT_S,
+    LaunchError,
+    fleet_programs,
+    socket_path,
+)
 from cpf.deploy.supervision import run_processes
 from cpf.rundir import Mode, RunInfo, read_secret
 from cpf.trace import iter_messages, read_metadata
@@ -93,7 +100,9 @@ def test_supervisord_config_is_what_supervisord_reads(tmp_path: Path) -> None:
         assert p.autorestart is (RestartWhenExitUnexpected if vehicle else False)
         assert p.exitcodes == ([0, 6] if vehicle else [0])
         assert (p.stopasgroup, p.killasgroup, p.stopsignal) == (True, True, signal.SIGTERM)
-        assert (p.stopwaitsecs, p.redirect_stderr) == (STOP_WAIT_S, True) == (2, True)
+        # the launcher kills at STOP_WAIT_S; supervisord's own escalation comes later
+        assert STOP_WAIT_S == 2 and p.stopwaitsecs == SUPERVISORD_STOP_WAIT_S == 4
+        assert p.redirect_stderr is True
         assert p.stdout_logfile == str(info.logs_dir / f"{name}.log")
         assert p.environment["PYTHONUNBUFFERED"] == "1"
         assert p.environment["PYTHONPATH"] == str(ROOT)
