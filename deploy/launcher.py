@@ -84,6 +84,7 @@ from cpf.deploy.programs import (
     render_config,
     socket_path,
     stop_order,
+    vehicle_path,
     warm_bytecode,
 )
 from cpf.deploy.report import (
@@ -235,9 +236,14 @@ def prepare(
         write_credentials(info, users, owners=accounts.secret_owners(programs),
                           router_owner=accounts.programs["shim"].owner)
         make_private_dirs(info, {n: a.owner for n, a in accounts.programs.items()})
-    if os.path.realpath(python) == os.path.realpath(sys.executable):
-        warm_bytecode()  # ~100 programs must not each compile cpf at start-up
+    same_python = os.path.realpath(python) == os.path.realpath(sys.executable)
+    if same_python:
+        # ~100 programs must not each compile cpf at start-up (compileall's work, done
+        # also under PYTHONDONTWRITEBYTECODE, which would otherwise make every start
+        # compile every module)
+        warm_bytecode()
     conf = render_config(info, programs, python=python, pythonpath=str(import_root()),
+                         fast_vehicles=vehicle_path() if same_python else None,
                          users=None if accounts is None else accounts.users)
     (rd / CONF_FILE).write_text(conf)
     if accounts is not None:

@@ -15,6 +15,7 @@ import os
 import re
 import shlex
 import string
+import sys
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -150,11 +151,14 @@ def _pyc_current(src: str, pyc: str) -> bool:
 
 
 def warm_bytecode(root: Path | None = None) -> int:
-    """Byte-compile the ``cpf`` package (its symlinked sub-packages included) where a
-    ``.pyc`` is missing or stale, so that no fleet process compiles at start-up: as
-    root the programs run as users who cannot write ``__pycache__``, and would compile
-    every module on every start.  Returns the number of files (re)compiled; a tree the
-    caller cannot write is left as it is."""
+    """Byte-compile the ``cpf`` package (its symlinked sub-packages included) in place
+    where a ``.pyc`` is missing or stale, as ``python -m compileall`` would, so that no
+    fleet process compiles at start-up: as root the programs run as users who cannot
+    write ``__pycache__``, and with ``PYTHONDONTWRITEBYTECODE`` nobody writes it; each
+    of ~100 processes would compile every module on every start.  (A pycache prefix
+    would not do: the interpreter then looks for the standard library's bytecode there
+    too.)  Returns the number of files (re)compiled; a tree that cannot be written is
+    left as it is (the processes then compile in memory)."""
     import importlib.util
     import py_compile
 
@@ -176,6 +180,24 @@ def warm_bytecode(root: Path | None = None) -> int:
             except (OSError, py_compile.PyCompileError):
                 continue  # not ours to write: the process compiles in memory
     return n
+
+
+def vehicle_path() -> str:
+    """``PYTHONPATH`` of a vehicle started with ``python -S`` by this interpreter: the
+    import root, then every directory of this process's ``sys.path`` that is not the
+    standard library's (site-packages, .pth additions).  Skipping ``site`` saves each
+    of up to ~100 vehicle processes its start-up work (about 45 ms of CPU here)."""
+    import sysconfig
+
+    std = {os.path.realpath(p) for p in (sysconfig.get_path("stdlib"),
+                                         sysconfig.get_path("platstdlib")) if p}
+    std |= {os.path.join(p, "lib-dynload") for p in set(std)}
+    dirs = [str(import_root())]
+    for p in sys.path[1:]:
+        if (p and os.path.isdir(p) and os.path.realpath(p) not in std
+                and p not in dirs):
+            dirs.append(p)
+    return os.pathsep.join(dirs)
 
 
 #: The vehicle process (it checkpoints, so supervisord may restart it).
@@ -210,20 +232,24 @@ def _account(prog: Program, info: RunInfo, user: str | None) -> tuple[str, str]:
 
 def render_config(
     info: RunInfo, programs: Sequence[Program], *, python: str, pythonpath: str,
-    users: Mapping[str, str] | None = None,
+    users: Mapping[str, str] | None = None, fast_vehicles: str | None = None,
 ) -> str:
     """The text of ``supervisord.conf`` for ``programs`` of the run ``info``.
 
     ``users``: program name -> the system user it runs as (``user=``, umask 077, and
     HOME its private directory ``RUN/state/<program>``); None: every program runs as
-    supervisord does (the invoking user).
+    supervisord does (the invoking user).  ``fast_vehicles``: vehicles run
+    ``python -S`` with this ``PYTHONPATH`` (see :func:`vehicle_path`).
     """
     main = string.Template((_TEMPLATES / "supervisord.conf.tmpl").read_text())
     section = string.Template((_TEMPLATES / "program.conf.tmpl").read_text())
     rd = _conf_value(info.run_dir, "run directory")
     blocks = []
     for prog in programs:
-        cmd = " ".join(shlex.quote(a) for a in prog.argv(python))
+        argv, path = prog.argv(python), pythonpath
+        if fast_vehicles is not None and prog.role is Role.VEHICLE:
+            argv, path = [argv[0], "-S", *argv[1:]], fast_vehicles
+        cmd = " ".join(shlex.quote(a) for a in argv)
         account, environment = _account(prog, info, None if users is None else users[prog.name])
         blocks.append(section.substitute(
             name=prog.name,
@@ -240,7 +266,7 @@ def render_config(
             # with EXIT_GAVE_UP, which supervisord does not restart (and the run fails)
             exitcodes=f"0,{EXIT_GAVE_UP}" if restartable(info, prog) else "0",
             log=_conf_value(str(prog.log_file(info)), "log file"),
-            pythonpath=_conf_value(pythonpath, "PYTHONPATH"),
+            pythonpath=_conf_value(path, "PYTHONPATH"),
             account=account,
             environment=environment,
         ))

@@ -105,9 +105,12 @@ def test_supervisord_config_is_what_supervisord_reads(tmp_path: Path) -> None:
         assert p.redirect_stderr is True
         assert p.stdout_logfile == str(info.logs_dir / f"{name}.log")
         assert p.environment["PYTHONUNBUFFERED"] == "1"
-        assert p.environment["PYTHONPATH"] == str(ROOT)
-        assert p.command.split()[3:5] == ["--run-dir", info.run_dir]
-    assert progs["vehicle-2"].command.split()[:3] == [sys.executable, "-m", "cpf.agents.process"]
+        # vehicles start without site (python -S): their path names site-packages too
+        path = p.environment["PYTHONPATH"]
+        assert path.split(os.pathsep)[0] == str(ROOT) if vehicle else path == str(ROOT)
+        assert p.command.split()[3 + vehicle:5 + vehicle] == ["--run-dir", info.run_dir]
+    assert progs["vehicle-2"].command.split()[:4] == [sys.executable, "-S", "-m",
+                                                      "cpf.agents.process"]
     assert progs["vehicle-2"].command.split()[-2:] == ["--vehicle", "2"]
     assert progs["shim"].command.split()[2] == "cpf.network.shim"
     assert progs["logger"].command.split()[2] == "cpf.recorder.logger"
@@ -392,3 +395,38 @@ def test_killed_launcher_takes_the_fleet_down(fleet_dir: Path, cpf: CpfCli,
     _, alive = psutil.wait_procs(procs, timeout=90)
     assert alive == []
     assert read_metadata(fleet_dir / "t.mcap")["cpf.logger"]["end"] == "signal"
+
+
+def test_vehicles_start_without_site_and_find_everything(tmp_path: Path) -> None:
+    """Vehicles run ``python -S`` (no site start-up, issue 10) with a PYTHONPATH that
+    holds the import root and this interpreter's non-stdlib directories: they import
+    the vehicle module and Zenoh, and still do not import numpy."""
+    import subprocess
+
+    from cpf.deploy.programs import vehicle_path
+
+    path = vehicle_path()
+    assert path.split(os.pathsep)[0] == str(ROOT)
+    code = ("import sys, cpf.agents.process, zenoh\n"
+            "assert sys.flags.no_site and 'numpy' not in sys.modules\n")
+    env = {**os.environ, "PYTHONPATH": path}
+    out = subprocess.run([sys.executable, "-S", "-c", code], env=env, capture_output=True,
+                         text=True, timeout=60, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+
+
+def test_warm_bytecode_compiles_stale_files_only(tmp_path: Path) -> None:
+    import importlib.util
+
+    from cpf.deploy.programs import warm_bytecode
+
+    pkg = tmp_path / "cpf"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "a.py").write_text("X = 1\n")
+    (pkg / "sub" / "b.py").write_text("Y = 2\n")
+    assert warm_bytecode(tmp_path) == 2
+    pyc = Path(importlib.util.cache_from_source(str(pkg / "a.py")))
+    assert pyc.exists()
+    assert warm_bytecode(tmp_path) == 0  # current: nothing to do
+    (pkg / "a.py").write_text("X = 10  # changed, so its size differs\n")
+    assert warm_bytecode(tmp_path) == 1
