@@ -799,7 +799,12 @@ class ZenohPorts:
         def on_done() -> None:
             inbound.put(ReplyDone(vid, n))
 
-        self.session.get(self.keys.inbox(vid), self._zenoh.handlers.Callback(on_reply, on_done),
+        # indirect=False: the reply callback (one non-blocking put) runs on Zenoh's own
+        # thread; the default starts a Python thread per query, and Thread.start waits
+        # for it to run: 2-5 ms per grant on 2 busy cores, 100 grants per round in
+        # sequence (BENCHMARKS.md, issue 10)
+        self.session.get(self.keys.inbox(vid),
+                         self._zenoh.handlers.Callback(on_reply, on_done, indirect=False),
                          payload=data, timeout=ACK_DEADLINE_S)
 
 
