@@ -24,6 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     from cpf.analysis import cli as analysis_cli
     from cpf.deploy import cli as fleet_cli
     from cpf.deploy import operator
+    from cpf.study import cli as study_cli
 
     parser = argparse.ArgumentParser(
         prog="cpf",
@@ -42,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     fleet_cli.add_parsers(sub)
     operator.add_parsers(sub)
     analysis_cli.add_parsers(sub)
+    study_cli.add_parsers(sub)
     return parser
 
 
