@@ -69,6 +69,54 @@ def next_update_instant(t0: float, h: float, t: float, *, strict: bool) -> float
     return t0 + max(kn, 0) * h
 
 
+class CoordinationLaw(enum.Enum):
+    """When a vehicle transmits chi_i and how its neighbours predict chi_j between
+    deliveries (``coordination.law`` of a scenario)."""
+
+    #: the paper: transmit at every t_k = t0 + k h, predictor (7) chi_hat_j = c_j +
+    #: v_L (t - t_c) reset by (8)
+    PERIODIC = "periodic"
+    #: transmit at every t_k, no predictor: chi_hat_j = c_j held between updates
+    ZOH = "zoh"
+    #: event-triggered: transmit when |chi_i - chi_hat_i| reaches the threshold of
+    #: :class:`EventTrigger` (checked at every integration step), predictor (7)
+    EVENT = "event"
+
+
+@dataclass(frozen=True)
+class EventTrigger:
+    """The event-triggered law's threshold and minimum inter-event time.
+
+    Vehicle i checks at every grid instant t = t0 + m dt whether
+    ``|chi_i(t^-) - chi_hat_i(t)| >= delta0 + delta1 exp(-lam (t - t0))`` and
+    ``t - t_last >= min_interval``, where chi_hat_i(t) = chi_i(t_last) + v_L (t - t_last)
+    is the predictor its receivers run since its last transmission t_last; if so it
+    transmits chi_i(t^-).  It always transmits at t0.
+
+    Attributes:
+        delta0: threshold floor, m of xi (> 0).
+        delta1: decaying part of the threshold at t0, m of xi (>= 0).
+        lam: decay rate lambda of the threshold, 1/s (>= 0).
+        min_interval: minimum time between two transmissions, s (>= 0; the check runs
+            every dt, so dt is the effective minimum).
+    """
+
+    delta0: float = 0.01
+    delta1: float = 0.0
+    lam: float = 0.0
+    min_interval: float = 0.0
+
+    def threshold(self, t: float, t0: float) -> float:
+        """delta0 + delta1 exp(-lam (t - t0)), m of xi."""
+        if self.delta1 == 0.0:
+            return self.delta0
+        return self.delta0 + self.delta1 * math.exp(-self.lam * (t - t0))
+
+
+#: The event trigger's defaults (delta0 = 0.01 m of xi, no decaying part, no minimum).
+DEFAULT_EVENT = EventTrigger()
+
+
 class Compensation(enum.Enum):
     """How a delivered chi_j(t_send) resets the predictor at delivery time t_now."""
 
@@ -122,6 +170,10 @@ class AgentConfig:
             when its own clock reads t0 + k h + tx_offset, so transmissions of vehicles
             with different clocks are not simultaneous.  (Message time stamps and delay
             compensation use the true time.)
+        law: the coordination law (periodic, zero-order hold, event-triggered).
+        event: the event-triggered law's parameters (used only with ``law`` EVENT);
+            the event law sends on the integration grid and allows neither
+            ``tx_offset`` nor clock errors.
     """
 
     vehicle_id: int
@@ -139,6 +191,8 @@ class AgentConfig:
     tx_offset: float = 0.0
     clock_offset: float = 0.0
     clock_drift: float = 0.0
+    law: CoordinationLaw = CoordinationLaw.PERIODIC
+    event: EventTrigger = DEFAULT_EVENT
 
     def __post_init__(self) -> None:
         for name in ("t0", "dt", "h", "v_L", "kc", "telemetry_period", "xi0", "tx_offset",
@@ -155,6 +209,20 @@ class AgentConfig:
             raise CpfError(f"agent {self.vehicle_id}: clock_drift must lie in (-0.5, 0.5)")
         if self.vehicle_id in self.neighbors:
             raise CpfError(f"agent {self.vehicle_id}: a vehicle cannot be its own neighbour")
+        if self.law is CoordinationLaw.ZOH and self.compensation is Compensation.DELAY:
+            raise CpfError(f"agent {self.vehicle_id}: delay compensation needs the predictor "
+                           "(7); the zoh law has none")
+        if self.law is CoordinationLaw.EVENT:
+            ev = self.event
+            for name in ("delta0", "delta1", "lam", "min_interval"):
+                if not math.isfinite(getattr(ev, name)):
+                    raise CpfError(f"agent {self.vehicle_id}: event.{name} is not finite")
+            if ev.delta0 <= 0 or ev.delta1 < 0 or ev.lam < 0 or ev.min_interval < 0:
+                raise CpfError(f"agent {self.vehicle_id}: event trigger needs delta0 > 0 and "
+                               "delta1, lambda, min_interval >= 0")
+            if self.tx_offset != 0.0 or self.clock_offset != 0.0 or self.clock_drift != 0.0:
+                raise CpfError(f"agent {self.vehicle_id}: the event law sends on the "
+                               "integration grid: no tx_offset (TDMA) or clock errors")
 
     def clock_instant(self, k: int) -> float:
         """When this vehicle's clock reads t0 + k h + tx_offset (true time, s)."""
@@ -187,7 +255,11 @@ class AgentConfig:
         return out
 
     def send_instants(self, t_end: float) -> list[float]:
-        """Every transmission instant in [t0, t_end], s."""
+        """Every transmission instant in [t0, t_end], s, of the periodic laws (the
+        event-triggered law's instants depend on the run: CpfError)."""
+        if self.law is CoordinationLaw.EVENT:
+            raise CpfError(f"agent {self.vehicle_id}: the event law's transmission instants "
+                           "are not known before the run")
         k = self.first_send_index()
         out = []
         while self.clock_instant(k) <= t_end + TIME_TOL:
@@ -305,6 +377,11 @@ class AgentCore:
         self._tm_seq = 0
         self._k_send = 0  # index of the next transmission instant
         self._k_first = config.first_send_index()
+        # the predictor's slope: v_L (7), or 0 for the zero-order hold
+        self._slope = 0.0 if c.law is CoordinationLaw.ZOH else c.v_L
+        self._event = c.law is CoordinationLaw.EVENT
+        self._checked_m = -1  # event law: last grid index checked
+        self._own_hat = (0.0, c.t0)  # event law: (chi_i(t_last), t_last), the receivers' model
         self._q_sample = 0  # index of the next periodic sample
         phi0 = c.formation.at(c.t0)[0]
         plant = c.plant
@@ -371,7 +448,10 @@ class AgentCore:
         return self.config.clock_instant(k + self._k_first)
 
     def next_send_time(self) -> float:
-        """The next transmission instant not yet reached (or reached but not yet sent)."""
+        """The next transmission instant not yet reached (or reached but not yet sent);
+        for the event law the next grid instant not yet checked (a possible one)."""
+        if self._event:
+            return self.config.t0 + (self._checked_m + 1) * self.config.dt
         return self.send_instant(self._k_send)
 
     def position(self) -> tuple[float, float] | None:
@@ -390,14 +470,15 @@ class AgentCore:
         (Grid points excluded: a realtime driver need not wake for them.)
         """
         c = self.config
-        nxt = min(self.send_instant(self._k_send), c.t0 + self._q_sample * c.telemetry_period)
+        nxt = min(self.next_send_time(), c.t0 + self._q_sample * c.telemetry_period)
         if self._queue:
             nxt = min(nxt, self._queue[0].t)
         return nxt
 
     def chi_hat(self, t: float) -> dict[int, float]:
-        """Predictor values chi_hat_j(t) for the current neighbours (m of xi)."""
-        v = self.config.v_L
+        """Predictor values chi_hat_j(t) for the current neighbours (m of xi): c_j + v_L
+        (t - t_c) (7), or c_j held (zoh)."""
+        v = self._slope
         return {j: cj + v * (t - tj) for j, (cj, tj) in self._hat.items()}
 
     # ------------------------------------------------------------------ events
@@ -479,8 +560,8 @@ class AgentCore:
             self._recompute_hat_sum()
 
     def _recompute_hat_sum(self) -> None:
-        v = self.config.v_L
-        # sum_j chi_hat_j(t) = hat_sum0 + d v_L t
+        v = self._slope
+        # sum_j chi_hat_j(t) = hat_sum0 + d v_L t (v_L: the predictor's slope, 0 for zoh)
         self._hat_sum0 = sum(cj - v * tj for cj, tj in self._hat.values())
 
     # ------------------------------------------------------------------ dynamics
@@ -489,7 +570,7 @@ class AgentCore:
         c = self.config
         d = len(self._hat)
         phi, phid, phidd = c.formation.at(t)
-        hat_sum = self._hat_sum0 + d * c.v_L * t
+        hat_sum = self._hat_sum0 + d * self._slope * t
         chi_dot = c.v_L - self._kc * (d * chi - hat_sum)
         return chi_dot, phi, phid, phidd
 
@@ -622,7 +703,8 @@ class AgentCore:
                 f"t = {t:g} s (integration step {c.dt:g} s too large for the gains, or an "
                 "unstable configuration)"
             )
-        is_send = abs(t - self.send_instant(self._k_send)) <= TIME_TOL
+        is_send = self._event_due(t) if self._event else (
+            abs(t - self.send_instant(self._k_send)) <= TIME_TOL)
         while c.t0 + self._q_sample * c.telemetry_period < t - TIME_TOL:
             self._q_sample += 1
         is_sample = abs(t - (c.t0 + self._q_sample * c.telemetry_period)) <= TIME_TOL
@@ -635,13 +717,29 @@ class AgentCore:
             out.append(Transmission(src=self.vehicle_id, seq=self._tx_seq, t=t, chi=self._x[-1]))
             self._tx_seq += 1
             self._k_send += 1
+            self._own_hat = (self._x[-1], t)
+
+    def _event_due(self, t: float) -> bool:
+        """Event law, on arriving at t: whether t is a grid instant not yet checked where
+        the trigger fires (always at t0)."""
+        c = self.config
+        if self._m <= self._checked_m or abs(t - (c.t0 + self._m * c.dt)) > TIME_TOL:
+            return False
+        self._checked_m = self._m
+        if self._tx_seq == 0:
+            return True
+        c_last, t_last = self._own_hat
+        if t - t_last < c.event.min_interval - TIME_TOL:
+            return False
+        gap = abs(self._x[-1] - (c_last + c.v_L * (t - t_last)))
+        return gap >= c.event.threshold(t, c.t0)
 
     # ------------------------------------------------------------------ stepping
     def _next_event_time(self) -> float:
         c = self.config
         nxt = min(
             c.t0 + (self._m + 1) * c.dt,
-            self.send_instant(self._k_send),
+            self.next_send_time(),
             c.t0 + self._q_sample * c.telemetry_period,
         )
         if self._queue:

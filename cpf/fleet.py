@@ -354,6 +354,8 @@ def build_fleet(
             tx_offset=offsets.get(vid, 0.0),
             clock_offset=v.clock_offset,
             clock_drift=v.clock_drift,
+            law=scn.coordination.law,
+            event=scn.coordination.event,
         )
     return Fleet(
         scenario=scn,

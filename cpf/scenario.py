@@ -54,7 +54,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from cpf.agent import Compensation
+from cpf.agent import DEFAULT_EVENT, Compensation, CoordinationLaw, EventTrigger
 from cpf.errors import ScenarioError
 from cpf.graphs import MAX_VEHICLE_ID, Digraph, Family, GraphSpec, TopologyError
 from cpf.netspec import NetworkSpec, parse_network
@@ -166,6 +166,12 @@ class CoordinationSpec:
         Kc: diagonal of K_c per vehicle in id order, 1/s (only with ``GainMode.EXPLICIT``).
         k_max: optional upper bound on the gains used by the gain design.
         compensation: predictor reset compensation.
+        law: ``coordination.law``: "periodic" (the paper, default), "zoh" (periodic
+            updates, chi_hat held between them), "event" (event-triggered).
+        event: ``[coordination.event]``: delta0 (m of xi, > 0, default 0.01), delta1 (m of
+            xi, >= 0, default 0), lambda (1/s, >= 0, default 0), min_interval (s, >= 0,
+            default 0); validated whenever present, used only with law = "event" (so a
+            sweep can cross laws and thresholds).
     """
 
     v_L: float
@@ -174,6 +180,8 @@ class CoordinationSpec:
     Kc: tuple[float, ...] | None
     k_max: float | None
     compensation: Compensation
+    law: CoordinationLaw = CoordinationLaw.PERIODIC
+    event: EventTrigger = DEFAULT_EVENT
 
 
 @dataclass(frozen=True)
@@ -545,7 +553,7 @@ def _parse_time(raw: object) -> TimeSpec:
 def _parse_coordination(raw: object, n: int) -> CoordinationSpec:
     where = "coordination"
     tbl = _table(raw, where)
-    keys = ("v_L", "gains", "kc", "Kc", "k_max", "compensation")
+    keys = ("v_L", "gains", "kc", "Kc", "k_max", "compensation", "law", "event")
     _check_keys(tbl, where, keys, required=("v_L",))
     v_L = _positive(tbl["v_L"], "coordination.v_L")
     gains = _enum(GainMode, tbl.get("gains", GainMode.AUTO.value), "coordination.gains")
@@ -573,9 +581,49 @@ def _parse_coordination(raw: object, n: int) -> CoordinationSpec:
     compensation = _enum(
         Compensation, tbl.get("compensation", Compensation.NONE.value), "coordination.compensation"
     )
+    law = _enum(CoordinationLaw, tbl.get("law", CoordinationLaw.PERIODIC.value),
+                "coordination.law")
+    if law is CoordinationLaw.ZOH and compensation is Compensation.DELAY:
+        raise ScenarioError(
+            "coordination.compensation",
+            'expected "none" with law = "zoh" (delay compensation is the predictor model (7), '
+            'which the zero-order hold does not run), found "delay"',
+        )
+    event = _parse_event(tbl.get("event", {}))
     return CoordinationSpec(
-        v_L=v_L, gains=gains, kc=kc, Kc=Kc, k_max=k_max, compensation=compensation
+        v_L=v_L, gains=gains, kc=kc, Kc=Kc, k_max=k_max, compensation=compensation, law=law,
+        event=event,
     )
+
+
+def _parse_event(raw: object) -> EventTrigger:
+    where = "coordination.event"
+    tbl = _table(raw, where)
+    _check_keys(tbl, where, ("delta0", "delta1", "lambda", "min_interval"))
+    d = DEFAULT_EVENT
+    return EventTrigger(
+        delta0=_positive(tbl.get("delta0", d.delta0), f"{where}.delta0"),
+        delta1=_nonneg(tbl.get("delta1", d.delta1), f"{where}.delta1"),
+        lam=_nonneg(tbl.get("lambda", d.lam), f"{where}.lambda"),
+        min_interval=_nonneg(tbl.get("min_interval", d.min_interval), f"{where}.min_interval"),
+    )
+
+
+def _check_event_law(coordination: CoordinationSpec, vehicles: list[VehicleSpec],
+                     file_index: Mapping[int, int], network: NetworkSpec) -> None:
+    """The event law sends on the integration grid: no TDMA slots, no clock errors
+    (``file_index``: each vehicle id's position in the file)."""
+    if coordination.law is not CoordinationLaw.EVENT:
+        return
+    if network.tdma is not None:
+        raise ScenarioError("network.tdma", 'not allowed with coordination.law = "event" (the '
+                            "event law transmits at integration steps, not in slots)")
+    for v in vehicles:
+        for name in ("clock_offset", "clock_drift"):
+            if getattr(v, name) != 0.0:
+                raise ScenarioError(f"vehicles[{file_index[v.id]}].{name}",
+                                    f'expected 0 with coordination.law = "event", found '
+                                    f'{getattr(v, name)!r}')
 
 
 def _parse_controller(raw: object) -> ControllerSpec:
@@ -980,6 +1028,7 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
         _raw(_table(doc.get("network", {}), "network"), "network"),
         ids=ids, h=time.h, t0=time.t0,
     )
+    _check_event_law(coordination, vehicles, seen, network)
     raw_events = doc.get("events", [])
     if not isinstance(raw_events, list):
         raise ScenarioError("events", f"expected an array of tables, found {_found(raw_events)}")

@@ -61,6 +61,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO, Any
 
+from cpf.agent import CoordinationLaw
 from cpf.deploy import fsview
 from cpf.deploy import programs as programs_mod
 from cpf.deploy.accounts import (
@@ -106,7 +107,7 @@ from cpf.deploy.supervision import (
     spawn_supervisord,
     stop_programs,
 )
-from cpf.errors import MessageError
+from cpf.errors import MessageError, ScenarioError
 from cpf.messages import STATUS_REQUEST, Keys, Role, RunStatus, decode_status, user_name
 from cpf.network.liveness import Liveness, StopEvent
 from cpf.rundir import (
@@ -185,6 +186,11 @@ def prepare(
     from cpf.network.zenoh_config import free_tcp_port
 
     scn = load_scenario(Path(scenario_path).resolve())
+    if scn.coordination.law is not CoordinationLaw.PERIODIC:
+        # the shim's ingress and end-of-run accounting assume the periodic schedule
+        raise ScenarioError("coordination.law", f"the fleet runs only law = \"periodic\", "
+                            f"found {scn.coordination.law.value!r} (run it with cpf simulate "
+                            "or cpf sweep)")
     tag = secrets.token_hex(3)
     fleet = f"{scn.fleet}-{tag}"
     if run_dir is None:
