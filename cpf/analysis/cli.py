@@ -41,6 +41,14 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         for w in other["warnings"]:
             print(f"cpf analyze: warning: {args.compare}: {w}", file=sys.stderr)
     written: list[str] = []
+    if args.export:
+        from cpf.analysis.export import export_parquet
+
+        try:
+            written += [str(p) for p in export_parquet(args.trace, args.export)]
+        except OSError as exc:
+            print(f"cpf analyze: error: --export {args.export}: {exc}", file=sys.stderr)
+            return 2
     if args.plots:
         from cpf.analysis.plots import make_plots
 
@@ -112,6 +120,9 @@ def add_parsers(sub: Any) -> None:
     )
     p.add_argument("--plots", metavar="DIR", help="write the paper's figures as PNG into DIR")
     p.add_argument("--rrd", metavar="FILE", help="write a Rerun recording (.rrd)")
+    p.add_argument("--export", metavar="DIR", help="write the trace's tables (telemetry, "
+                   "transmissions, network events, topology versions) as Parquet into DIR "
+                   "(Python: cpf.analysis.export.load_frames returns them as pandas DataFrames)")
     p.add_argument("--compare", metavar="OTHER", help="compare with another trace (b - a)")
     p.add_argument(
         "--only-changed", action="store_true", help="with --compare: hide unchanged metrics"
