@@ -30,6 +30,8 @@ def _positive_int(text: str) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     targets: list[str] = args.target
+    if targets and targets[0] == "plot":
+        return cmd_plot(args, targets[1:])
     if len(targets) != 1:
         print("cpf sweep: error: expected one sweep file (or 'plot DIR')", file=sys.stderr)
         return 2
@@ -71,6 +73,27 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 1 if rep.lost else 0
 
 
+def cmd_plot(args: argparse.Namespace, rest: list[str]) -> int:
+    if len(rest) != 1:
+        print("cpf sweep plot: error: expected one sweep directory", file=sys.stderr)
+        return 2
+    from cpf.study.plots import PlotOptions, make_sweep_plots
+
+    formats = tuple(args.format or ("png", "pdf"))
+    opts = PlotOptions(metric=args.metric, x=args.x, y=args.y, formats=formats)
+    try:
+        written = make_sweep_plots(Path(rest[0]), opts, Path(args.out) if args.out else None)
+    except CpfError as exc:
+        print(f"cpf sweep plot: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"cpf sweep plot: error: {exc}", file=sys.stderr)
+        return 2
+    for p in written:
+        print(f"wrote {p}")
+    return 0
+
+
 def add_parsers(sub: Any) -> None:
     """Register ``sweep`` on the ``cpf`` subparsers ``sub``."""
     p = sub.add_parser(
@@ -100,4 +123,10 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--keep-traces", action="store_true",
                    help="also keep each run's MCAP trace in DIR/traces/")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--metric", default="coordination.rho_measured",
+                   help="plot: the heat map's metric column (default coordination.rho_measured)")
+    p.add_argument("--x", default=None, help="plot: the heat map's x axis (default: 2nd axis)")
+    p.add_argument("--y", default=None, help="plot: the heat map's y axis (default: 1st axis)")
+    p.add_argument("--format", action="append", choices=("png", "pdf"), default=None,
+                   help="plot: output format, repeatable (default png and pdf)")
     p.set_defaults(func=cmd_sweep)
