@@ -187,11 +187,10 @@ def prepare(
     from cpf.network.zenoh_config import free_tcp_port
 
     scn = load_scenario(Path(scenario_path).resolve())
-    if scn.coordination.law is not CoordinationLaw.PERIODIC:
-        # the shim's ingress and end-of-run accounting assume the periodic schedule
-        raise ScenarioError("coordination.law", f"the fleet runs only law = \"periodic\", "
-                            f"found {scn.coordination.law.value!r} (run it with cpf simulate "
-                            "or cpf sweep)")
+    if scn.coordination.law is CoordinationLaw.EVENT:
+        # the shim's ingress and end-of-run accounting assume a periodic schedule
+        raise ScenarioError("coordination.law", 'the fleet runs law = "periodic" or "zoh", '
+                            'found "event" (run it with cpf simulate or cpf sweep)')
     tag = secrets.token_hex(3)
     fleet = f"{scn.fleet}-{tag}"
     if run_dir is None:

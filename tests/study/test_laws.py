@@ -180,16 +180,15 @@ def test_event_law_in_the_simulator_sends_only_when_triggered() -> None:
             assert abs(b.t / scn.time.dt - round(b.t / scn.time.dt)) < 1e-6  # on the grid
 
 
-@pytest.mark.parametrize("law", ["zoh", "event"])
-def test_the_fleet_refuses_laws_other_than_periodic(
-        law: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_fleet_refuses_the_event_law(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from cpf.cli import main
 
     scn = tmp_path / "s.toml"
-    scn.write_text(_paper(coordination__law=law))
+    scn.write_text(_paper(coordination__law="event"))
     assert main(["run", str(scn), "--out", str(tmp_path / "t.mcap"),
                  "--run-dir", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
-    assert 'coordination.law: the fleet runs only law = "periodic"' in err
+    assert 'coordination.law: the fleet runs law = "periodic" or "zoh", found "event"' in err
     assert not (tmp_path / "run").exists() and not (tmp_path / "t.mcap").exists()
