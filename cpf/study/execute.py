@@ -343,13 +343,15 @@ def default_workers() -> int:
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str | None, workers: int, *, wait_s: float = 120.0) -> Iterator[Any]:
+def dask_client(scheduler: str | None, workers: int, *, connect_s: float = 20.0,
+                wait_s: float = 120.0) -> Iterator[Any]:
     """A ``dask.distributed`` client: on the existing cluster at ``scheduler``
     (``tcp://HOST:PORT``), or on a LocalCluster of ``workers`` single-threaded worker
     processes started here and stopped on exit.
 
     Raises:
-        CpfError: the scheduler cannot be reached, or no worker joins within ``wait_s``.
+        CpfError: the scheduler cannot be reached within ``connect_s``, or no worker joins
+            within ``wait_s``.
     """
     from dask.distributed import Client, LocalCluster
 
@@ -360,9 +362,11 @@ def dask_client(scheduler: str | None, workers: int, *, wait_s: float = 120.0) -
             yield client
         return
     try:
-        client = Client(scheduler, timeout=f"{wait_s}s")
+        client = Client(scheduler, timeout=f"{connect_s}s")
     except (OSError, TimeoutError) as exc:
-        raise CpfError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
+        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CpfError(f"--scheduler {scheduler}: cannot connect within {connect_s:g} s: "
+                       f"{why}") from None
     with client:
         try:
             client.wait_for_workers(1, timeout=wait_s)

@@ -188,3 +188,25 @@ def test_cli_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert "--out" in capsys.readouterr().err
     assert main(["sweep", str(bad), "--out", "o", "--scheduler", "localhost:1"]) == 2
     assert "tcp://" in capsys.readouterr().err
+
+
+def test_unreachable_scheduler_is_a_one_line_error() -> None:
+    from cpf.errors import CpfError
+    from cpf.network.zenoh_config import free_tcp_port
+    from cpf.study.execute import dask_client
+
+    addr = f"tcp://127.0.0.1:{free_tcp_port()}"  # nothing listens there
+    with pytest.raises(CpfError) as ei, dask_client(addr, 1, connect_s=2.0):
+        pass
+    msg = str(ei.value)
+    assert msg.startswith(f"--scheduler {addr}: cannot connect within 2 s") and "\n" not in msg
+
+
+def test_shipped_studies_are_valid() -> None:
+    """Every point of the three studies of studies/ validates and gets its design."""
+    counts = {}
+    for name in ("loss-h", "topology-size", "laws"):
+        plan = make_plan(load_sweep(ROOT / "studies" / f"{name}.toml"))
+        counts[name] = (len(plan.runs), len(plan.designs))
+    # designs: one per h; one per (family, n) but biring(3) = complete(3); one per h
+    assert counts == {"loss-h": (45, 3), "topology-size": (15, 14), "laws": (14, 4)}
