@@ -22,6 +22,14 @@ Event semantics (see ARCHITECTURE.md):
   chi_i(t^-);
 * events (predictor resets, topology switches) stamped t are applied when
   integration *leaves* t, so their arrival order does not matter.
+
+Coordination laws (:class:`CoordinationLaw`, ``coordination.law`` of a scenario): the
+paper's periodic law transmits at t0 + k h and predicts chi_hat_j = c_j + v_L (t - t_c);
+the zero-order hold transmits at the same instants and holds chi_hat_j = c_j; the
+event-triggered law predicts like the paper but transmits at a grid instant t0 + m dt
+when ``|chi_i - chi_hat_i|`` reaches the threshold of :class:`EventTrigger` (chi_hat_i:
+its receivers' predictor since its last transmission), so its next possible
+transmission (:meth:`AgentCore.next_send_time`) is always the next grid instant.
 """
 
 from __future__ import annotations
