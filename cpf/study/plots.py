@@ -79,6 +79,13 @@ def _save(fig: Any, out: Path, stem: str, formats: Sequence[str]) -> list[Path]:
     return written
 
 
+def stability_contour(xs: Sequence[Any], ys: Sequence[Any], rho: Sequence[float]) -> bool:
+    """Whether the map draws the contour rho(E11) = 1: both axes numeric with two values
+    or more, and the predicted rho of the cells on both sides of 1."""
+    return (_numeric(xs) and _numeric(ys) and len(xs) > 1 and len(ys) > 1 and len(rho) > 0
+            and min(rho) < 1.0 < max(rho))
+
+
 def heatmap(df: Any, x: str, y: str, metric: str, out: Path, formats: Sequence[str]
             ) -> list[Path]:
     """The stability map of ``metric`` over axes ``x`` and ``y`` (see the module doc)."""
@@ -115,8 +122,7 @@ def heatmap(df: Any, x: str, y: str, metric: str, out: Path, formats: Sequence[s
     ax.set_ylabel(y)
     note = "rho(E11) < 1 at every point"
     finite = pred[np.isfinite(pred)]
-    if (_numeric(xs) and _numeric(ys) and len(xs) > 1 and len(ys) > 1 and finite.size
-            and finite.min() < 1.0 < finite.max()):
+    if stability_contour(xs, ys, finite.tolist()):
         cs = ax.contour(np.arange(len(xs)), np.arange(len(ys)), pred, levels=[1.0],
                         colors="r", linewidths=2)
         ax.clabel(cs, fmt={1.0: "rho(E11) = 1"})

@@ -99,3 +99,39 @@ def test_sweep_plot_errors_name_the_option(laws_dir: Path, tmp_path: Path,
                  "--format", "png"]) == 0
     assert sorted(p.name for p in (tmp_path / "f").iterdir()) == ["heatmap.png", "laws.png",
                                                                    "rho.png"]
+
+
+def test_stability_contour_only_where_rho_crosses_one(tmp_path: Path) -> None:
+    import pandas as pd
+
+    from cpf.study.plots import heatmap, stability_contour
+
+    assert stability_contour([1.0, 2.0], [0.1, 0.2], [0.5, 1.2])
+    assert not stability_contour([1.0, 2.0], [0.1, 0.2], [0.5, 0.9])  # stable everywhere
+    assert not stability_contour(["ring", "chain"], [0.1, 0.2], [0.5, 1.2])  # categorical
+    assert not stability_contour([1.0], [0.1, 0.2], [0.5, 1.2])  # one column: no contour
+    # a synthetic map whose predicted rho crosses 1 is drawn with its contour
+    rows = [{"a": a, "b": b, "m": a * b, "coordination.rho_predicted": 0.4 * a * b}
+            for a in (1.0, 2.0, 3.0) for b in (0.5, 1.0, 1.5)]
+    out = heatmap(pd.DataFrame(rows), "a", "b", "m", tmp_path, ("png",))
+    assert out == [tmp_path / "heatmap.png"] and out[0].stat().st_size > 1000
+
+
+def test_keep_traces_returns_and_stores_the_run_mcap(tmp_path: Path) -> None:
+    from cpf.analysis.export import load_frames
+    from cpf.study.execute import ROWS_DIR, TRACES_DIR, save_row
+
+    (tmp_path / "s.toml").write_text(f'schema = 1\nbase = "{PAPER}"\n[set]\n'
+                                     '"time.duration" = 20.0\n')
+    plan = make_plan(load_sweep(tmp_path / "s.toml"))
+    task = tasks_of(plan, keep_traces=True)[0]
+    outcome = run_task(task)
+    assert outcome.trace is not None and outcome.trace[:5] == b"\x89MCAP"
+    (tmp_path / ROWS_DIR).mkdir()
+    save_row(tmp_path, outcome)
+    traces = list((tmp_path / TRACES_DIR).glob("*.mcap"))
+    assert [p.name for p in traces] == [f"p0000-r000-{task.run_id}.mcap"]
+    f = load_frames(traces[0])
+    # h = 10 s over 20 s: transmissions at 0, 10, 20 s per vehicle, as the row counts
+    assert len(f.transmissions) == 9 == 3 * outcome.row["transmissions_per_vehicle"]
+    assert run_task(tasks_of(plan, keep_traces=False)[0]).trace is None
