@@ -187,10 +187,13 @@ def prepare(
     from cpf.network.zenoh_config import free_tcp_port
 
     scn = load_scenario(Path(scenario_path).resolve())
-    if scn.coordination.law is CoordinationLaw.EVENT:
-        # the shim's ingress and end-of-run accounting assume a periodic schedule
-        raise ScenarioError("coordination.law", 'the fleet runs law = "periodic" or "zoh", '
-                            'found "event" (run it with cpf simulate or cpf sweep)')
+    run_mode = Mode(scn.time.mode.value) if mode is None else mode
+    if scn.coordination.law is CoordinationLaw.EVENT and (forever
+                                                          or run_mode is Mode.REALTIME):
+        # a realtime shim cannot know when an event-triggered vehicle has said its last
+        raise ScenarioError("coordination.law", 'the event law runs in a lockstep fleet only '
+                            '(found a realtime run); use --mode lockstep, cpf simulate or '
+                            'cpf sweep')
     tag = secrets.token_hex(3)
     fleet = f"{scn.fleet}-{tag}"
     if run_dir is None:

@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
-from cpf.agent import TIME_TOL, AgentConfig, AgentCore, Telemetry, Transmission
+from cpf.agent import TIME_TOL, AgentConfig, AgentCore, CoordinationLaw, Telemetry, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.messages import (
     Heartbeat,
@@ -92,9 +92,15 @@ class Bounds:
         return CHI_MARGIN * (1.0 + self.chi0_max + abs(self.v_L) * (abs(t - self.t0) + self.h))
 
     def send_instant(self, vid: int, seq: int) -> float:
-        """The instant of vehicle ``vid``'s transmission number ``seq`` (s)."""
+        """The instant of vehicle ``vid``'s transmission number ``seq`` (s); periodic
+        schedules only (see :meth:`event_triggered`)."""
         cfg = self.configs[vid]
         return cfg.clock_instant(cfg.first_send_index() + seq)
+
+    def event_triggered(self, vid: int) -> bool:
+        """Whether ``vid`` transmits by the event law (at grid instants t0 + m dt of its
+        own choosing, not on a schedule)."""
+        return self.configs[vid].law is CoordinationLaw.EVENT
 
 
 @dataclass
@@ -223,8 +229,14 @@ class Ingress:
 
     def _check_chi(self, tx: Transmission, now: float) -> None:
         b = self.bounds
-        expected = b.send_instant(tx.src, tx.seq)
-        if abs(tx.t - expected) > b.h + TIME_TOL:
+        if b.event_triggered(tx.src):
+            cfg = b.configs[tx.src]
+            m = (tx.t - cfg.t0) / cfg.dt
+            if tx.t < cfg.t0 - TIME_TOL or abs(m - round(m)) > 1e-6 * max(1.0, abs(m)):
+                raise MessageError(Reason.TIME.value,
+                                   f"t = {tx.t:.6g} s is not an integration instant t0 + m dt "
+                                   "(event law)")
+        elif abs(tx.t - (expected := b.send_instant(tx.src, tx.seq))) > b.h + TIME_TOL:
             raise MessageError(Reason.TIME.value,
                                f"t = {tx.t:.6g} s is more than h from transmission {tx.seq}'s "
                                f"instant {expected:.6g} s")

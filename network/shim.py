@@ -48,7 +48,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Protocol
 
-from cpf.agent import Delivery, Telemetry, Transmission
+from cpf.agent import CoordinationLaw, Delivery, Telemetry, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.fleet import Fleet, build_fleet
 from cpf.messages import (
@@ -660,6 +660,11 @@ class Shim:
         included), by key."""
         cfg = self.fleet.configs[vid]
         t_end = self.fleet.t_end
+        if cfg.law is CoordinationLaw.EVENT:
+            # no schedule: the vehicle's final lockstep acknowledgement says what it sent
+            # (the launcher refuses the event law in realtime)
+            keys = (self.keys.chi(vid), self.keys.state(vid))
+            return {k: self._ack_seqs.get(k, -1) for k in keys}
         return {self.keys.chi(vid): len(cfg.send_instants(t_end)) - 1,
                 self.keys.state(vid): len(cfg.telemetry_instants(t_end)) - 1}
 

@@ -180,15 +180,34 @@ def test_event_law_in_the_simulator_sends_only_when_triggered() -> None:
             assert abs(b.t / scn.time.dt - round(b.t / scn.time.dt)) < 1e-6  # on the grid
 
 
-def test_the_fleet_refuses_the_event_law(
+def test_a_realtime_fleet_refuses_the_event_law(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from cpf.cli import main
 
     scn = tmp_path / "s.toml"
     scn.write_text(_paper(coordination__law="event"))
-    assert main(["run", str(scn), "--out", str(tmp_path / "t.mcap"),
+    assert main(["run", str(scn), "--out", str(tmp_path / "t.mcap"), "--mode", "realtime",
                  "--run-dir", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
-    assert 'coordination.law: the fleet runs law = "periodic" or "zoh", found "event"' in err
+    assert "coordination.law: the event law runs in a lockstep fleet only" in err
     assert not (tmp_path / "run").exists() and not (tmp_path / "t.mcap").exists()
+
+
+def test_ingress_accepts_event_transmissions_only_on_the_integration_grid() -> None:
+    from cpf.errors import MessageError
+    from cpf.fleet import build_fleet
+    from cpf.messages import Keys
+    from cpf.network.ingress import Bounds, Ingress, RejectLog
+
+    scn = parse_scenario(_paper(coordination__law="event"))
+    fleet = build_fleet(scn)
+    ing = Ingress(Keys("paper"), Bounds.of(fleet.configs, fleet.t_end),
+                  RejectLog(lambda _rec: None))
+    chi = fleet.make_agents()[1].chi
+    # an event at t = 123.45 s = 2469 dt (any seq: the event law has no schedule)
+    ing.check_transmission(Transmission(src=1, seq=3, t=123.45, chi=chi + 123.45), 200.0)
+    with pytest.raises(MessageError, match="not an integration instant"):
+        ing.check_transmission(Transmission(src=1, seq=4, t=123.47, chi=chi), 200.0)
+    with pytest.raises(MessageError, match="after the end of the run"):
+        ing.check_transmission(Transmission(src=1, seq=5, t=400.0, chi=chi), 500.0)
