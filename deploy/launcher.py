@@ -61,6 +61,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO, Any
 
+from cpf.agent import CoordinationLaw
 from cpf.deploy import fsview
 from cpf.deploy import programs as programs_mod
 from cpf.deploy.accounts import (
@@ -108,7 +109,7 @@ from cpf.deploy.supervision import (
     spawn_supervisord,
     stop_programs,
 )
-from cpf.errors import MessageError
+from cpf.errors import MessageError, ScenarioError
 from cpf.messages import STATUS_REQUEST, Keys, Role, RunStatus, decode_status, user_name
 from cpf.network.liveness import Liveness, StopEvent
 from cpf.rundir import (
@@ -187,6 +188,13 @@ def prepare(
     from cpf.network.zenoh_config import free_tcp_port
 
     scn = load_scenario(Path(scenario_path).resolve())
+    run_mode = Mode(scn.time.mode.value) if mode is None else mode
+    if scn.coordination.law is CoordinationLaw.EVENT and (forever
+                                                          or run_mode is Mode.REALTIME):
+        # a realtime shim cannot know when an event-triggered vehicle has said its last
+        raise ScenarioError("coordination.law", 'the event law runs in a lockstep fleet only '
+                            '(found a realtime run); use --mode lockstep, cpf simulate or '
+                            'cpf sweep')
     tag = secrets.token_hex(3)
     fleet = f"{scn.fleet}-{tag}"
     if run_dir is None:
