@@ -459,6 +459,7 @@ class RouterSide:
                         self.fwd[2].put(raw)
                         continue
                     self.shim_b.on_sample(Sample(self.key_b, raw, len(raw)))
+                    self.shim_b.flush_events()
                 else:
                     o = int(key.split("/")[1].removeprefix("burst"))
                     by_order.setdefault(o, []).append((key, raw))
@@ -470,6 +471,7 @@ class RouterSide:
                     for key, raw in batch:
                         shim.on_sample(Sample(key, raw, len(raw)))
                     t_dl = time.perf_counter_ns()  # its last put is a delivery
+                    shim.flush_events()  # then the net events (the main loop's order)
                     self.busy.append((o, len(batch), (t_dl - t_start) / 1e6,
                                       (t_dl - t_start) / 1e6))
                     continue

@@ -154,7 +154,9 @@ def measure(network: str, periods: int) -> tuple[float, int, int]:
     for t, sample in payloads:
         clock.now = t
         shim.on_sample(sample)
-    shim.dispatch(payloads[-1][0] + 60.0)  # what the link models still hold back
+        shim.flush_events()  # the main loop's flush once its queue is drained
+    shim.dispatch(payloads[-1][0] + 60.0)
+    shim.flush_events()  # what the link models still hold back
     dt = time.perf_counter() - t0
     _check(shim, ports)
     return ports.events / dt, ports.events, ports.inbox

@@ -257,6 +257,8 @@ class Shim:
         self._ended: bytes | None = None
         self._lost: set[int] = set()
         self._pending_control: list[Request] = []
+        #: realtime net events not yet published (see flush_events)
+        self._events_out: list[NetEvent] = []
         self._acks: dict[tuple[int, int], Reply] = {}
         # lockstep: the grant each vehicle has not acknowledged yet (n, payload, tokens
         # seen from it when it was sent) and the tokens seen per vehicle; when a vehicle
@@ -434,11 +436,19 @@ class Shim:
                 self.core.set_position(out.vehicle_id, (out.eta[0], out.eta[1]))
             return None
         if out is not None and self.run.mode is Mode.REALTIME:
-            for _dst, _dl, nev in self.core.route(out, self.core.position(out.src),
-                                                   down=self._lost):
-                self.ports.put(self.keys.net_event, encode_net_event(nev))
+            # the deliveries first (what the receivers wait for); the net events when
+            # the inbound queue is drained (flush_events: what only the trace needs)
+            self._events_out.extend(nev for _dst, _dl, nev in self.core.route(
+                out, self.core.position(out.src), down=self._lost))
             self.dispatch(self.now_sim())
         return out
+
+    def flush_events(self) -> None:
+        """Publish the realtime net events held back by :meth:`on_sample` and
+        :meth:`dispatch`, in their order (seq)."""
+        events, self._events_out = self._events_out, []
+        for nev in events:
+            self.ports.put(self.keys.net_event, encode_net_event(nev))
 
     def on_departure(self, key: str) -> None:
         try:
@@ -640,8 +650,7 @@ class Shim:
         """Deliveries due by now (s) and topology switches to the inboxes; identical
         deliveries are encoded once for all their receivers.  First the frames on air
         (sonar model) whose reception has ended are judged and their net events sent."""
-        for _dst, _dl, nev in self.core.settle(now):
-            self.ports.put(self.keys.net_event, encode_net_event(nev))
+        self._events_out.extend(nev for _dst, _dl, nev in self.core.settle(now))
         cache: dict[tuple[int, int, float, float], bytes] = {}
         for dst, ev in self.core.due(now):
             if isinstance(ev, Delivery):
@@ -667,6 +676,7 @@ class Shim:
             self.t = now
             self.handle_control(now)
             self.dispatch(now)
+            self.flush_events()
             self.rejects.tick()
             if t_end is not None and now >= t_end:
                 return
@@ -675,6 +685,7 @@ class Shim:
             if self.pump(wait) is not None:
                 while self.pump(0.0) is not None:  # drain what arrived meanwhile
                     pass
+                self.flush_events()
 
     # ------------------------------------------------------------------ end
     def final_seqs(self, vid: int) -> dict[str, int]:
@@ -707,6 +718,7 @@ class Shim:
         Raises ShimError when a bounded wait runs out.
         """
         self.ending = True
+        self.flush_events()
         want = {vid: self.final_seqs(vid) for vid in self.ids if vid not in self._lost}
         told: set[int] = set()
 
@@ -911,6 +923,7 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
             say(f"shim: error: {exc}")
             shim.faults.append(str(exc))
             try:
+                shim.flush_events()
                 shim.rejects.flush()
                 ports.put(keys.net_status, encode_status(shim.status(RunState.FAULT)))
             except (CpfError, zenoh.ZError) as pub_exc:  # best effort on the way out

@@ -60,9 +60,14 @@ def test_realtime_shim_emits_sonar_frames_when_their_reception_ends() -> None:
     assert shim.core.next_due() == rx_end
     clock.now = rx_end - 1e-3
     shim.dispatch(shim.now_sim())
+    shim.flush_events()
     assert [k for k, _ in ports.puts if k in (net_key, inbox3)] == []
     clock.now = rx_end
     shim.dispatch(shim.now_sim())
+    # the delivery goes out at once, the net event when the main loop flushes them
+    assert [k for k, _ in ports.puts if k == net_key] == []
+    assert [k for k, _ in ports.puts if k == inbox3] == [inbox3]
+    shim.flush_events()
     events = [decode_net_event(d) for k, d in ports.puts if k == net_key]
     assert len(events) == 1 and (events[0].src, events[0].dst) == (1, 3)
     ev = events[0]
