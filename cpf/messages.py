@@ -889,8 +889,12 @@ class NetEvent:
 
 
 #: Bounds of the acoustic fields of a net event (a decoder refuses values beyond them).
+#: The SNR bound covers every SNR the sonar model produces over ranges up to MAX_RANGE_M
+#: with any valid parameters: SNR <= SL <= 250 dB; SNR >= 50 - TL - (140 + 60) dB with
+#: TL <= 2 * 10 log10(1e9) + alpha(1000 kHz) * 1e6 km = 180 + 318.9 * 1e6 dB, ~ -3.2e8 dB
+#: (a 1 MHz carrier loses 1e4 dB in 31 km already).
 MAX_RANGE_M = 1e9
-MAX_ABS_SNR_DB = 1e4
+MAX_ABS_SNR_DB = 1e9
 
 
 def net_event_obj(ev: NetEvent) -> dict[str, Any]:

@@ -31,7 +31,13 @@ from cpf.agent import Delivery, Transmission
 from cpf.errors import ScenarioError
 from cpf.fleet import build_fleet
 from cpf.links import DropReason, LinkContext, build_link_model
-from cpf.messages import NetEvent, Outcome, decode_net_event, encode_net_event
+from cpf.messages import (
+    MAX_RANGE_M,
+    NetEvent,
+    Outcome,
+    decode_net_event,
+    encode_net_event,
+)
 from cpf.netspec import AcousticModel, NoiseModel, SonarSpec, parse_network
 from cpf.scenario import parse_scenario
 from cpf.sim import NetworkCore, Record, run_lockstep
@@ -364,10 +370,30 @@ def test_net_event_acoustic_fields_round_trip_and_bounds() -> None:
     assert b"range_m" not in raw and decode_net_event(raw) == plain
     from cpf.errors import MessageError
 
-    for field, bad in (("range_m", -1.0), ("p_loss", 1.5), ("snr_db", 1e5)):
+    for field, bad in (("range_m", -1.0), ("p_loss", 1.5), ("snr_db", 1e10)):
         text = raw.decode().replace('"reason":null', f'"reason":null,"{field}":{bad}')
         with pytest.raises(MessageError, match=field):
             decode_net_event(text)
+
+
+@pytest.mark.parametrize("distance", [4e4, MAX_RANGE_M])
+def test_any_snr_the_model_produces_survives_the_decoder(distance: float) -> None:
+    # the worst link the schema accepts: 1 MHz carrier (Thorp 318.9 dB/km), spherical
+    # spreading, SL 50 dB, NL 140 dB in 1 MHz: at 40 km SNR ~ -1.3e4 dB, at 1e9 m ~ -3.2e8
+    raw = {"model": "sonar", "frequency_khz": 1000.0, "bandwidth_hz": 1e6, "bitrate": 1e6,
+           "frame_bits": 1, "source_level_db": 50.0, "spreading": 2.0,
+           "noise_level_db": 140.0}
+    m = build_link_model(parse({"acoustic": raw}), 1, v_L=1.0)
+    a, b = (0.0, 0.0), (distance, 0.0)
+    tx = Transmission(1, 0, 0.0, 0.0)
+    m.transmit(tx, {1: a, 2: b, 3: None})
+    (dec,) = m.decide(1, 2, tx, LinkContext(a, b))
+    # Eb/N0 -> 0: BER -> 0.5, a one-bit frame is lost with probability 1 - 0.5^1
+    assert dec.snr_db is not None and dec.snr_db < -1e4 and dec.p_loss == 0.5
+    ev = NetEvent(seq=0, src=1, dst=2, tx_seq=0, t_send=0.0, outcome=Outcome.DROPPED,
+                  reason=dec.reason, range_m=dec.range_m, snr_db=dec.snr_db,
+                  p_loss=dec.p_loss)
+    assert decode_net_event(encode_net_event(ev)) == ev  # the logger keeps it
 
 
 # --------------------------------------------------------------------------- lockstep
