@@ -162,6 +162,22 @@ class Arrival:
     level_db: float
 
 
+def _worst_interference_db(start: float, others: list[tuple[float, float, float]],
+                           tol: float) -> float:
+    """The largest total received level (dB, powers summed) of the frames ``others``
+    ((start, end, level) s, s, dB, each overlapping a reception that starts at ``start``)
+    at any instant of that reception.  The total is piecewise constant and steps up only
+    where a frame starts, so the instants max(start, b_start) are the candidates."""
+    worst = -math.inf
+    for b_start, _b_end, _b_level in others:
+        at = max(start, b_start)
+        on = [lv for s0, e0, lv in others if s0 <= at + tol and e0 > at + tol]
+        total = on[0] if len(on) == 1 else 10.0 * math.log10(
+            sum(10.0 ** (lv / 10.0) for lv in on))
+        worst = max(worst, total)
+    return worst
+
+
 class AcousticMediumError(ValueError):
     """The medium was asked about a frame it never carried."""
 
@@ -176,8 +192,11 @@ class AcousticMedium:
     (touching frames do not collide).  ``forget`` bounds the memory.
 
     Args:
-        capture_db: a frame survives overlapping frames whose received levels are all at
-            least this many dB below its own (those are lost); None: no capture.
+        capture_db: a frame survives the frames overlapping its reception when its
+            received level exceeds their total level (powers summed over the frames on
+            air together, at the worst instant of its reception) by at least this many
+            dB, and strictly (two equally loud frames both lose, even with 0 dB); the
+            others are lost; None: no capture, every overlapping frame is lost.
         tol: s, instants closer than this are one instant.
     """
 
@@ -217,14 +236,19 @@ class AcousticMedium:
         for t_on, t_off in self._on_air.get(dst, ()):
             if t_on < end - tol and start < t_off - tol:
                 return Interference.HALF_DUPLEX
+        others = [(b_start, b_end, b_level)
+                  for b_start, b_end, b_level, b_src, b_seq in self._heard.get(dst, ())
+                  if not (b_src == src and b_seq == seq)
+                  and b_start < end - tol and start < b_end - tol]
+        if not others:
+            return None
         cap = self._capture
-        for b_start, b_end, b_level, b_src, b_seq in self._heard.get(dst, ()):
-            if b_src == src and b_seq == seq:
-                continue
-            if b_start < end - tol and start < b_end - tol and (
-                    cap is None or level - b_level < cap):
-                return Interference.COLLISION
-        return None
+        if cap is None:
+            return Interference.COLLISION
+        sir = level - _worst_interference_db(start, others, tol)
+        if sir > 0.0 and sir >= cap:
+            return None
+        return Interference.COLLISION
 
     def forget(self, before: float) -> None:
         """Drop intervals that end at or before ``before`` - tol (s)."""

@@ -66,8 +66,9 @@ docs/acoustics.md) replaces steps 1 and the acoustic parts of 2:
   overlap its reception is known, and :meth:`NetworkModel.verdict` drops it with
   "half-duplex" when the receiver's own frame was on air during the reception, or
   "collision" when another frame's reception overlaps it at the receiver (whoever
-  sent it, whatever the topology) unless it is stronger than each overlapping frame by
-  ``capture_db``.  Overlaps are of open intervals, up to TIME_TOL.
+  sent it, whatever the topology) unless its level exceeds the total level of the
+  frames overlapping it (powers summed, worst instant) by ``capture_db``, and strictly
+  (:class:`cpf.acoustics.AcousticMedium`).  Overlaps are of open intervals, up to TIME_TOL.
 
 Every decision of an edge with both positions known under ``[network.acoustic]``
 carries ``range_m`` (distance at the send instant), ``p_loss`` (range model: the

@@ -405,8 +405,9 @@ class SonarSpec:
         noise_level_db: NL, dB re 1 uPa^2/Hz (constant noise).
         shipping: shipping activity in [0, 1] (Wenz).  wind_speed: m/s (Wenz).
         capture_db: a frame overlapping others at a receiver survives when its received
-            level exceeds each of theirs by at least this many dB; None: no capture
-            (every overlapping frame is lost).
+            level exceeds their total level (powers summed, at the worst instant) by at
+            least this many dB, and strictly; None: no capture (every overlapping frame
+            is lost).
     """
 
     frequency_khz: float

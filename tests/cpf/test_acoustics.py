@@ -279,6 +279,49 @@ def test_medium_overlaps_by_hand() -> None:
     assert med.verdict(2, 0, 3) is Interference.HALF_DUPLEX
 
 
+def _capture_medium(capture: float | None, *arrivals: tuple[float, float, float]
+                    ) -> AcousticMedium:
+    """Frame k of sender k + 1 heard at vehicle 9 over [start, end] at a level (dB)."""
+    med = AcousticMedium(capture_db=capture, tol=1e-9)
+    for k, (start, end, level) in enumerate(arrivals):
+        med.transmit(k + 1, 0, start - 1.0, end - 1.0, [Arrival(9, start, end, level)])
+    return med
+
+
+def _fates(med: AcousticMedium, n: int) -> list[str]:
+    return [(v.value if (v := med.verdict(k + 1, 0, 9)) is not None else "received")
+            for k in range(n)]
+
+
+def test_capture_threshold_equality_and_ties() -> None:
+    # exactly capture_db louder: captured ("at least"); 1e-6 dB short: lost
+    assert _fates(_capture_medium(6.0, (0.0, 1.0, 90.0), (0.5, 1.5, 84.0)), 2) == [
+        "received", "collision"]
+    assert _fates(_capture_medium(6.0, (0.0, 1.0, 90.0), (0.5, 1.5, 84.000001)), 2) == [
+        "collision", "collision"]
+    # capture_db = 0: the strictly stronger frame wins; two equally loud frames (SIR 0 dB)
+    # both lose -- neither is "the stronger"
+    assert _fates(_capture_medium(0.0, (0.0, 1.0, 80.0), (0.5, 1.5, 80.0)), 2) == [
+        "collision", "collision"]
+    assert _fates(_capture_medium(0.0, (0.0, 1.0, 80.1), (0.5, 1.5, 80.0)), 2) == [
+        "received", "collision"]
+
+
+def test_capture_against_interference_summed_in_power() -> None:
+    # three frames: 1 at 100 dB, 2 and 3 at 96 dB each, both on air during 1's reception at
+    # once: 2 + 3 sum to 96 + 10 log10 2 = 99.01 dB, SIR 0.99 dB < 3 dB: all three lost
+    # (pairwise, 1 would beat each by 4 dB)
+    med = _capture_medium(3.0, (0.0, 1.0, 100.0), (0.2, 1.2, 96.0), (0.4, 1.4, 96.0))
+    assert _fates(med, 3) == ["collision", "collision", "collision"]
+    # the same interferers one after the other (2 over [0.1, 0.5], 3 over [0.5, 0.9]): the
+    # worst instant has one 96 dB frame, SIR 4 dB >= 3 dB: 1 is captured
+    med = _capture_medium(3.0, (0.0, 1.0, 100.0), (0.1, 0.5, 96.0), (0.5, 0.9, 96.0))
+    assert _fates(med, 3) == ["received", "collision", "collision"]
+    # no capture: any overlap loses, however weak
+    med = _capture_medium(None, (0.0, 1.0, 100.0), (0.99, 1.5, 10.0))
+    assert _fates(med, 2) == ["collision", "collision"]
+
+
 def _core(positions: dict[int, tuple[float, float]], edges: tuple[tuple[int, int], ...],
           **over: Any) -> NetworkCore:
     from cpf.messages import TopologyAnnouncement
