@@ -61,7 +61,7 @@ Full example (every table and every key with a default is optional):
 
     [network.acoustic]        # needs the vehicles' positions (virtual vehicles: none)
     model = "range"           # "range" (default, the keys below) | "sonar" (see below)
-    c = 1500.0                # m/s (default 1500); propagation delay = distance / c
+    c = 1500.0                # m/s in [1000, 2000] (default 1500); delay = distance / c
     max_range = 2000.0        # m; beyond: dropped "out-of-range" (default: no limit)
     base_loss = 0.0           # p_loss(d) = base_loss (default 0)
     loss_at_range = 0.5       #   + (loss_at_range - base_loss) (d / max_range)^loss_exponent
@@ -73,7 +73,7 @@ Full example (every table and every key with a default is optional):
     # c = 1500.0              # m/s
     # frequency_khz = 25.0    # carrier, kHz, in [0.1, 1000] (Thorp's absorption)
     # bandwidth_hz = 5000.0   # B, Hz, in [1, 1e6] and <= 2000 frequency_khz
-    # bitrate = 500.0         # R, bit/s, in (0, 1e6]
+    # bitrate = 500.0         # R, bit/s, in [1, 1e6] and <= bandwidth_hz
     # frame_bits = 256        # bits per frame (airtime frame_bits / bitrate, s)
     # source_level_db = 170.0 # SL, dB re 1 uPa at 1 m, in [50, 250]
     # spreading = 1.5         # k in [1, 2] (default 1.5)
@@ -151,6 +151,12 @@ MAX_CHI_BITS = 32
 #: small enough that frame_bits / bitrate is an exact float division.
 MAX_FRAME_BITS = 2**32
 MAX_QUEUE_LIMIT = 2**32
+
+#: Speeds of sound accepted for ``[network.acoustic] c`` (m/s): water is 1400-1600 m/s
+#: (fresh water at 0 C to warm deep sea water); far outside, d / c is no acoustic delay
+#: (and at 5e-324 m/s it overflows).
+C_MIN = 1000.0
+C_MAX = 2000.0
 
 _E = TypeVar("_E", bound=enum.Enum)
 
@@ -862,10 +868,13 @@ def _parse_sonar(tbl: Mapping[str, Any], where: str) -> SonarSpec:
             f"expected a band of at most 2 x the carrier ({2000.0 * freq:g} Hz for "
             f"frequency_khz = {freq!r}: the band cannot reach below 0 Hz), found {band!r}",
         )
-    bitrate = _positive(req("bitrate"), f"{where}.bitrate")
-    if bitrate > 1e6:
-        raise ScenarioError(f"{where}.bitrate",
-                            f"expected a bit rate (bit/s) in (0, 1e+06], found {bitrate!r}")
+    bitrate = _in_range(req("bitrate"), f"{where}.bitrate", 1.0, 1e6, "a bit rate (bit/s)")
+    if bitrate > band:
+        raise ScenarioError(
+            f"{where}.bitrate",
+            f"expected a bit rate of at most bandwidth_hz = {band!r} bit/s (a binary "
+            f"modulation carries at most 1 bit/s per Hz), found {bitrate!r}",
+        )
     frame_bits = _at_most(_int(req("frame_bits"), f"{where}.frame_bits", minimum=1),
                           f"{where}.frame_bits", MAX_FRAME_BITS)
     sl = _in_range(req("source_level_db"), f"{where}.source_level_db", 50.0, 250.0,
@@ -905,10 +914,11 @@ def _parse_acoustic(raw: object) -> AcousticSpec:
     where = "network.acoustic"
     tbl = _table(raw, where)
     model = _enum_value(AcousticModel, tbl.get("model", "range"), f"{where}.model")
+    c = _in_range(tbl.get("c", 1500.0), f"{where}.c", C_MIN, C_MAX,
+                  "a speed of sound in water (m/s)")
     if model is AcousticModel.SONAR:
         _keys(tbl, where, ("model", "c", *_SONAR_KEYS), ' with model = "sonar"')
-        return AcousticSpec(c=_positive(tbl.get("c", 1500.0), f"{where}.c"), model=model,
-                            sonar=_parse_sonar(tbl, where))
+        return AcousticSpec(c=c, model=model, sonar=_parse_sonar(tbl, where))
     _keys(tbl, where, ("model", "c", *_RANGE_KEYS), ' with model = "range"')
     max_range = _opt(tbl, where, "max_range", _positive)
     if max_range is None:
@@ -916,7 +926,7 @@ def _parse_acoustic(raw: object) -> AcousticSpec:
             if key in tbl:
                 raise ScenarioError(f"{where}.{key}", "only allowed with max_range")
     return AcousticSpec(
-        c=_positive(tbl.get("c", 1500.0), f"{where}.c"),
+        c=c,
         max_range=max_range,
         base_loss=_prob(tbl.get("base_loss", 0.0), f"{where}.base_loss"),
         loss_at_range=_prob(tbl.get("loss_at_range", 0.0), f"{where}.loss_at_range"),

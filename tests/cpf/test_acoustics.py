@@ -165,9 +165,20 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
      "network.acoustic.bandwidth_hz", "in [1, 1e+06]"),
     ("band-wider-than-carrier", {"acoustic": {**SONAR, "bandwidth_hz": 60000.0}},
      "network.acoustic.bandwidth_hz", "2 x the carrier"),
-    ("bitrate", {"acoustic": {**SONAR, "bitrate": -1.0}}, "network.acoustic.bitrate", "> 0"),
+    ("bitrate", {"acoustic": {**SONAR, "bitrate": -1.0}}, "network.acoustic.bitrate",
+     "in [1, 1e+06]"),
     ("bitrate-high", {"acoustic": {**SONAR, "bitrate": 2e6}}, "network.acoustic.bitrate",
-     "(0, 1e+06]"),
+     "in [1, 1e+06]"),
+    # 1e-300 bit/s: a frame would last 2.6e302 s
+    ("bitrate-tiny", {"acoustic": {**SONAR, "bitrate": 1e-300}}, "network.acoustic.bitrate",
+     "in [1, 1e+06]"),
+    # a binary modulation carries at most 1 bit/s per Hz (Nyquist): R <= B
+    ("bitrate-above-band", {"acoustic": {**SONAR, "bitrate": 5001.0}},
+     "network.acoustic.bitrate", "at most bandwidth_hz = 5000.0"),
+    # 5e-324 m/s: d / c overflows to an infinite delay; sound in water is ~1400-1600 m/s
+    ("c-tiny", {"acoustic": {**SONAR, "c": 5e-324}}, "network.acoustic.c", "in [1000, 2000]"),
+    ("c-range-model", {"acoustic": {"c": 3e8}}, "network.acoustic.c", "in [1000, 2000]"),
+    ("c-bool", {"acoustic": {**SONAR, "c": True}}, "network.acoustic.c", "boolean"),
     ("frame-bits-float", {"acoustic": {**SONAR, "frame_bits": 256.0}},
      "network.acoustic.frame_bits", "integer"),
     ("frame-bits-zero", {"acoustic": {**SONAR, "frame_bits": 0}},

@@ -214,7 +214,7 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
      "network.capacity.chi_resolution", "choose one"),
     ("chi-resolution-zero", {"capacity": {"chi_resolution": 0.0}},
      "network.capacity.chi_resolution", "> 0"),
-    ("acoustic-c", {"acoustic": {"c": 0.0}}, "network.acoustic.c", "> 0"),
+    ("acoustic-c", {"acoustic": {"c": 0.0}}, "network.acoustic.c", "in [1000, 2000]"),
     ("acoustic-loss-without-range", {"acoustic": {"loss_at_range": 0.5}},
      "network.acoustic.loss_at_range", "only allowed with max_range"),
     ("acoustic-base-loss", {"acoustic": {"base_loss": 1.2}}, "network.acoustic.base_loss",
