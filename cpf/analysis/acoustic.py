@@ -11,8 +11,9 @@ section of ``cpf analyze --json`` (None when no event carries them):
   ``other_drops``; ``range_m`` and ``snr_db`` as {min, p10, p50, mean, max};
   ``p_loss_mean`` and ``expected_channel_losses`` = sum of p_loss over the events that
   reached the channel's draw (not dropped earlier by a window, the modem or a loss
-  model), so ``lost_channel`` can be checked against it;
-* ``totals``: the same counts summed over edges.
+  model, nor ``receiver-down``, whose draw's outcome is hidden), so ``lost_channel`` can be checked against it;
+* ``totals``: the same counts summed over edges, and ``invalid``: events mentioning
+  ``range_m`` that the protocol's decoder refuses (a damaged trace), left out.
 
 :func:`acoustic_plot` draws ``acoustic_snr_range.png``: SNR (or p_loss) against range,
 per edge, delivered and lost frames marked, and the loss frequency per range bin against
@@ -21,7 +22,6 @@ the mean p_loss of the bin.  matplotlib is imported there (lazily).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -29,34 +29,56 @@ from typing import Any
 import numpy as np
 
 from cpf.analysis.run import Run
+from cpf.errors import MessageError
+from cpf.messages import NetEvent, decode_net_event
 from cpf.trace import Kind
 
 #: Drop reasons the channel's own draw (p_loss) explains.
 CHANNEL_REASONS = frozenset({"frame-error", "range-loss", "out-of-range"})
-#: Drop reasons decided before the channel's draw (the draw was not made).
-EARLIER_REASONS = frozenset({"partition", "link-down", "capacity", "loss-burst", "loss"})
+#: Drop reasons decided before the channel's draw (the draw was not made), and
+#: ``receiver-down`` (made, but its outcome is not in the trace): left out of the
+#: expected channel losses.
+EARLIER_REASONS = frozenset({"partition", "link-down", "capacity", "loss-burst", "loss",
+                             "receiver-down"})
 RANGE_BINS = 8
 _KEY = b'"range_m"'
 
 
-def acoustic_events(run: Run) -> list[dict[str, Any]]:
-    """The net events that carry ``range_m``, as JSON objects (undecodable ones skipped)."""
+def _event_obj(ev: NetEvent) -> dict[str, Any]:
+    return {"src": ev.src, "dst": ev.dst, "t_send": ev.t_send, "outcome": ev.outcome.value,
+            "reason": ev.reason, "range_m": ev.range_m, "snr_db": ev.snr_db,
+            "p_loss": ev.p_loss}
+
+
+def acoustic_events_checked(run: Run) -> tuple[list[dict[str, Any]], int]:
+    """The net events that carry ``range_m``, decoded by the protocol's own decoder
+    (:func:`cpf.messages.decode_net_event`: types, finiteness, range_m in [0, 1e9],
+    p_loss in [0, 1], bounded snr_db) as objects with the keys src, dst, t_send,
+    outcome, reason, range_m, snr_db, p_loss; and the number of events mentioning
+    ``range_m`` that it refused (left out)."""
     out: list[dict[str, Any]] = []
+    invalid = 0
     for topic in run.by_kind.get(Kind.NET_EVENT, []):
         rows = run.topic_rows[topic]
         payloads = run.raw.payloads(rows)
         if not any(_KEY in p for p in payloads):
-            continue  # no acoustic edge: skip the JSON decoding of every event
+            continue  # no acoustic edge: skip the decoding of every event
         for p in payloads:
             if _KEY not in p:
                 continue
             try:
-                obj = json.loads(p)
-            except (ValueError, UnicodeDecodeError):
-                continue  # counted as damage by Run.net()
-            if isinstance(obj, dict) and isinstance(obj.get("range_m"), int | float):
-                out.append(obj)
-    return out
+                ev = decode_net_event(p)
+            except (MessageError, UnicodeDecodeError):
+                invalid += 1
+                continue
+            if ev.range_m is not None:
+                out.append(_event_obj(ev))
+    return out, invalid
+
+
+def acoustic_events(run: Run) -> list[dict[str, Any]]:
+    """The valid net events that carry ``range_m`` (see :func:`acoustic_events_checked`)."""
+    return acoustic_events_checked(run)[0]
 
 
 def _stats(x: np.ndarray) -> dict[str, float] | None:
@@ -82,7 +104,7 @@ def _counts(evs: list[dict[str, Any]]) -> dict[str, int]:
 def acoustic_summary(run: Run) -> dict[str, Any] | None:
     """The ``acoustic`` section of the summary (see the module docstring); None without
     acoustic fields in the trace."""
-    evs = acoustic_events(run)
+    evs, invalid = acoustic_events_checked(run)
     if not evs:
         return None
     by_edge: dict[tuple[int, int], list[dict[str, Any]]] = {}
@@ -105,6 +127,7 @@ def acoustic_summary(run: Run) -> dict[str, Any] | None:
         })
         edges[f"{j}->{i}"] = entry
     totals: dict[str, Any] = dict(_counts(evs))
+    totals["invalid"] = invalid
     totals["expected_channel_losses"] = float(
         sum(e["expected_channel_losses"] for e in edges.values()))
     return {
@@ -124,6 +147,7 @@ def render_acoustic(section: Mapping[str, Any] | None, *, max_rows: int = 12) ->
         f"delivered, {t['lost_channel']} lost to the channel (expected "
         f"{t['expected_channel_losses']:.1f} from p_loss), {t['half_duplex']} half-duplex, "
         f"{t['collision']} collisions"
+        + (f"; {t['invalid']} invalid event(s) left out" if t.get("invalid") else "")
     ]
     items = list(section["edges"].items())
     for e, st in items[:max_rows]:

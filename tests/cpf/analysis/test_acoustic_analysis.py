@@ -4,6 +4,8 @@ events' own fields, and the SNR/loss-against-range figure."""
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +19,7 @@ from cpf.cli import main
 from cpf.commands import Summary, simulate
 from cpf.fleet import build_fleet
 from cpf.scenario import load_scenario
-from cpf.trace import iter_messages
+from cpf.trace import TraceWriter, iter_messages
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
 
@@ -81,3 +83,82 @@ def test_no_acoustic_section_without_acoustic_fields(paper_trace: Path, tmp_path
     assert "acoustic" not in summary
     assert "acoustic channel" not in render_text(summary)
     assert acoustic_plot(run, summary, tmp_path) == []
+
+
+# damaged acoustic fields: the first events carrying p_loss get, in turn, a string p_loss,
+# a NaN range, p_loss = 7.5 (outside [0, 1]) and an array SNR
+DAMAGE = (b'"p_loss":"x","zz":', b'"range_m":NaN,"zz":', b'"p_loss":7.5,"zz":',
+          b'"snr_db":[1],"zz":')
+
+
+def _copy(src: Path, dst: Path, edit: Callable[[bytes], bytes]) -> None:
+    """``src`` rewritten to ``dst`` with every net event's payload passed through ``edit``."""
+    from mcap.reader import make_reader
+
+    with open(src, "rb") as f, TraceWriter(dst) as w:
+        reader = make_reader(f)
+        for md in reader.iter_metadata():
+            w.add_metadata(md.name, md.metadata)
+        for att in reader.iter_attachments():
+            w.add_attachment(att.name, att.data, att.media_type, att.log_time)
+        for _sch, ch, msg in reader.iter_messages():
+            data = edit(msg.data) if ch.topic.endswith("/net/event") else msg.data
+            w.write(ch.topic, msg.log_time, data, msg.publish_time)
+
+
+def _damaged_copy(src: Path, dst: Path) -> None:
+    k = 0
+
+    def edit(data: bytes) -> bytes:
+        nonlocal k
+        if b'"p_loss"' in data and k < len(DAMAGE):
+            data = data.replace(DAMAGE[k].split(b":", 1)[0] + b":", DAMAGE[k], 1)
+            k += 1
+        return data
+
+    _copy(src, dst, edit)
+    assert k == len(DAMAGE)
+
+
+def test_damaged_acoustic_fields_are_left_out_not_a_traceback(
+        sonar_trace: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "damaged.mcap"
+    _damaged_copy(sonar_trace, bad)
+    clean = acoustic_summary(load_run(sonar_trace))
+    assert clean is not None
+    s = acoustic_summary(load_run(bad))
+    assert s is not None
+    # the four events fail the protocol's bounds (decode_net_event): left out, counted
+    assert s["totals"]["events"] == clean["totals"]["events"] - len(DAMAGE)
+    assert s["totals"]["invalid"] == len(DAMAGE) and clean["totals"]["invalid"] == 0
+    for st in s["edges"].values():
+        assert st["p_loss_mean"] is None or 0.0 <= st["p_loss_mean"] <= 1.0
+        assert all(math.isfinite(v) for v in st["range_m"].values())
+    assert main(["analyze", str(bad), "--json", "--plots", str(tmp_path / "figs")]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["acoustic"]["totals"]["invalid"] == len(DAMAGE)
+    assert (tmp_path / "figs" / "acoustic_snr_range.png").exists()
+
+
+def test_receiver_down_drops_are_not_expected_channel_losses(sonar_trace: Path,
+                                                             tmp_path: Path) -> None:
+    # the first three delivered 1->3 frames become receiver-down drops (realtime: the
+    # link model drew, but the event hides whether the frame survived its bit errors)
+    changed: list[float] = []
+
+    def edit(data: bytes) -> bytes:
+        obj = json.loads(data)
+        if (obj["src"], obj["dst"], obj["outcome"]) == (1, 3, "delivered") and len(changed) < 3:
+            changed.append(float(obj["p_loss"]))
+            obj.update(outcome="dropped", reason="receiver-down", t_deliver=None, delay=None)
+            return json.dumps(obj, separators=(",", ":")).encode()
+        return data
+
+    out = tmp_path / "down.mcap"
+    _copy(sonar_trace, out, edit)
+    clean, down = (acoustic_summary(load_run(p)) for p in (sonar_trace, out))
+    assert clean is not None and down is not None and len(changed) == 3
+    a, b = clean["edges"]["1->3"], down["edges"]["1->3"]
+    assert b["other_drops"] == 3 and b["lost_channel"] == a["lost_channel"]
+    assert_allclose(b["expected_channel_losses"], a["expected_channel_losses"] - sum(changed),
+                    rtol=1e-12)  # sums of the same floats
