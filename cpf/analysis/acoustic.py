@@ -11,7 +11,8 @@ section of ``cpf analyze --json`` (None when no event carries them):
   ``other_drops``; ``range_m`` and ``snr_db`` as {min, p10, p50, mean, max};
   ``p_loss_mean`` and ``expected_channel_losses`` = sum of p_loss over the events that
   reached the channel's draw (not dropped earlier by a window, the modem or a loss
-  model, nor ``receiver-down``, whose draw's outcome is hidden), so ``lost_channel`` can be checked against it;
+  model, nor ``receiver-down``, whose draw's outcome is hidden), so ``lost_channel``
+  can be checked against it;
 * ``totals``: the same counts summed over edges, and ``invalid``: events mentioning
   ``range_m`` that the protocol's decoder refuses (a damaged trace), left out.
 
