@@ -597,9 +597,12 @@ class NetworkModel:
         # 1. the sender's modem (advanced whatever happens downstream)
         chan_delay = 0.0
         modem_drop = False
-        if e.channel is not None:
+        channel = e.channel
+        if self._sonar is not None and (ctx is None or ctx.src_xy is None):
+            channel = None  # no position (a virtual vehicle): no acoustic modem (transmit)
+        if channel is not None:
             who = f"edge {src}->{dst}" if e.link.dedicated else f"sender {src}"
-            cd = e.channel.frame(who, seq, t)
+            cd = channel.frame(who, seq, t)
             if cd is None:
                 modem_drop = True
             else:

@@ -257,6 +257,25 @@ def test_decision_carries_range_snr_and_p_loss_of_the_sonar_equation() -> None:
     assert dec.rx_end == 10.0 + dec.delay and dec.rx_start == dec.rx_end - 256 / 2500.0
 
 
+def test_virtual_sender_has_no_acoustic_modem() -> None:
+    # docs/acoustics.md: a virtual vehicle (no position) has no acoustic modem, its
+    # messages are delivered as before (the ideal link: no airtime, no queue), and its
+    # transmissions leave the real vehicles' modems alone
+    m = _sonar_model()
+    a = (0.0, 0.0)
+    for k in range(3):
+        tx = Transmission(1, k, 0.0, 0.0)  # three at once: a modem would queue them
+        m.transmit(tx, {1: None, 2: a, 3: None})
+        (dec,) = m.decide(1, 2, tx, LinkContext(None, a))
+        assert dec.delivered and dec.delay == 0.0 and dec.rx_end is None
+        assert dec.range_m is None and dec.p_loss is None
+    # a real sender still pays airtime, to a virtual receiver too
+    tx = Transmission(2, 0, 0.0, 0.0)
+    m.transmit(tx, {1: None, 2: a, 3: None})
+    (dec,) = m.decide(2, 3, tx, LinkContext(a, None))
+    assert dec.delivered and dec.delay == 256 / 2500.0
+
+
 def test_frame_error_frequency_matches_p_loss() -> None:
     m = _sonar_model()
     a, b = (0.0, 0.0), (35.0, 0.0)
