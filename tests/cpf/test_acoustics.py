@@ -410,6 +410,32 @@ def test_collision_with_constructed_timings() -> None:
     assert _events(core.settle(math.inf)) == {(1, 3): "collision"}
 
 
+def test_three_frames_chained_overlaps_and_a_queued_own_frame() -> None:
+    # 1 (1500 m, 1 s of flight) and 2 (750 m, 0.5 s) heard at 3; frames last 0.5 s.
+    # At 3: 1/0 (sent at 0) over [1.0, 1.5], 2/0 (0.9) over [1.4, 1.9], 1/1 (0.85, 1's
+    # modem free since 0.5) over [1.85, 2.35]: 1/0 overlaps 2/0, 2/0 overlaps 1/1, 1/0
+    # and 1/1 do not -- a chain: all three are lost
+    core = _collision_core()
+    core.route(Transmission(1, 0, 0.0, 1.0))
+    core.route(Transmission(2, 0, 0.9, 2.0))
+    core.route(Transmission(1, 1, 0.85, 3.0))
+    evs = core.settle(math.inf)
+    got = {(ev.src, ev.tx_seq): ev.reason for _d, _dl, ev in evs}
+    assert got == {(1, 0): "collision", (2, 0): "collision", (1, 1): "collision"}
+    # 3 itself sends twice at 0.2: its modem puts the second frame on air over [0.7, 1.2]
+    # (FIFO after [0.2, 0.7]); 1's frame heard over [1.0, 1.5] meets the queued one
+    core = _collision_core()
+    core.route(Transmission(3, 0, 0.2, 0.0))
+    core.route(Transmission(3, 1, 0.2, 0.0))
+    core.route(Transmission(1, 0, 0.0, 1.0))
+    assert _events(core.settle(math.inf)) == {(1, 3): "half-duplex"}
+    # only the first of 3's frames: it ends at 0.7, before 1's reception starts: received
+    core = _collision_core()
+    core.route(Transmission(3, 0, 0.2, 0.0))
+    core.route(Transmission(1, 0, 0.0, 1.0))
+    assert _events(core.settle(math.inf)) == {(1, 3): "delivered"}
+
+
 def test_capture_threshold() -> None:
     # received levels at 3: 2 (750 m) is louder than 1 (1500 m) by
     # 15 log10(2) + 6.10481 * 0.75 = 4.51545 + 4.57861 = 9.0941 dB (Thorp at 25 kHz)
