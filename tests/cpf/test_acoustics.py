@@ -31,7 +31,13 @@ from cpf.agent import Delivery, Transmission
 from cpf.errors import ScenarioError
 from cpf.fleet import build_fleet
 from cpf.links import DropReason, LinkContext, build_link_model
-from cpf.messages import NetEvent, Outcome, decode_net_event, encode_net_event
+from cpf.messages import (
+    MAX_RANGE_M,
+    NetEvent,
+    Outcome,
+    decode_net_event,
+    encode_net_event,
+)
 from cpf.netspec import AcousticModel, NoiseModel, SonarSpec, parse_network
 from cpf.scenario import parse_scenario
 from cpf.sim import NetworkCore, Record, run_lockstep
@@ -159,9 +165,20 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
      "network.acoustic.bandwidth_hz", "in [1, 1e+06]"),
     ("band-wider-than-carrier", {"acoustic": {**SONAR, "bandwidth_hz": 60000.0}},
      "network.acoustic.bandwidth_hz", "2 x the carrier"),
-    ("bitrate", {"acoustic": {**SONAR, "bitrate": -1.0}}, "network.acoustic.bitrate", "> 0"),
+    ("bitrate", {"acoustic": {**SONAR, "bitrate": -1.0}}, "network.acoustic.bitrate",
+     "in [1, 1e+06]"),
     ("bitrate-high", {"acoustic": {**SONAR, "bitrate": 2e6}}, "network.acoustic.bitrate",
-     "(0, 1e+06]"),
+     "in [1, 1e+06]"),
+    # 1e-300 bit/s: a frame would last 2.6e302 s
+    ("bitrate-tiny", {"acoustic": {**SONAR, "bitrate": 1e-300}}, "network.acoustic.bitrate",
+     "in [1, 1e+06]"),
+    # a binary modulation carries at most 1 bit/s per Hz (Nyquist): R <= B
+    ("bitrate-above-band", {"acoustic": {**SONAR, "bitrate": 5001.0}},
+     "network.acoustic.bitrate", "at most bandwidth_hz = 5000.0"),
+    # 5e-324 m/s: d / c overflows to an infinite delay; sound in water is ~1400-1600 m/s
+    ("c-tiny", {"acoustic": {**SONAR, "c": 5e-324}}, "network.acoustic.c", "in [1000, 2000]"),
+    ("c-range-model", {"acoustic": {"c": 3e8}}, "network.acoustic.c", "in [1000, 2000]"),
+    ("c-bool", {"acoustic": {**SONAR, "c": True}}, "network.acoustic.c", "boolean"),
     ("frame-bits-float", {"acoustic": {**SONAR, "frame_bits": 256.0}},
      "network.acoustic.frame_bits", "integer"),
     ("frame-bits-zero", {"acoustic": {**SONAR, "frame_bits": 0}},
@@ -240,6 +257,25 @@ def test_decision_carries_range_snr_and_p_loss_of_the_sonar_equation() -> None:
     assert dec.rx_end == 10.0 + dec.delay and dec.rx_start == dec.rx_end - 256 / 2500.0
 
 
+def test_virtual_sender_has_no_acoustic_modem() -> None:
+    # docs/acoustics.md: a virtual vehicle (no position) has no acoustic modem, its
+    # messages are delivered as before (the ideal link: no airtime, no queue), and its
+    # transmissions leave the real vehicles' modems alone
+    m = _sonar_model()
+    a = (0.0, 0.0)
+    for k in range(3):
+        tx = Transmission(1, k, 0.0, 0.0)  # three at once: a modem would queue them
+        m.transmit(tx, {1: None, 2: a, 3: None})
+        (dec,) = m.decide(1, 2, tx, LinkContext(None, a))
+        assert dec.delivered and dec.delay == 0.0 and dec.rx_end is None
+        assert dec.range_m is None and dec.p_loss is None
+    # a real sender still pays airtime, to a virtual receiver too
+    tx = Transmission(2, 0, 0.0, 0.0)
+    m.transmit(tx, {1: None, 2: a, 3: None})
+    (dec,) = m.decide(2, 3, tx, LinkContext(a, None))
+    assert dec.delivered and dec.delay == 256 / 2500.0
+
+
 def test_frame_error_frequency_matches_p_loss() -> None:
     m = _sonar_model()
     a, b = (0.0, 0.0), (35.0, 0.0)
@@ -271,6 +307,49 @@ def test_medium_overlaps_by_hand() -> None:
     with pytest.raises(AcousticMediumError):
         med.verdict(1, 0, 3)
     assert med.verdict(2, 0, 3) is Interference.HALF_DUPLEX
+
+
+def _capture_medium(capture: float | None, *arrivals: tuple[float, float, float]
+                    ) -> AcousticMedium:
+    """Frame k of sender k + 1 heard at vehicle 9 over [start, end] at a level (dB)."""
+    med = AcousticMedium(capture_db=capture, tol=1e-9)
+    for k, (start, end, level) in enumerate(arrivals):
+        med.transmit(k + 1, 0, start - 1.0, end - 1.0, [Arrival(9, start, end, level)])
+    return med
+
+
+def _fates(med: AcousticMedium, n: int) -> list[str]:
+    return [(v.value if (v := med.verdict(k + 1, 0, 9)) is not None else "received")
+            for k in range(n)]
+
+
+def test_capture_threshold_equality_and_ties() -> None:
+    # exactly capture_db louder: captured ("at least"); 1e-6 dB short: lost
+    assert _fates(_capture_medium(6.0, (0.0, 1.0, 90.0), (0.5, 1.5, 84.0)), 2) == [
+        "received", "collision"]
+    assert _fates(_capture_medium(6.0, (0.0, 1.0, 90.0), (0.5, 1.5, 84.000001)), 2) == [
+        "collision", "collision"]
+    # capture_db = 0: the strictly stronger frame wins; two equally loud frames (SIR 0 dB)
+    # both lose -- neither is "the stronger"
+    assert _fates(_capture_medium(0.0, (0.0, 1.0, 80.0), (0.5, 1.5, 80.0)), 2) == [
+        "collision", "collision"]
+    assert _fates(_capture_medium(0.0, (0.0, 1.0, 80.1), (0.5, 1.5, 80.0)), 2) == [
+        "received", "collision"]
+
+
+def test_capture_against_interference_summed_in_power() -> None:
+    # three frames: 1 at 100 dB, 2 and 3 at 96 dB each, both on air during 1's reception at
+    # once: 2 + 3 sum to 96 + 10 log10 2 = 99.01 dB, SIR 0.99 dB < 3 dB: all three lost
+    # (pairwise, 1 would beat each by 4 dB)
+    med = _capture_medium(3.0, (0.0, 1.0, 100.0), (0.2, 1.2, 96.0), (0.4, 1.4, 96.0))
+    assert _fates(med, 3) == ["collision", "collision", "collision"]
+    # the same interferers one after the other (2 over [0.1, 0.5], 3 over [0.5, 0.9]): the
+    # worst instant has one 96 dB frame, SIR 4 dB >= 3 dB: 1 is captured
+    med = _capture_medium(3.0, (0.0, 1.0, 100.0), (0.1, 0.5, 96.0), (0.5, 0.9, 96.0))
+    assert _fates(med, 3) == ["received", "collision", "collision"]
+    # no capture: any overlap loses, however weak
+    med = _capture_medium(None, (0.0, 1.0, 100.0), (0.99, 1.5, 10.0))
+    assert _fates(med, 2) == ["collision", "collision"]
 
 
 def _core(positions: dict[int, tuple[float, float]], edges: tuple[tuple[int, int], ...],
@@ -331,6 +410,32 @@ def test_collision_with_constructed_timings() -> None:
     assert _events(core.settle(math.inf)) == {(1, 3): "collision"}
 
 
+def test_three_frames_chained_overlaps_and_a_queued_own_frame() -> None:
+    # 1 (1500 m, 1 s of flight) and 2 (750 m, 0.5 s) heard at 3; frames last 0.5 s.
+    # At 3: 1/0 (sent at 0) over [1.0, 1.5], 2/0 (0.9) over [1.4, 1.9], 1/1 (0.85, 1's
+    # modem free since 0.5) over [1.85, 2.35]: 1/0 overlaps 2/0, 2/0 overlaps 1/1, 1/0
+    # and 1/1 do not -- a chain: all three are lost
+    core = _collision_core()
+    core.route(Transmission(1, 0, 0.0, 1.0))
+    core.route(Transmission(2, 0, 0.9, 2.0))
+    core.route(Transmission(1, 1, 0.85, 3.0))
+    evs = core.settle(math.inf)
+    got = {(ev.src, ev.tx_seq): ev.reason for _d, _dl, ev in evs}
+    assert got == {(1, 0): "collision", (2, 0): "collision", (1, 1): "collision"}
+    # 3 itself sends twice at 0.2: its modem puts the second frame on air over [0.7, 1.2]
+    # (FIFO after [0.2, 0.7]); 1's frame heard over [1.0, 1.5] meets the queued one
+    core = _collision_core()
+    core.route(Transmission(3, 0, 0.2, 0.0))
+    core.route(Transmission(3, 1, 0.2, 0.0))
+    core.route(Transmission(1, 0, 0.0, 1.0))
+    assert _events(core.settle(math.inf)) == {(1, 3): "half-duplex"}
+    # only the first of 3's frames: it ends at 0.7, before 1's reception starts: received
+    core = _collision_core()
+    core.route(Transmission(3, 0, 0.2, 0.0))
+    core.route(Transmission(1, 0, 0.0, 1.0))
+    assert _events(core.settle(math.inf)) == {(1, 3): "delivered"}
+
+
 def test_capture_threshold() -> None:
     # received levels at 3: 2 (750 m) is louder than 1 (1500 m) by
     # 15 log10(2) + 6.10481 * 0.75 = 4.51545 + 4.57861 = 9.0941 dB (Thorp at 25 kHz)
@@ -364,10 +469,30 @@ def test_net_event_acoustic_fields_round_trip_and_bounds() -> None:
     assert b"range_m" not in raw and decode_net_event(raw) == plain
     from cpf.errors import MessageError
 
-    for field, bad in (("range_m", -1.0), ("p_loss", 1.5), ("snr_db", 1e5)):
+    for field, bad in (("range_m", -1.0), ("p_loss", 1.5), ("snr_db", 1e10)):
         text = raw.decode().replace('"reason":null', f'"reason":null,"{field}":{bad}')
         with pytest.raises(MessageError, match=field):
             decode_net_event(text)
+
+
+@pytest.mark.parametrize("distance", [4e4, MAX_RANGE_M])
+def test_any_snr_the_model_produces_survives_the_decoder(distance: float) -> None:
+    # the worst link the schema accepts: 1 MHz carrier (Thorp 318.9 dB/km), spherical
+    # spreading, SL 50 dB, NL 140 dB in 1 MHz: at 40 km SNR ~ -1.3e4 dB, at 1e9 m ~ -3.2e8
+    raw = {"model": "sonar", "frequency_khz": 1000.0, "bandwidth_hz": 1e6, "bitrate": 1e6,
+           "frame_bits": 1, "source_level_db": 50.0, "spreading": 2.0,
+           "noise_level_db": 140.0}
+    m = build_link_model(parse({"acoustic": raw}), 1, v_L=1.0)
+    a, b = (0.0, 0.0), (distance, 0.0)
+    tx = Transmission(1, 0, 0.0, 0.0)
+    m.transmit(tx, {1: a, 2: b, 3: None})
+    (dec,) = m.decide(1, 2, tx, LinkContext(a, b))
+    # Eb/N0 -> 0: BER -> 0.5, a one-bit frame is lost with probability 1 - 0.5^1
+    assert dec.snr_db is not None and dec.snr_db < -1e4 and dec.p_loss == 0.5
+    ev = NetEvent(seq=0, src=1, dst=2, tx_seq=0, t_send=0.0, outcome=Outcome.DROPPED,
+                  reason=dec.reason, range_m=dec.range_m, snr_db=dec.snr_db,
+                  p_loss=dec.p_loss)
+    assert decode_net_event(encode_net_event(ev)) == ev  # the logger keeps it
 
 
 # --------------------------------------------------------------------------- lockstep
