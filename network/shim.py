@@ -745,8 +745,8 @@ class Shim:
         self.rejects.flush()
         # frames still on air (sonar model): every transmission has arrived, so nothing
         # unseen can overlap them any more -- judge them all, their events go in the trace
-        for _dst, _dl, nev in self.core.settle(math.inf):
-            self.ports.put(self.keys.net_event, encode_net_event(nev))
+        self._events_out.extend(nev for _dst, _dl, nev in self.core.settle(math.inf))
+        self.flush_events()  # with any routed while the vehicles finished, in seq order
         # what the trace must hold (heartbeats are liveness, not part of the trace)
         expected = {k: self._seen(k) for k in {*self.ingress.last, *self._ack_seqs}
                     if self.keys.parse(k).kind is not KeyKind.HEARTBEAT}
