@@ -65,7 +65,12 @@ from cpf.messages import KeyKind  # noqa: E402
 
 TARGET_RATIO = 1.5
 TARGET_STARTUP_S = 2.0
-TARGET_100_WALL_S = 60.0
+TARGET_100_WALL_S = 30.0  # issue 10 (was 60 s)
+#: issue 10: the 100-vehicle run against its own `cpf simulate` (whole processes), the
+#: shim's start -> all alive, the peak PSS sum of the run's processes
+TARGET_100_SIM_RATIO = 1.6
+TARGET_100_ALIVE_S = 5.0
+TARGET_100_PSS_MB = 1536.0
 #: Wall seconds between two samples of the run's processes (RSS, CPU times).
 SAMPLE_S = 0.25
 #: A fleet run that takes longer than this is killed (the benchmark then reports it).
@@ -580,7 +585,8 @@ def print_series(f: FleetRun, every: float) -> None:
             nxt = t + every
 
 
-def bench_scale(work: Path, sizes: Sequence[int], series: float | None) -> list[int]:
+def bench_scale(work: Path, sizes: Sequence[int], series: float | None,
+                json_out: dict[str, Any] | None = None) -> list[int]:
     """Benchmark 2; returns the sizes whose run failed (each is reported, the others go on)."""
     print(f"== 2. scale: line_fleet_toml(n), ring, h = 10 s, 300 s simulated, lockstep, "
           f"once per n ({os.cpu_count()} cores)")
@@ -630,13 +636,29 @@ def bench_scale(work: Path, sizes: Sequence[int], series: float | None) -> list[
               f"{(f.machine_busy - f.cpu_total) / f.wall_total:.2f} by other processes); shim "
               f"{1e3 * run_cpu['shim'] / f.grants:.1f} ms CPU per grant ({f.grants} grants, "
               f"{1e3 * f.run_phase / f.grants:.0f} ms wall per grant)")
-    big = [(n, f) for n, f, _ in results if n == 100]
-    for _, f in big:
-        verdict = "meets" if f.wall_total <= TARGET_100_WALL_S else "MISSES"
+    big = [(n, f, sim) for n, f, sim in results if n == 100]
+    for _, f, sim in big:
+        def verdict(value: float, target: float) -> str:
+            return ("meets" if value <= target else "MISSES") + f" <= {target:g}"
+
         failed_run = f"the run FAILED (rc {f.rc}); " if f.rc != 0 else ""
+        whole = f.wall_total / sim.wall_total
         print(f"100 vehicles: {failed_run}{f.wall_total:.1f} s wall including start-up: "
-              f"{verdict} the target of {TARGET_100_WALL_S:g} s "
-              f"(ratio {f.wall_total / TARGET_100_WALL_S:.2f})")
+              f"{verdict(f.wall_total, TARGET_100_WALL_S)} s "
+              f"(ratio {f.wall_total / TARGET_100_WALL_S:.2f}); against `cpf simulate` "
+              f"({sim.wall_total:.1f} s whole): {whole:.2f}, "
+              f"{verdict(whole, TARGET_100_SIM_RATIO)}; all alive {f.launcher_alive:.1f} s "
+              f"after the shim's start: {verdict(f.launcher_alive, TARGET_100_ALIVE_S)} s; "
+              f"peak PSS {f.peak_pss_mb:.0f} MB: {verdict(f.peak_pss_mb, TARGET_100_PSS_MB)} MB")
+    if json_out is not None:
+        json_out["scale"] = [
+            {"n": n, "rc": f.rc, "total_s": f.wall_total, "spawn_to_alive_s": f.t_alive,
+             "shim_start_to_alive_s": f.launcher_alive, "run_phase_s": f.run_phase,
+             "peak_rss_mb": f.peak_rss_mb, "peak_pss_mb": f.peak_pss_mb,
+             "cpu_s_by_role": dict(f.cpu_by_role), "grants": f.grants,
+             "simulate_total_s": sim.wall_total, "simulate_run_s": sim.wall_run,
+             "ratio_whole": f.wall_total / sim.wall_total}
+            for n, f, sim in results]
     return failed
 
 
@@ -662,6 +684,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--series", type=float, default=None, metavar="S",
                     help="print each scale run's CPU per role every S wall seconds")
     ap.add_argument("--keep", type=Path, default=None, help="keep the runs under this directory")
+    ap.add_argument("--json", type=Path, default=None, metavar="FILE",
+                    help="also write the scale figures as JSON to FILE")
     args = ap.parse_args(argv)
     sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
     print(f"bench_fleet: {time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} cores, "
@@ -672,7 +696,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not args.skip_compare:
             bench_compare(work, args.repeats)
         if not args.skip_scale:
-            failed = bench_scale(work, sizes, args.series)
+            out: dict[str, Any] = {}
+            failed = bench_scale(work, sizes, args.series, out)
+            if args.json is not None:
+                args.json.write_text(json.dumps(out, indent=2))
     print(f"bench_fleet: done in {time.perf_counter() - t0:.0f} s")
     if failed:
         print(f"bench_fleet: the runs of {', '.join(map(str, failed))} vehicles failed",
