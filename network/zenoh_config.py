@@ -161,8 +161,6 @@ import enum
 import json
 import os
 import re
-import secrets
-import socket
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -483,13 +481,17 @@ def _to_config(cfg: Mapping[str, Any]) -> zenoh.Config:
 
 
 def generate_credentials(
-    usernames: Iterable[str], *, token_hex: Callable[[int], str] = secrets.token_hex
+    usernames: Iterable[str], *, token_hex: Callable[[int], str] | None = None
 ) -> dict[str, str]:
     """A fresh random password per user: ``token_hex(16)`` (128 bits, hex).
 
     ``token_hex`` defaults to :func:`secrets.token_hex` (OS entropy); pass
     another ``nbytes -> str`` function only in tests.
     """
+    if token_hex is None:
+        import secrets  # here, not at module level: a vehicle imports this module
+
+        token_hex = secrets.token_hex
     creds: dict[str, str] = {}
     for u in usernames:
         _check_user(u)
@@ -526,6 +528,8 @@ def write_credentials_file(credentials: Mapping[str, str], path: str | os.PathLi
 
 def free_tcp_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago (bind to 0, close)."""
+    import socket
+
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((LOOPBACK, 0))
         port: int = s.getsockname()[1]
