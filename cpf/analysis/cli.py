@@ -15,6 +15,18 @@ from typing import Any
 from cpf.errors import CpfError
 
 
+#: Top-level module -> the distribution that provides it (all in the default install).
+_DISTRIBUTIONS = {"matplotlib": "matplotlib", "rerun": "rerun-sdk"}
+
+
+def missing_dependency(exc: ModuleNotFoundError) -> str:
+    """One line naming what to install for a module that is not importable."""
+    top = (exc.name or "?").split(".")[0]
+    dist = _DISTRIBUTIONS[top]
+    return (f"module {top!r} is not installed; it is part of the default install: "
+            f"python3 -m pip install -e . (or: python3 -m pip install {dist})")
+
+
 def _analyze_one(path: str, args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     from cpf.analysis.run import load_run
     from cpf.analysis.summary import AnalysisOptions, analyze
@@ -41,17 +53,20 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         for w in other["warnings"]:
             print(f"cpf analyze: warning: {args.compare}: {w}", file=sys.stderr)
     written: list[str] = []
-    if args.plots:
-        from cpf.analysis.plots import make_plots
+    try:
+        if args.plots:
+            from cpf.analysis.plots import make_plots
 
-        written += [str(p) for p in make_plots(run, summary, args.plots)]
-    if args.rrd:
-        try:
+            written += [str(p) for p in make_plots(run, summary, args.plots)]
+        if args.rrd:
             from cpf.analysis.rerun_export import export_rrd
-        except ModuleNotFoundError as exc:  # pragma: no cover - rerun is a test dependency
-            print(f"cpf analyze: error: --rrd needs rerun-sdk ({exc})", file=sys.stderr)
-            return 2
-        written.append(str(export_rrd(run, summary, args.rrd)))
+
+            written.append(str(export_rrd(run, summary, args.rrd)))
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in _DISTRIBUTIONS:
+            raise
+        print(f"cpf analyze: error: {missing_dependency(exc)}", file=sys.stderr)
+        return 2
     if args.json:
         doc: dict[str, Any] = summary
         if other is not None:
