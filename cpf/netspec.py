@@ -105,6 +105,7 @@ from typing import Any, TypeVar
 from cpf.errors import GraphError, ScenarioError
 from cpf.graphs import MAX_VEHICLE_ID, parse_edge, parse_edges
 from cpf.tomlcheck import at_most as _at_most
+from cpf.tomlcheck import did_you_mean as _did_you_mean
 from cpf.tomlcheck import found as _found
 from cpf.tomlcheck import integer as _int
 from cpf.tomlcheck import nonneg as _nonneg
@@ -507,7 +508,8 @@ def _keys(tbl: Mapping[str, Any], where: str, allowed: Iterable[str], why: str =
         if key not in allowed_t:
             raise ScenarioError(
                 f"{where}.{key}",
-                f"unknown key {_show(key)}{why}; allowed keys: {', '.join(allowed_t)}",
+                f"unknown key {_show(key)}{why}{_did_you_mean(key, allowed_t)} (allowed keys: "
+                f"{', '.join(allowed_t)}; see docs/scenarios.md)",
             )
 
 
@@ -586,6 +588,10 @@ def _enum_value(cls: type[_E], value: object, where: str) -> _E:
 
 
 def _parse_delay(raw: object, where: str) -> DelaySpec:
+    if isinstance(raw, int | float) and not isinstance(raw, bool):
+        name = where.rsplit(".", 1)[-1]
+        raise ScenarioError(where, f"expected a table, found {_found(raw)}; write "
+                            f'{name} = {{ model = "constant", mean = {raw!r} }}')
     tbl = _table(raw, where)
     model = _enum_value(DelayModel, _require(tbl, where, "model"), f"{where}.model")
     _keys(tbl, where, _DELAY_KEYS[model], f" with model = {model.value!r}")

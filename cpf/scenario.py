@@ -59,6 +59,7 @@ from cpf.errors import ScenarioError
 from cpf.graphs import MAX_VEHICLE_ID, Digraph, Family, GraphSpec, TopologyError
 from cpf.netspec import NetworkSpec, parse_network
 from cpf.tomlcheck import at_most as _at_most
+from cpf.tomlcheck import did_you_mean as _did_you_mean
 from cpf.tomlcheck import found as _found
 from cpf.tomlcheck import integer as _int
 from cpf.tomlcheck import nonneg as _nonneg
@@ -445,7 +446,8 @@ def _check_keys(
         if key not in allowed_t:
             raise ScenarioError(
                 _join(where, key),
-                f"unknown key {_show(key)}; allowed keys: {', '.join(allowed_t)}",
+                f"unknown key {_show(key)}{_did_you_mean(key, allowed_t)} (allowed keys: "
+                f"{', '.join(allowed_t)}; see docs/scenarios.md)",
             )
     for key in required:
         if key not in table:
@@ -533,6 +535,11 @@ def _parse_time(raw: object) -> TimeSpec:
     telemetry = _positive(tbl["telemetry_period"], "time.telemetry_period")
     if dt > h:
         raise ScenarioError("time.dt", f"expected dt <= h = {h!r}, found {dt!r}")
+    if h > duration:
+        raise ScenarioError(
+            "time.h", f"expected h <= duration = {duration!r} (else no update instant after t0), "
+            f"found {h!r}"
+        )
     if not t0 + duration < MAX_TIME:
         raise ScenarioError(
             "time.duration", f"expected t0 + duration < {MAX_TIME:g} s (the range of trace "

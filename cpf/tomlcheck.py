@@ -13,6 +13,7 @@ form, whatever its size or depth (huge integers, long strings, deep tables).
 from __future__ import annotations
 
 import datetime
+import difflib
 import math
 import reprlib
 from typing import Any
@@ -139,3 +140,15 @@ def at_most(value: int, where: str, maximum: int) -> int:
     if value > maximum:
         raise ScenarioError(where, f"expected an integer <= {maximum}, found {show(value)}")
     return value
+
+
+def did_you_mean(key: object, allowed: tuple[str, ...]) -> str:
+    """``"; did you mean 'heading_deg'?"`` when ``key`` is close to an allowed key (a typo,
+    a missing ``_deg``), else ``""``."""
+    if not isinstance(key, str) or len(key) > 100:
+        return ""
+    close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.6)
+    if not close:
+        low = key.lower()
+        close = [a for a in allowed if a.lower() == low or a.lower().startswith(low + "_")]
+    return f"; did you mean {close[0]!r}?" if close else ""

@@ -14,7 +14,6 @@ from typing import Any
 
 from cpf.errors import CpfError
 
-
 #: Top-level module -> the distribution that provides it (all in the default install).
 _DISTRIBUTIONS = {"matplotlib": "matplotlib", "rerun": "rerun-sdk"}
 
