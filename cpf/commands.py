@@ -106,6 +106,22 @@ def run_metadata(fleet: Fleet, mode: str, processes: list[dict[str, Any]]) -> di
     }
 
 
+#: Vectors and per-vehicle lines longer than this are summarised in the text output.
+MAX_ROWS = 10
+
+
+def summarise_vector(values: Sequence[float], ids: Sequence[int], *,
+                     max_items: int = MAX_ROWS, fmt: str = ".6g") -> str:
+    """``"1: 0.0693, 2: 0.0693, ..."`` for at most ``max_items`` entries; a longer vector
+    shows its first entries, then its length, min and max (``--json`` prints all)."""
+    items = [f"{i}: {format(v, fmt)}" for i, v in zip(ids, values, strict=True)]
+    if len(items) <= max_items:
+        return ", ".join(items)
+    head = ", ".join(items[: max_items // 2])
+    return (f"{head}, ... ({len(items)} values, min {format(min(values), fmt)}, max "
+            f"{format(max(values), fmt)}; --json for all)")
+
+
 @dataclass
 class Summary:
     """Final values a reader checks first, gathered while the run streams by."""
@@ -121,19 +137,26 @@ class Summary:
                 self.pf_max_after.get(tm.vehicle_id, 0.0), tm.pf_error
             )
 
-    def lines(self, fleet: Fleet) -> list[str]:
+    def lines(self, fleet: Fleet, *, max_rows: int = MAX_ROWS) -> list[str]:
         out = [
             f"gains: {fleet.gains.mode.value}  kc={fleet.gains.kc}  "
-            f"Kc={[round(k, 6) for k in fleet.gains.Kc]}  rho(E11)={fleet.gains.rho:.6f}"
+            f"Kc={summarise_vector(fleet.gains.Kc, fleet.graph.ids)}  "
+            f"rho(E11)={fleet.gains.rho:.6f}"
         ]
         ids = sorted(self.last)
-        for vid in ids:
+        for n, vid in enumerate(ids):
+            if n == max_rows:
+                out.append(f"... {len(ids) - max_rows} more vehicles (cpf analyze TRACE for all)")
+                break
             tm = self.last[vid]
             pf = "virtual" if tm.pf_error is None else f"{tm.pf_error:.3e} m"
             mx = self.pf_max_after.get(vid)
             mxs = "" if mx is None else f"  max after t={self.settle_t:g}s: {mx:.3e} m"
             out.append(f"vehicle {vid}: t={tm.t:g}s  pf_error={pf}{mxs}  xi={tm.xi:.4f}")
-        for a, b in itertools.pairwise(ids):
+        for n, (a, b) in enumerate(itertools.pairwise(ids)):
+            if n == max_rows:
+                out.append(f"... {len(ids) - 1 - max_rows} more pairs")
+                break
             ta, tb = self.last[a], self.last[b]
             out.append(f"xi_{a} - xi_{b} = {ta.xi - tb.xi:+.4f}  (desired {ta.phi - tb.phi:+.4f})")
         return out
@@ -204,6 +227,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(f"cpf simulate: error: --out {out}: not a file in an existing directory",
               file=sys.stderr)
         return 2
+    if out is not None and out.exists() and not args.force:
+        print(f"cpf simulate: error: --out {out}: exists (give --force to overwrite it)",
+              file=sys.stderr)
+        return 2
     if not math.isfinite(args.settle) or args.settle < 0:
         print(f"cpf simulate: error: --settle {args.settle}: expected a time >= 0 s",
               file=sys.stderr)
@@ -236,13 +263,16 @@ def add_simulate_parser(sub: Any) -> None:
         help="run a scenario in one process (the reference simulator) and write an MCAP trace",
         description=(
             "Run the whole fleet of SCENARIO in one process with the same per-vehicle step code "
-            "as the agent processes, over the paper's ideal network (instantaneous, lossless "
-            "updates every h seconds). Writes the fleet's topics (docs/protocol.md) to an MCAP "
-            "file and prints a summary."
+            "as the agent processes, over the scenario's network: its [network] table (delays, "
+            "losses, TDMA, acoustic channel, windows; the same draws as the fleet's shim), or "
+            "the paper's ideal network (instantaneous, lossless updates every h seconds) when "
+            "there is none. Writes the fleet's topics (docs/protocol.md) to an MCAP file and "
+            "prints a summary."
         ),
     )
     p.add_argument("scenario", help="scenario TOML file (see scenarios/paper.toml)")
     p.add_argument("--out", "-o", metavar="FILE.mcap", help="MCAP trace to write")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument(
         "--settle",
         type=float,
@@ -353,15 +383,24 @@ def _format_table(result: dict[str, Any]) -> str:
     def eig(pair: Sequence[float]) -> str:
         return f"{pair[0]:.6f}{pair[1]:+.6f}i"
 
+    ev = result["eigenvalues"]
+    eigs = ", ".join(eig(p) for p in ev[:MAX_ROWS])
+    if len(ev) > MAX_ROWS:
+        eigs = (", ".join(eig(p) for p in ev[: MAX_ROWS // 2]) + f", ... ({len(ev)} "
+                f"eigenvalues, largest modulus {max(math.hypot(*p) for p in ev):.6f})")
+    edges = result["edges"] or "(no edges)"
+    n_edges = len(result["edges"].split(",")) if result["edges"] else 0
+    if n_edges > MAX_ROWS:
+        edges = ",".join(result["edges"].split(",")[:MAX_ROWS // 2]) + f",... ({n_edges} edges)"
+    ids = result["ids"]
+    id_text = str(ids) if len(ids) <= MAX_ROWS else f"{len(ids)} vehicles {ids[0]}..{ids[-1]}"
     lines = [
-        f"graph        {result['edges'] or '(no edges)'}   (ids {result['ids']})",
+        f"graph        {edges}   (ids {id_text})",
         f"period h     {result['h']:g} s",
         f"k_c*         {result['kc']:.6f}   (y* = {result['y']:.6f}, k_max = {result['k_max']:g})",
         f"rho(E11*)    {result['rho']:.6f}",
-        f"sigma(E11*)  {', '.join(eig(p) for p in result['eigenvalues'])}",
-        "K_c*         "
-        + ", ".join(f"{i}: {k:.6g}" for i, k in zip(result["ids"], result["Kc"], strict=True))
-        + "  (1/s)",
+        f"sigma(E11*)  {eigs}",
+        "K_c*         " + summarise_vector(result["Kc"], result["ids"]) + "  (1/s)",
     ]
     pv = result.get("per_vehicle")
     if pv is not None:
@@ -369,9 +408,7 @@ def _format_table(result: dict[str, Any]) -> str:
             f"per-vehicle  rho = {pv['rho_per_vehicle']:.6f}"
             f" (restricted {pv['rho_restricted']:.6f},"
             f" improved: {'yes' if pv['improved'] else 'no'})",
-            "  k_ci       "
-            + ", ".join(f"{i}: {k:.6g}" for i, k in zip(pv["ids"], pv["kc"], strict=True))
-            + "  (1/s)",
+            "  k_ci       " + summarise_vector(pv["kc"], pv["ids"]) + "  (1/s)",
         ]
     return "\n".join(lines)
 

@@ -76,6 +76,8 @@ def _launch(args: argparse.Namespace, cmd: str, *, forever: bool) -> int:
         if not out.resolve().parent.is_dir():
             return _fail(cmd, f"--out {args.out}: directory {out.resolve().parent} does not "
                               "exist")
+        if out.exists() and not args.force:
+            return _fail(cmd, f"--out {args.out}: exists (give --force to overwrite it)")
     elif not forever:
         return _fail(cmd, "--out FILE.mcap is required (the trace the logger writes)")
     try:
@@ -131,6 +133,7 @@ def add_parsers(sub: Any) -> None:
     )
     p.add_argument("scenario", help="scenario TOML file (see scenarios/paper.toml)")
     p.add_argument("--out", "-o", metavar="FILE.mcap", help="MCAP trace to write (required)")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--mode", metavar="MODE",
                    help="lockstep (virtual time granted by the shim) or realtime (wall clock "
                         "x speed); default: the scenario's time.mode")
@@ -153,6 +156,7 @@ def add_parsers(sub: Any) -> None:
                    help="simulated seconds per wall second (default 1)")
     p.add_argument("--out", "-o", metavar="FILE.mcap",
                    help="MCAP trace to write (default RUN/trace.mcap)")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--run-dir", metavar="DIR", help="run directory to create")
     p.set_defaults(func=cmd_up)
 

@@ -28,6 +28,14 @@ if TYPE_CHECKING:
 
 P = TypeVar("P")
 
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """A ``slow`` test is outside the fast lane too: it also counts as ``integration``, so
+    ``python -m pytest -m "not integration"`` (the fast lane) skips both kinds."""
+    for item in items:
+        if item.get_closest_marker("slow") is not None:
+            item.add_marker(pytest.mark.integration)
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 

@@ -31,6 +31,9 @@ def _analyze_one(path: str, args: argparse.Namespace) -> tuple[Any, dict[str, An
     from cpf.analysis.summary import AnalysisOptions, analyze
 
     run = load_run(path)
+    if run.run_meta is None and run.fleet is None and not run.vehicle_ids:
+        raise CpfError(f"{path}: an MCAP file but not a cpf trace (no cpf.run metadata and no "
+                       "cpf/<fleet>/... topics)")
     opts = AnalysisOptions(settle_t=args.settle)
     return run, analyze(run, opts)
 

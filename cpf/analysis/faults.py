@@ -146,7 +146,9 @@ def _trace_gaps(run: Run) -> dict[str, Any]:
     return {
         "sequence": sequence,
         "missing_at_end": at_end,
-        "logger_end": None if end is None or end == "ended" else str(end),
+        # a cpf up fleet ends by cpf down, whose signal stops the logger: not a fault
+        "logger_end": None if end is None or end == "ended" or run.stopped_by_down
+        else str(end),
         "file_damage": file_damage,
     }
 

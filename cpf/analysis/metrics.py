@@ -298,6 +298,7 @@ def contraction(
     *,
     noise_rel: float = NOISE_REL,
     rel_tol: float = BOUND_REL_TOL,
+    anchor: float | None = None,
 ) -> Contraction:
     """Measured contraction and the theory check for one segment (see module docstring).
 
@@ -305,6 +306,11 @@ def contraction(
         t: update instants, s (ascending); k: their period indices.
         chi: ``chi(t_k^-)``, rows = instants, columns = vehicles.
         rho: predicted contraction per period; C: transient constant.
+        anchor: the bound's value at the segment's first instant (None: the measured
+            ``||e_0||``).  After a topology switch the previous segment's bound at the
+            switch instant: ``||e_ks|| <= B(ks)``, so ``C rho^m B(ks)`` still bounds the
+            error and the bound carries over the switch instead of restarting from the
+            (already small) measured error.
     """
     norms = disagreement_norms(chi) if chi.size else np.zeros(0)
     scale = max(1.0, float(np.max(np.abs(chi)))) if chi.size else 1.0
@@ -330,9 +336,10 @@ def contraction(
         rho_meas = rho_lsq = None
     if norms.size:
         m = (k - k[0]).astype(float)
-        bound = (1.0 + rel_tol) * C * np.power(rho, m) * norms[0] + floor
+        e0 = float(norms[0]) if anchor is None else float(anchor)
+        bound = (1.0 + rel_tol) * C * np.power(rho, m) * e0 + floor
         if rho == 0.0:
-            bound = np.where(m == 0, norms[0], C * norms[0]) * (1.0 + rel_tol) + floor
+            bound = np.where(m == 0, e0, C * e0) * (1.0 + rel_tol) + floor
         flagged = np.flatnonzero(norms > bound).astype(np.int64)
     else:
         bound = np.zeros(0)

@@ -247,6 +247,18 @@ class Run:
         return None if self.run_meta is None else self.run_meta.get("mode")
 
     @property
+    def forever(self) -> bool:
+        """A ``cpf up`` fleet: it ran until ``cpf down``, not to the scenario's end."""
+        return self.run_meta is not None and self.run_meta.get("forever") == "true"
+
+    @property
+    def stopped_by_down(self) -> bool:
+        """A ``cpf up`` fleet whose logger was stopped by a signal (``cpf down``): its
+        normal end, which comes without the shim's end-of-run status."""
+        logger = self.raw.metadata.get("cpf.logger") or {}  # cpf.recorder.logger's record
+        return self.forever and logger.get("end") == "signal"
+
+    @property
     def scenario_text(self) -> str | None:
         return self._scenario_text
 
@@ -555,6 +567,18 @@ class Run:
                     value = late
                 break
             out[vid] = value
+        return out
+
+    def late_counters(self) -> dict[int, tuple[IntArray, IntArray]]:
+        """Per vehicle: (log time ns, cumulative ``late`` counter) of every telemetry sample
+        that has the field, in time order (see :meth:`late_deliveries`)."""
+        out: dict[int, tuple[IntArray, IntArray]] = {}
+        for vid, topic in sorted(self.state_topics.items()):
+            pairs = [(t, o["late"]) for t, o in self._json_messages([topic])
+                     if isinstance(o.get("late"), int) and not isinstance(o.get("late"), bool)]
+            pairs.sort()
+            out[vid] = (np.array([t for t, _ in pairs], dtype=np.int64),
+                        np.array([n for _, n in pairs], dtype=np.int64))
         return out
 
     def message_counts(self) -> dict[str, int]:

@@ -65,6 +65,14 @@ class AnalysisOptions:
     rho_tol: float = 1e-9
 
 
+def _seed(text: str | None) -> int | None:
+    """The run's seed (metadata values are strings) as the integer it is."""
+    try:
+        return None if text is None else int(text)
+    except ValueError:
+        return None
+
+
 def _r(x: float | None) -> float | None:
     """JSON-safe float: None for None, nan and inf."""
     if x is None or not math.isfinite(x):
@@ -147,6 +155,8 @@ def _coordination(run: Run, opts: AnalysisOptions, t0: float) -> dict[str, Any]:
         return out
     t_end_ns = max(int(c.t_ns.max()) for c in chi.values() if c.t_ns.size)
     stored_meta = None if run.gains is None else run.gains.get("rho")
+    # the bound at the end of the previous segment: (instant ns, value, version)
+    carried: tuple[int, float, int] | None = None
     for n_seg, (top, a_ns, b_ns) in enumerate(_segments(tops, t_end_ns)):
         ver: dict[str, Any] = {
             "version": top.version,
@@ -180,7 +190,21 @@ def _coordination(run: Run, opts: AnalysisOptions, t0: float) -> dict[str, Any]:
         k = np.rint((t - t0) / top.h).astype(np.int64)
         horizon = int(k[-1] - k[0]) if k.size else 0
         C = mx.transient_constant(B, rho, max(horizon, 1))
-        con = mx.contraction(t, k, X, rho, C, noise_rel=opts.noise_rel, rel_tol=opts.bound_rel_tol)
+        anchor = None
+        if carried is not None and common.size and int(common[0]) == carried[0]:
+            anchor = carried[1]
+            ver["bound_from"] = (
+                f"the bound of version {carried[2]} at the switch t = {common[0] * 1e-9:g} s "
+                "(the error is not new at a switch)"
+            )
+        else:
+            ver["bound_from"] = "the measured ||e|| at the segment's first instant"
+        con = mx.contraction(t, k, X, rho, C, noise_rel=opts.noise_rel,
+                             rel_tol=opts.bound_rel_tol, anchor=anchor)
+        carried = (
+            (int(common[-1]), float(con.bound[-1] - con.floor), top.version)
+            if common.size else None
+        )
         periods = []
         flagged_set = set(con.flagged.tolist())
         for m in range(k.size):
@@ -225,9 +249,94 @@ def _coordination(run: Run, opts: AnalysisOptions, t0: float) -> dict[str, Any]:
                 out["periods"][-1] = p  # a switch instant: keep it as the next segment's start
             else:
                 out["periods"].append(p)
-        out["flagged_periods"].extend(v.get("flagged_periods", []))
+        for p in v.get("flagged_periods", []):
+            if out["flagged_periods"] and out["flagged_periods"][-1]["t"] == p["t"]:
+                out["flagged_periods"][-1] = p  # a switch instant, as for periods
+            else:
+                out["flagged_periods"].append(p)
     checked = [v for v in out["versions"] if "within_bound" in v]
     out["within_bound"] = all(v["within_bound"] for v in checked) if checked else None
+    return out
+
+
+def _explain(run: Run, flagged: list[dict[str, Any]], h: float,
+             timing: Mapping[str, Any] | None) -> list[str]:
+    """Why the flagged periods exceed the bound, from the trace: adds ``causes`` (a list of
+    sentences) to each flagged period and returns the causes found over all of them.
+
+    The bound assumes the paper's network: chi_j(t_k) delivered at t_k and applied at
+    once.  What breaks that in the period (t_k - h, t_k] is looked for: deliveries the
+    receivers applied late (their ``late`` counters), deliveries with a delay, losses,
+    and, in realtime runs, the jitter of the transmission instants.
+    """
+    if not flagged:
+        return []
+    net = run.net()
+    late = run.late_counters() if run.mode in ("realtime", None) else {}
+    wall = _wall_offsets(run) if timing else {}
+    found: dict[str, float] = {}
+    for p in flagged:
+        a, b = p["t"] - h, p["t"]
+        causes = []
+        n_late = 0
+        for t_ns, cnt in late.values():
+            if cnt.size:
+                lo = np.searchsorted(t_ns, round(a * 1e9), "right")
+                hi = np.searchsorted(t_ns, round(b * 1e9), "right")
+                before = int(cnt[lo - 1]) if lo > 0 else 0
+                n_late += int(cnt[hi - 1]) - before if hi > 0 else 0
+        if n_late > 0:
+            causes.append(f"{n_late} late deliveries (applied after the receiver's update "
+                          "instant)")
+            found["late"] = found.get("late", 0) + n_late
+        if len(net):
+            sel = (net.t_send > a - 1e-9) & (net.t_send <= b + 1e-9)
+            delayed = sel & net.delivered & (net.delay > 0)
+            lost = sel & ~net.delivered
+            if delayed.any():
+                dmax = float(np.nanmax(net.delay[delayed]))
+                causes.append(f"{int(delayed.sum())} delayed deliveries (up to {dmax:.3g} s)")
+                found["delay"] = max(found.get("delay", 0.0), dmax)
+            if lost.any():
+                causes.append(f"{int(lost.sum())} lost transmissions")
+                found["lost"] = found.get("lost", 0) + int(lost.sum())
+        off = []
+        for t_ns, r in wall.values():  # the transmissions that start the period
+            j = int(np.searchsorted(t_ns, round(a * 1e9)))
+            if j < t_ns.size and t_ns[j] == round(a * 1e9):
+                off.append(abs(float(r[j])))
+        if off and max(off) > 0:
+            causes.append(f"realtime timing jitter: the transmissions at t = {a:g} s were off "
+                          f"the wall-clock schedule by up to {max(off):.3g} s of simulated time")
+            found["jitter"] = max(found.get("jitter", 0.0), max(off))
+        p["causes"] = causes
+    out = []
+    if "late" in found:
+        out.append(f"{int(found['late'])} late deliveries")
+    if "delay" in found:
+        out.append(f"delayed deliveries (up to {found['delay']:.3g} s)")
+    if "lost" in found:
+        out.append(f"{int(found['lost'])} lost transmissions")
+    if "jitter" in found:
+        out.append("realtime timing jitter (transmissions off the wall-clock schedule by up "
+                   f"to {found['jitter']:.3g} s of simulated time)")
+    return out
+
+
+def _wall_offsets(run: Run) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per vehicle: (send instants ns, how late (+) or early (-) each transmission was
+    published against the least-squares wall schedule, in simulated s) of a realtime run."""
+    out = {}
+    for vid, c in run.chi().items():
+        if c.t_ns.size < 3:
+            continue
+        sim = (c.t_ns - c.t_ns[0]) * 1e-9
+        wall = (c.pub_ns - c.pub_ns[0]) * 1e-9
+        A = np.stack([np.ones(sim.size), sim], axis=1)
+        coef, *_ = np.linalg.lstsq(A, wall, rcond=None)
+        if coef[1] <= 0:
+            continue
+        out[vid] = (c.t_ns, (wall - A @ coef) / coef[1])
     return out
 
 
@@ -375,6 +484,8 @@ def _missing(run: Run, t_end_expected: float | None) -> list[Damage]:
     if not fleet_run:
         return found
     ended = [s for s in run.status() if s.get("state") == "ended"]
+    if not ended and run.stopped_by_down:
+        return found  # cpf down ends a cpf up fleet without an end-of-run status
     if not ended:
         found.append(
             Damage(
@@ -431,7 +542,8 @@ def analyze(run: Run, options: AnalysisOptions | None = None) -> dict[str, Any]:
     t_first = float(m.log_ns.min()) * 1e-9 if len(m) else 0.0
     t_last = float(m.log_ns.max()) * 1e-9 if len(m) else 0.0
     t0 = tspec["t0"] if tspec else t_first
-    t_end_expected = tspec["t0"] + tspec["duration"] if tspec else None
+    # a cpf up fleet runs until cpf down, not to the scenario's end
+    t_end_expected = tspec["t0"] + tspec["duration"] if tspec and not run.forever else None
     span_end = t_end_expected if t_end_expected is not None else t_last
     settle_t = opts.settle_t if opts.settle_t is not None else t0 + 2.0 / 3.0 * (span_end - t0)
     run_damage = _missing(run, t_end_expected)
@@ -479,11 +591,12 @@ def analyze(run: Run, options: AnalysisOptions | None = None) -> dict[str, Any]:
         "run": {
             "fleet": run.fleet,
             "mode": run.mode,
-            "seed": meta.get("seed"),
+            "seed": _seed(meta.get("seed")),
             "vehicles": list(run.vehicle_ids),
             "t_first": t_first,
             "t_last": t_last,
             "t_end_expected": t_end_expected,
+            "until_stopped": run.forever,
             "settle_t": settle_t,
             "gains_mode": None if run.gains is None else run.gains.get("mode"),
         },
@@ -508,9 +621,18 @@ def analyze(run: Run, options: AnalysisOptions | None = None) -> dict[str, Any]:
     }
     if coordination.get("within_bound") is False:
         n = len(coordination["flagged_periods"])
+        h = tspec["h"] if tspec else (run.topologies()[0].h if run.topologies() else 1.0)
+        causes = _explain(run, coordination["flagged_periods"], h, timing)
+        coordination["causes"] = causes
+        why = (
+            "; in those periods the trace shows " + ", ".join(causes)
+            if causes
+            else "; the trace shows no late or delayed delivery, loss or timing jitter in "
+            "those periods"
+        )
         summary["warnings"].append(
             f"theory in the loop: {n} period(s) exceed the bound C rho^k ||e_0|| predicted "
-            "from the run's gains and graph"
+            f"from the run's gains and graph for the paper's ideal network{why}"
         )
     if coordination.get("rho_consistent") is False:
         summary["warnings"].append(
@@ -534,9 +656,11 @@ def render_text(s: Mapping[str, Any], *, max_rows: int = 12) -> str:
     r = s["run"]
     out: list[str] = []
     out.append(
-        f"run {r['fleet']}  mode {r['mode'] or 'unknown'}  seed {r['seed'] or '-'}  "
+        f"run {r['fleet']}  mode {r['mode'] or 'unknown'}  seed "
+        f"{'-' if r['seed'] is None else r['seed']}  "
         f"{len(r['vehicles'])} vehicles  t = {_fmt(r['t_first'], 'g')}..{_fmt(r['t_last'], 'g')} s"
         + ("" if r["t_end_expected"] is None else f" (run end {r['t_end_expected']:g} s)")
+        + (" (cpf up: ran until cpf down)" if r.get("until_stopped") else "")
     )
     f = s["file"]
     out.append(
@@ -600,10 +724,13 @@ def render_text(s: Mapping[str, Any], *, max_rows: int = 12) -> str:
             "the bound C rho^k ||e_0||:"
         )
         for p in c["flagged_periods"][:max_rows]:
+            why = p.get("causes")
             out.append(
                 f"    k = {p['k']} (t = {p['t']:g} s): ||e|| = {p['error_norm']:.3e} > "
-                f"bound {p['bound']:.3e}"
+                f"bound {p['bound']:.3e}" + (f": {'; '.join(why)}" if why else "")
             )
+        if len(c["flagged_periods"]) > max_rows:
+            out.append(f"    ... {len(c['flagged_periods']) - max_rows} more (see --json)")
     n = s["network"]
     tot = n["totals"]
     out.append(

@@ -51,6 +51,7 @@ def _write(tmp_path: Path, old: str, new: str) -> Path:
         ("seed = 1", "seed = 1\ncolour = 3", 2, "colour"),
     ],
 )
+@pytest.mark.integration
 def test_simulate_bad_scenarios_one_line(tmp_path: Path, old: str, new: str, code: int,
                                          needle: str) -> None:
     bad = _write(tmp_path, old, new)
@@ -64,6 +65,7 @@ def test_simulate_bad_scenarios_one_line(tmp_path: Path, old: str, new: str, cod
     assert needle in lines[0] and lines[0].startswith("cpf simulate: error:")
 
 
+@pytest.mark.integration
 def test_missing_file_and_bad_arguments(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-m", "cpf.cli", "simulate", str(tmp_path / "no.toml")],
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
@@ -122,6 +124,7 @@ def test_check_runs_the_fleet_design(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert f"cpf check: {kc}: coordination.Kc: rho(E11)" in capsys.readouterr().err
 
 
+@pytest.mark.integration
 def test_check_command_line(tmp_path: Path) -> None:
     bad = _write(tmp_path, 'family = "ring"', 'edges = "2->1,3->2,1->3"')
     proc = subprocess.run(

@@ -134,6 +134,7 @@ def _random_graphs(seed: int, count: int) -> list[Digraph]:
     return out
 
 
+@pytest.mark.slow
 def test_socp_beats_brute_force_grid() -> None:
     """(15) solved by cvxpy is at least as good as a fine grid over y in [0, 1]."""
     grid = np.linspace(0.0, 1.0, 2001)
@@ -160,6 +161,7 @@ def test_socp_beats_brute_force_grid() -> None:
 # ----------------------------------------------------------------------------- per vehicle
 
 
+@pytest.mark.slow
 def test_per_vehicle_never_worse_and_consistent() -> None:
     for seed, g in enumerate(_random_graphs(77, 6)):
         r = per_vehicle_search(g, 1.5, np.random.default_rng(seed), restarts=3)
@@ -176,6 +178,7 @@ def test_per_vehicle_never_worse_and_consistent() -> None:
                 assert 1e-4 * (1 - 1e-12) <= k * di * 1.5 <= DEFAULT_K_MAX * (1 + 1e-12)
 
 
+@pytest.mark.slow
 def test_per_vehicle_is_deterministic_for_a_seed() -> None:
     g = _random_graphs(5, 1)[0]
     a = per_vehicle_search(g, 2.0, np.random.default_rng(42), restarts=2)

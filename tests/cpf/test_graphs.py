@@ -302,6 +302,7 @@ def test_parse_edges_bounded_cost_and_message() -> None:
 # ----------------------------------------------------------------------------- linear reachability
 
 
+@pytest.mark.slow
 def test_reachability_is_linear_on_large_graphs() -> None:
     import time
 

@@ -758,6 +758,7 @@ def test_refused_sizes(old: str, new: str, field: str, fragment: str) -> None:
     assert "\n" not in str(err) and len(str(err)) < 600
 
 
+@pytest.mark.slow
 def test_deep_nesting_is_refused_with_a_field() -> None:
     err = refused(PAPER + "\n[network]\n" + "x" + ".x" * 5000 + " = 1\n")
     assert err.field.startswith("network.x.x") and "nested more than 32" in err.message

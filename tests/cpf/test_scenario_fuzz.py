@@ -217,6 +217,7 @@ def test_writer_round_trips_the_scenarios(tmp_path: Path) -> None:
         assert (a.topology, a.vehicles, a.network) == (b.topology, b.vehicles, b.network)
 
 
+@pytest.mark.slow
 def test_mutated_scenarios_raise_only_scenario_error(tmp_path: Path) -> None:
     rng = np.random.default_rng(SEED)
     mutants = _mutants(rng)

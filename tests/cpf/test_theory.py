@@ -69,6 +69,7 @@ def test_lemma2_similarity_on_random_graphs() -> None:
         assert_allclose(P_inv @ P, np.eye(size), rtol=0, atol=1e-9 * inv_scale)
 
 
+@pytest.mark.slow
 def test_closed_form_e11_equals_expm_block_on_random_graphs() -> None:
     for graph, kc, h in _cases(12):
         m = GraphMatrices.of(graph)

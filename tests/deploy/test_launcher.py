@@ -118,6 +118,7 @@ def test_socket_path_fits_a_unix_socket(tmp_path: Path) -> None:
     assert p == socket_path(deep) and p != socket_path(tmp_path / ("d" * 120) / "run2")
 
 
+@pytest.mark.integration
 def test_supervisord_lifecycle_status_and_down(fleet_dir: Path) -> None:
     """Real supervisord, no program started: status says not all RUNNING; down stops it."""
     info = prepare_run(PAPER, None, None, 1.0, True, fleet_dir / "run")

@@ -26,6 +26,8 @@ from cpf.rundir import RunInfo
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "scenarios" / "paper.toml"
 
+pytestmark = pytest.mark.integration  # a real supervisord and its programs
+
 STUB = '''
 import signal, sys
 mode, fifo = sys.argv[1], sys.argv[2]

@@ -90,6 +90,7 @@ def test_rerun_recording_is_read_back(golden: Path, tmp_path: Path) -> None:
     )
 
 
+@pytest.mark.integration
 def test_rerun_cli_verifies_the_recording(golden: Path, tmp_path: Path) -> None:
     """Rerun's own command-line tool accepts the file (no viewer)."""
     import rerun  # noqa: F401  (a test dependency: fail, do not skip, when missing)
@@ -240,6 +241,7 @@ def test_cli_exit_codes(golden: Path, tmp_path: Path, capsys: pytest.CaptureFixt
     assert main(["recover", str(bad), str(tmp_path / "r2.mcap")]) == 2
 
 
+@pytest.mark.integration
 def test_cpf_analyze_runs_as_a_program(golden: Path) -> None:
     """The subcommand is registered on the real entry point."""
     root = Path(__file__).resolve().parents[3]

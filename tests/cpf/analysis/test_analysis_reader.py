@@ -165,6 +165,7 @@ def test_topic_rows_partition_the_messages(golden: Path) -> None:
         assert all(raw.channels[int(c)].topic == topic for c in raw.messages.cid[r])
 
 
+@pytest.mark.slow
 def test_single_byte_damage_anywhere_never_raises(golden: Path, tmp_path: Path) -> None:
     """Flip one byte at many positions: reading never fails and never invents messages
     (every message is in a CRC-checked chunk)."""
