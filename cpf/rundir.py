@@ -50,6 +50,28 @@ class RunDirError(CpfError):
     """The run directory is missing or malformed."""
 
 
+#: Environment variable naming the directory that holds the run directories.
+RUNS_DIR_ENV = "CPF_RUNS_DIR"
+
+
+def runs_root(explicit: str | Path | None, env: Mapping[str, str]) -> Path:
+    """The directory holding one user's run directories, whatever the current directory.
+
+    In order: ``explicit`` (``--runs-dir``), ``$CPF_RUNS_DIR``, ``$XDG_STATE_HOME/cpf/runs``
+    (an absolute XDG_STATE_HOME only, as the XDG base directory specification says), and
+    ``~/.local/state/cpf/runs``.  ``env`` is the environment to read (``os.environ``).
+    """
+    if explicit is not None:
+        return Path(explicit).expanduser().resolve()
+    if env.get(RUNS_DIR_ENV):
+        return Path(env[RUNS_DIR_ENV]).expanduser().resolve()
+    state = env.get("XDG_STATE_HOME", "")
+    if state and Path(state).is_absolute():
+        return Path(state) / "cpf" / "runs"
+    home = env.get("HOME") or str(Path.home())
+    return Path(home) / ".local" / "state" / "cpf" / "runs"
+
+
 class Mode(enum.Enum):
     LOCKSTEP = "lockstep"
     REALTIME = "realtime"

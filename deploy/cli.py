@@ -1,4 +1,5 @@
-"""``cpf run``, ``cpf up``, ``cpf status``, ``cpf down``: the fleet as real processes.
+"""``cpf run``, ``cpf up``, ``cpf fleets``, ``cpf status``, ``cpf down``: the fleet as real
+processes.
 
 Registered into the ``cpf`` command by :func:`add_parsers` (called by the composition root
 :mod:`cpf.cli`); ``python -m cpf.deploy.cli ...`` runs the same commands alone.
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -55,7 +57,7 @@ def _speed(cmd: str, text: str) -> float | None:
 
 def _launch(args: argparse.Namespace, cmd: str, *, forever: bool) -> int:
     from cpf.deploy.launcher import LaunchError, launch, prepare
-    from cpf.rundir import Mode
+    from cpf.rundir import Mode, runs_root
 
     speed = _speed(cmd, args.speed)
     if speed is None:
@@ -81,7 +83,8 @@ def _launch(args: argparse.Namespace, cmd: str, *, forever: bool) -> int:
     elif not forever:
         return _fail(cmd, "--out FILE.mcap is required (the trace the logger writes)")
     try:
-        run = prepare(args.scenario, out, mode, speed, forever, args.run_dir)
+        runs_dir = None if args.runs_dir is None else runs_root(args.runs_dir, os.environ)
+        run = prepare(args.scenario, out, mode, speed, forever, args.run_dir, runs_dir=runs_dir)
     except ScenarioError as exc:
         return _fail(cmd, f"{args.scenario}: {exc}")
     except (LaunchError, CpfError, OSError) as exc:
@@ -98,24 +101,41 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from cpf.deploy.fleetctl import status
+    from cpf.deploy.fleetctl import default_root, status
 
     try:
-        return status(args.run_dir)
+        return status(args.run_dir, fleet=args.fleet, root=default_root(args.runs_dir))
     except CpfError as exc:
         return _fail("status", str(exc))
 
 
 def cmd_down(args: argparse.Namespace) -> int:
-    from cpf.deploy.fleetctl import down
+    from cpf.deploy.fleetctl import default_root, down
 
     try:
-        return down(args.run_dir)
+        return down(args.run_dir, fleet=args.fleet, root=default_root(args.runs_dir))
     except CpfError as exc:
         return _fail("down", str(exc))
 
 
-_RUN_DIR_HELP = "the run directory (default: the most recent one under ./runs that is up)"
+def cmd_fleets(args: argparse.Namespace) -> int:
+    from cpf.deploy.fleetctl import default_root, fleets
+
+    return fleets(default_root(args.runs_dir), as_json=args.json)
+
+
+RUNS_DIR_HELP = ("where run directories live (default: $CPF_RUNS_DIR, else "
+                 "$XDG_STATE_HOME/cpf/runs, i.e. ~/.local/state/cpf/runs)")
+
+
+def add_fleet_options(p: argparse.ArgumentParser) -> None:
+    """``--fleet``, ``--run-dir`` and ``--runs-dir``: how every fleet command names its fleet
+    (default: the only fleet that is up; an error listing them when several are)."""
+    p.add_argument("--fleet", metavar="F",
+                   help="the fleet (its name, as printed by cpf up and cpf fleets, or its run "
+                        "directory's name); default: the only fleet that is up")
+    p.add_argument("--run-dir", metavar="DIR", help="the run directory instead of --fleet")
+    p.add_argument("--runs-dir", metavar="DIR", help=RUNS_DIR_HELP)
 
 
 def add_parsers(sub: Any) -> None:
@@ -140,7 +160,8 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--speed", default="1.0", metavar="S",
                    help="realtime pacing: simulated seconds per wall second (default 1)")
     p.add_argument("--run-dir", metavar="DIR",
-                   help="run directory to create (default runs/<fleet>-<time>-<hex>)")
+                   help="run directory to create (default RUNS/<fleet>-<time>-<hex>)")
+    p.add_argument("--runs-dir", metavar="RUNS", help=RUNS_DIR_HELP)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
@@ -157,21 +178,33 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--out", "-o", metavar="FILE.mcap",
                    help="MCAP trace to write (default RUN/trace.mcap)")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
-    p.add_argument("--run-dir", metavar="DIR", help="run directory to create")
+    p.add_argument("--run-dir", metavar="DIR",
+                   help="run directory to create (default RUNS/<fleet>-<time>-<hex>)")
+    p.add_argument("--runs-dir", metavar="RUNS", help=RUNS_DIR_HELP)
     p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("fleets", help="the fleets that are up: name, mode, since, processes up",
+                       description="List every fleet whose supervisord answers, newest first: "
+                                   "its name (for --fleet), mode, start time, programs running "
+                                   "of all, and run directory. Exit 0.")
+    p.add_argument("--runs-dir", metavar="DIR", help=RUNS_DIR_HELP)
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_fleets)
 
     p = sub.add_parser("status", help="state and pid of each process of a running fleet",
                        description="Print each program's state and pid; exit 0 if all are "
-                                   "RUNNING, else 1.")
-    p.add_argument("--run-dir", metavar="DIR", help=_RUN_DIR_HELP)
+                                   "RUNNING, else 1 (also when no fleet is up); 2 for an "
+                                   "unknown fleet or several fleets up and none named.")
+    add_fleet_options(p)
     p.set_defaults(func=cmd_status)
 
     p = sub.add_parser("down", help="stop a fleet started by cpf up",
                        description="Stop every process of the run (vehicles, shim, logger), "
                                    "shut supervisord down and check nothing of the run remains. "
                                    "Exits 1 if a program of the run had failed or had to be "
-                                   "killed.")
-    p.add_argument("--run-dir", metavar="DIR", help=_RUN_DIR_HELP)
+                                   "killed; 2 for an unknown fleet or several fleets up "
+                                   "and none named.")
+    add_fleet_options(p)
     p.set_defaults(func=cmd_down)
 
 

@@ -1,18 +1,26 @@
-"""``cpf status`` and ``cpf down``: look at and stop a run that is up (see ``cpf up``).
+"""``cpf fleets``, ``cpf status`` and ``cpf down``: find, look at and stop the fleets that
+are up (see ``cpf up``).
 
-The run is named by its directory (``--run-dir``) or is the most recent one under
-``./runs`` whose supervisord answers.
+Run directories live under one per-user directory (:func:`cpf.rundir.runs_root`:
+``--runs-dir``, ``$CPF_RUNS_DIR`` or the XDG state directory), so a fleet is found from any
+working directory.  Every fleet command names its fleet the same way
+(:func:`resolve_run`): ``--run-dir DIR``; or ``--fleet F``, the fleet name (``paper-1a2b3c``)
+or the run directory's name; or nothing: the only fleet that is up, and when several are up
+an error listing them.
 """
 
 from __future__ import annotations
 
+import datetime
 import json
+import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
 from cpf.deploy.accounts import privileged, take_back_trace
-from cpf.deploy.programs import RUNS_DIR, fleet_programs, socket_path, stop_order
+from cpf.deploy.programs import fleet_programs, socket_path, stop_order
 from cpf.deploy.report import down_exit_code, format_table, summarize, write_result
 from cpf.deploy.supervision import (
     RPC_ERRORS,
@@ -23,40 +31,151 @@ from cpf.deploy.supervision import (
     shutdown_supervisord,
     stop_programs,
 )
-from cpf.rundir import PROCESSES_FILE, RUN_FILE, RunInfo
+from cpf.errors import CpfError
+from cpf.rundir import PROCESSES_FILE, RUN_FILE, RunDirError, RunInfo, runs_root
 from cpf.scenario import load_scenario
 
+#: Exit status when no fleet is up (``status``/``down`` without a fleet named).
+EXIT_NONE_UP = 1
+#: Exit status for a fleet that cannot be named: unknown, or several up and none chosen.
+EXIT_BAD_FLEET = 2
 
-def find_up_run(root: Path) -> Path | None:
-    """The most recent run directory under ``root`` whose supervisord answers."""
+
+class FleetNotFound(CpfError):
+    """No fleet matches, or several do: the message says which ones there are."""
+
+    def __init__(self, message: str, code: int) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass(frozen=True)
+class FleetUp:
+    """One fleet that is up: its run, since when (s since the epoch), programs running."""
+
+    info: RunInfo
+    since: float
+    running: int
+    programs: int
+
+    def row(self) -> tuple[str, str, str, str, str]:
+        since = datetime.datetime.fromtimestamp(self.since).strftime("%Y-%m-%d %H:%M:%S")
+        mode = self.info.mode.value + (" (until down)" if self.info.forever else "")
+        return (self.info.fleet, mode, since, f"{self.running}/{self.programs}",
+                self.info.run_dir)
+
+
+def default_root(runs_dir: str | Path | None) -> Path:
+    """The runs directory of the fleet commands (``--runs-dir``, else :func:`runs_root`)."""
+    return runs_root(runs_dir, os.environ)
+
+
+def run_dirs(root: Path) -> list[Path]:
+    """Every run directory under ``root``, newest first."""
     try:
         dirs = [d for d in root.iterdir() if (d / RUN_FILE).is_file()]
     except OSError:
+        return []
+    return sorted(dirs, key=lambda d: (d / RUN_FILE).stat().st_mtime, reverse=True)
+
+
+def probe(rd: Path) -> FleetUp | None:
+    """The fleet of run directory ``rd`` if its supervisord answers, else None."""
+    try:
+        info = RunInfo.load(rd)
+    except RunDirError:
         return None
-    for d in sorted(dirs, key=lambda d: (d / RUN_FILE).stat().st_mtime, reverse=True):
-        rpc = Supervisor(socket_path(d))
-        try:
-            if rpc.reachable():
-                return d.resolve()
-        finally:
-            rpc.close()
-    return None
+    rpc = Supervisor(socket_path(rd))
+    try:
+        if not rpc.reachable():
+            return None
+        infos = rpc.all_info()
+    except RPC_ERRORS:
+        return None
+    finally:
+        rpc.close()
+    running = sum(1 for i in infos if i["statename"] == "RUNNING")
+    return FleetUp(info, (rd / RUN_FILE).stat().st_mtime, running, len(infos))
 
 
-def resolve_run_dir(run_dir: str | Path | None, root: Path, cmd: str,
-                    err: IO[str]) -> Path | None:
-    """The run directory given, or the newest one up under ``root``; None (after one
-    line on ``err``) when there is none."""
+def fleets_up(root: Path) -> list[FleetUp]:
+    """The fleets under ``root`` whose supervisord answers, newest first."""
+    return [f for f in (probe(d) for d in run_dirs(root)) if f is not None]
+
+
+def _listing(up: list[FleetUp]) -> str:
+    return "; ".join(f"{f.info.fleet} ({f.info.run_dir})" for f in up)
+
+
+def find_up_run(root: Path) -> Path | None:
+    """The only fleet up under ``root`` (None when there is none; FleetNotFound when
+    there are several)."""
+    up = fleets_up(root)
+    if len(up) > 1:
+        raise FleetNotFound(f"{len(up)} fleets are up under {root}: {_listing(up)}; choose "
+                            "one with --fleet F", EXIT_BAD_FLEET)
+    return up[0].info.path.resolve() if up else None
+
+
+def resolve_run(fleet: str | None, run_dir: str | Path | None, root: Path) -> Path:
+    """The run directory a fleet command acts on (see the module docstring).
+
+    Raises:
+        FleetNotFound: ``code`` EXIT_BAD_FLEET for a bad ``--run-dir``, an unknown
+            ``--fleet`` or several fleets up; EXIT_NONE_UP when none is up.
+    """
     if run_dir is not None:
         p = Path(run_dir).resolve()
         if not (p / RUN_FILE).is_file():
-            print(f"cpf {cmd}: error: {p} is not a run directory (no run.json)", file=err)
-            return None
+            raise FleetNotFound(f"{p} is not a run directory (no run.json)", EXIT_BAD_FLEET)
         return p
+    if fleet is not None:
+        for d in run_dirs(root):
+            try:
+                info = RunInfo.load(d)
+            except RunDirError:
+                continue
+            if fleet in (info.fleet, d.name):
+                return d.resolve()
+        up = fleets_up(root)
+        known = f"; fleets up: {_listing(up)}" if up else "; no fleet is up there"
+        raise FleetNotFound(f"no fleet {fleet!r} under {root}{known}", EXIT_BAD_FLEET)
     found = find_up_run(root)
     if found is None:
-        print(f"cpf {cmd}: error: no fleet is up under {root}", file=err)
+        raise FleetNotFound(f"no fleet is up under {root}", EXIT_NONE_UP)
     return found
+
+
+def resolve_run_dir(run_dir: str | Path | None, root: Path, cmd: str, err: IO[str],
+                    fleet: str | None = None) -> tuple[Path | None, int]:
+    """:func:`resolve_run`, printing its refusal as one line on ``err``: (run dir or None,
+    the exit status to return when None)."""
+    try:
+        return resolve_run(fleet, run_dir, root), 0
+    except FleetNotFound as exc:
+        print(f"cpf {cmd}: error: {exc}", file=err)
+        return None, exc.code
+
+
+def fleets(root: Path, *, out: IO[str] | None = None, as_json: bool = False) -> int:
+    """``cpf fleets``: name, mode, since, programs running, run directory of every fleet
+    that is up under ``root``; exit 0 (also when none is)."""
+    out = sys.stdout if out is None else out
+    up = fleets_up(root)
+    if as_json:
+        print(json.dumps([{"fleet": f.info.fleet, "mode": f.info.mode.value,
+                           "forever": f.info.forever, "since": f.since,
+                           "running": f.running, "programs": f.programs,
+                           "run_dir": f.info.run_dir} for f in up], indent=2), file=out)
+        return 0
+    if not up:
+        print(f"no fleet is up under {root}", file=out)
+        return 0
+    rows = [("fleet", "mode", "since", "up", "run dir"), *(f.row() for f in up)]
+    w = [max(len(r[k]) for r in rows) for k in range(4)]
+    for r in rows:
+        print("  ".join(c.ljust(w[k]) for k, c in enumerate(r[:4])) + "  " + r[4], file=out)
+    return 0
 
 
 def recorded_pids(info: RunInfo) -> dict[str, int]:
@@ -68,14 +187,15 @@ def recorded_pids(info: RunInfo) -> dict[str, int]:
         return {}
 
 
-def status(run_dir: str | Path | None, *, root: Path | None = None,
+def status(run_dir: str | Path | None, *, fleet: str | None = None, root: Path | None = None,
            out: IO[str] | None = None, err: IO[str] | None = None) -> int:
-    """``cpf status``: each program's state and pid; 0 if all RUNNING, else 1 (2: bad dir)."""
+    """``cpf status``: each program's state and pid; 0 if all RUNNING, else 1 (1 also when
+    no fleet is up; 2: a bad run directory or fleet, or several fleets up)."""
     out = sys.stdout if out is None else out
     err = sys.stderr if err is None else err
-    rd = resolve_run_dir(run_dir, root or Path.cwd() / RUNS_DIR, "status", err)
+    rd, code = resolve_run_dir(run_dir, root or default_root(None), "status", err, fleet)
     if rd is None:
-        return 2 if run_dir is not None else 1
+        return code
     info = RunInfo.load(rd)
     rpc = Supervisor(socket_path(rd))
     try:
@@ -97,20 +217,21 @@ def status(run_dir: str | Path | None, *, root: Path | None = None,
     return 0 if infos and all(i["statename"] == "RUNNING" for i in infos) else 1
 
 
-def down(run_dir: str | Path | None, *, root: Path | None = None,
+def down(run_dir: str | Path | None, *, fleet: str | None = None, root: Path | None = None,
          out: IO[str] | None = None, err: IO[str] | None = None) -> int:
     """``cpf down``: stop every program (vehicles, shim, logger; SIGKILL for one that does
     not stop within 2 s), shut supervisord down, make sure nothing of the run remains.
 
     Returns 0 when everything stopped cleanly; 1 when a program had failed before
     (non-zero exit, killed, could not start) or had to be killed, supervisord had to
-    be killed, or a leftover process was killed; 2 for a bad run directory.
+    be killed, or a leftover process was killed; 2 for a bad run directory or fleet (or
+    several fleets up and none named).
     """
     out = sys.stdout if out is None else out
     err = sys.stderr if err is None else err
-    rd = resolve_run_dir(run_dir, root or Path.cwd() / RUNS_DIR, "down", err)
+    rd, code = resolve_run_dir(run_dir, root or default_root(None), "down", err, fleet)
     if rd is None:
-        return 2 if run_dir is not None else 1
+        return code
     info = RunInfo.load(rd)
     programs = fleet_programs(info, load_scenario(info.scenario_path).vehicle_ids)
     rpc = Supervisor(socket_path(rd))

@@ -73,7 +73,6 @@ from cpf.deploy.accounts import (
 from cpf.deploy.programs import (
     CONF_FILE,
     DEFAULT_TRACE,
-    RUNS_DIR,
     SUPERVISORD_LOG,
     SUPERVISORD_OUT,
     LaunchError,
@@ -115,6 +114,7 @@ from cpf.rundir import (
     RunInfo,
     make_private_dirs,
     read_secret,
+    runs_root,
     write_credentials,
     write_processes,
     write_shared,
@@ -168,6 +168,7 @@ def prepare(
     run_dir: str | Path | None = None,
     *,
     python: str = sys.executable,
+    runs_dir: Path | None = None,
 ) -> PreparedRun:
     """Create the run directory of a new run of ``scenario_path``.
 
@@ -179,8 +180,10 @@ def prepare(
         speed: realtime pacing, simulated seconds per wall second (> 0).
         forever: run until ``cpf down`` instead of until the scenario's end.
         run_dir: the run directory (must not exist or be empty); None:
-            ``runs/<fleet>-<YYYYmmdd-HHMMSS>-<hex>`` under the current directory.
+            ``<fleet>-<YYYYmmdd-HHMMSS>-<hex>`` under ``runs_dir``.
         python: the interpreter the programs run with.
+        runs_dir: where new run directories go; None: :func:`cpf.rundir.runs_root`
+            (``$CPF_RUNS_DIR``, else the per-user XDG state directory).
     """
     from cpf.network.zenoh_config import free_tcp_port
 
@@ -189,7 +192,8 @@ def prepare(
     fleet = f"{scn.fleet}-{tag}"
     if run_dir is None:
         stamp = time.strftime("%Y%m%d-%H%M%S")
-        rd = (Path.cwd() / RUNS_DIR / f"{scn.fleet}-{stamp}-{tag}").resolve()
+        root = runs_dir if runs_dir is not None else runs_root(None, os.environ)
+        rd = (root / f"{scn.fleet}-{stamp}-{tag}").resolve()
     else:
         rd = Path(run_dir).resolve()
     _check_empty(rd)

@@ -1,14 +1,15 @@
 """Operator commands: short-lived Zenoh clients talking to a running shim's control plane.
 
-``cpf topology set --fleet F (--edges "2->1,..." | --family ring [--leader I])``
+``cpf topology set [--fleet F] (--edges "2->1,..." | --family ring [--leader I])``
 asks the shim of fleet F for a new topology.  The shim validates it (known
 vehicles, a globally reachable vertex), designs the gains (SOCP (15)) and answers
 accept -- with the version and the update instant from which it holds, at which
 every agent switches -- or reject with the reason; the command then exits 1 and
-prints the reason.  ``cpf topology show --fleet F`` prints the shim's status.
+prints the reason.  ``cpf topology show [--fleet F]`` prints the shim's status.
 
-The fleet is found through its run directory (``runs/*/run.json`` whose ``fleet`` is
-F, or ``--run-dir``), which holds the router port and the operator's password.
+The fleet is found as by every fleet command (``--fleet F``, ``--run-dir DIR``, or the
+only fleet that is up; see :mod:`cpf.deploy.fleetctl`) through its run directory, which
+holds the router port and the operator's password.
 """
 
 from __future__ import annotations
@@ -33,9 +34,8 @@ from cpf.messages import (
     status_obj,
     user_name,
 )
-from cpf.rundir import RUN_FILE, RunDirError, RunInfo, read_secret
+from cpf.rundir import RunDirError, RunInfo, read_secret
 
-RUNS_DIR = "runs"
 #: Wall seconds to wait for the shim's answer.
 REPLY_TIMEOUT_S = 60.0
 EXIT_OK, EXIT_REJECTED, EXIT_BAD_INPUT, EXIT_UNREACHABLE = 0, 1, 2, 3
@@ -50,24 +50,20 @@ class OperatorError(CpfError):
 
 
 def find_run(fleet: str | None, run_dir: str | None, root: Path) -> RunInfo:
-    """The run of ``fleet`` under ``root`` (newest first), or the given run directory."""
-    if run_dir is not None:
-        return RunInfo.load(run_dir)
-    if fleet is None:
-        raise OperatorError("give --fleet F (or --run-dir DIR)")
+    """The run of ``--fleet``/``--run-dir``, or the only fleet up under ``root``
+    (:func:`cpf.deploy.fleetctl.resolve_run`, the rule of every fleet command)."""
+    from cpf.deploy.fleetctl import FleetNotFound, resolve_run
+
     try:
-        candidates = sorted(root.glob(f"*/{RUN_FILE}"), key=lambda p: p.stat().st_mtime,
-                            reverse=True)
-    except OSError as exc:
-        raise OperatorError(f"cannot list {root}: {exc.strerror}") from None
-    for p in candidates:
-        try:
-            info = RunInfo.load(p.parent)
-        except RunDirError:
-            continue
-        if info.fleet == fleet:
-            return info
-    raise OperatorError(f"no run of fleet {fleet!r} under {root}")
+        return RunInfo.load(resolve_run(fleet, run_dir, root))
+    except FleetNotFound as exc:
+        raise OperatorError(str(exc)) from None
+
+
+def _root(args: argparse.Namespace) -> Path:
+    from cpf.deploy.fleetctl import default_root
+
+    return default_root(args.runs_dir)
 
 
 def query(info: RunInfo, key: str, payload: bytes) -> bytes:
@@ -121,7 +117,7 @@ def topology_set(args: argparse.Namespace, out: IO[str], err: IO[str]) -> int:
     else:
         req = TopologyRequest(family=args.family, leader=args.leader, p=args.p, seed=args.seed)
     try:
-        info = find_run(args.fleet, args.run_dir, Path(args.root))
+        info = find_run(args.fleet, args.run_dir, _root(args))
     except (OperatorError, RunDirError, MessageError) as exc:
         print(f"cpf topology set: error: {exc}", file=err)
         return EXIT_BAD_INPUT
@@ -149,7 +145,7 @@ def reply_obj(ans: TopologyReply) -> dict[str, Any]:
 
 def topology_show(args: argparse.Namespace, out: IO[str], err: IO[str]) -> int:
     try:
-        info = find_run(args.fleet, args.run_dir, Path(args.root))
+        info = find_run(args.fleet, args.run_dir, _root(args))
     except (OperatorError, RunDirError, MessageError) as exc:
         print(f"cpf topology show: error: {exc}", file=err)
         return EXIT_BAD_INPUT
@@ -168,6 +164,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub: Any) -> None:
+    from cpf.deploy.cli import add_fleet_options
+
     p = sub.add_parser(
         "topology",
         help="change or show the topology of a running fleet",
@@ -178,10 +176,7 @@ def add_parsers(sub: Any) -> None:
     for name, helptext in (("set", "request a new topology (exit 1 when the shim rejects it)"),
                            ("show", "print the shim's status and topology versions")):
         q = acts.add_parser(name, help=helptext, description=helptext + "." + EXIT_CODES)
-        q.add_argument("--fleet", metavar="F", help="fleet name of the run (see cpf status)")
-        q.add_argument("--run-dir", metavar="DIR", help="the run directory instead of --fleet")
-        q.add_argument("--root", default=RUNS_DIR, metavar="DIR",
-                       help="where run directories live (default: runs)")
+        add_fleet_options(q)
         if name == "set":
             q.add_argument("--edges", metavar="EDGES",
                            help='edges "j->i,..." (vehicle i receives from j)')

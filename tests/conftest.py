@@ -88,7 +88,18 @@ def payloads(records: Iterable[Record], kind: RecordKind, cls: type[P]) -> list[
 
 # --------------------------------------------------------------------------- real fleets
 CPF = [sys.executable, "-m", "cpf.cli"]
-ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def child_env() -> dict[str, str]:
+    """The environment of a ``cpf`` child process: this one's (CPF_RUNS_DIR included)."""
+    return {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+@pytest.fixture(autouse=True)
+def _runs_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every test's run directories go under its own ``tmp_path / "runs"`` (CPF_RUNS_DIR),
+    never into the user's state directory, also for the ``cpf`` processes it starts."""
+    monkeypatch.setenv("CPF_RUNS_DIR", str(tmp_path / "runs"))
 
 
 def leftovers(path: Path) -> list[psutil.Process]:
@@ -123,7 +134,7 @@ class Cpf:
         self.stdout_path = cwd / f"cpf-{os.getpid()}-{id(self)}.out"
         self._out = open(self.stdout_path, "w")  # closed in wait()
         self.proc = subprocess.Popen(
-            [*CPF, *args], cwd=cwd, env=ENV, stdout=self._out, stderr=subprocess.PIPE,
+            [*CPF, *args], cwd=cwd, env=child_env(), stdout=self._out, stderr=subprocess.PIPE,
             text=True, start_new_session=True,
         )
         self.lines: queue.Queue[str | None] = queue.Queue()
@@ -165,7 +176,7 @@ class Cpf:
 
 def run_cpf(args: list[str], cwd: Path, timeout: float) -> subprocess.CompletedProcess[str]:
     """``cpf ARGS`` to completion (TimeoutExpired after ``timeout`` s)."""
-    return subprocess.run([*CPF, *args], cwd=cwd, env=ENV, capture_output=True, text=True,
+    return subprocess.run([*CPF, *args], cwd=cwd, env=child_env(), capture_output=True, text=True,
                           timeout=timeout)
 
 
