@@ -57,9 +57,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     written: list[str] = []
     try:
         if args.plots:
-            from cpf.analysis.plots import make_plots
+            from cpf.analysis.plots import FigureFormat, make_plots
 
-            written += [str(p) for p in make_plots(run, summary, args.plots)]
+            written += [str(p) for p in make_plots(run, summary, args.plots,
+                                                   fmt=FigureFormat(args.format))]
         if args.rrd:
             from cpf.analysis.rerun_export import export_rrd
 
@@ -127,7 +128,9 @@ def add_parsers(sub: Any) -> None:
         help="print the machine-readable summary (keys run, vehicles, along_path, formation, "
         "coordination, network, timing, faults, file, warnings)",
     )
-    p.add_argument("--plots", metavar="DIR", help="write the paper's figures as PNG into DIR")
+    p.add_argument("--plots", metavar="DIR", help="write the paper's figures into DIR")
+    p.add_argument("--format", choices=("png", "pdf", "svg"), default="png",
+                   help="file format of --plots (default png, 300 dpi)")
     p.add_argument("--rrd", metavar="FILE", help="write a Rerun recording (.rrd)")
     p.add_argument("--compare", metavar="OTHER", help="compare with another trace (b - a)")
     p.add_argument(
