@@ -189,7 +189,11 @@ def simulate(
     scn = fleet.scenario
     agents = fleet.make_agents()
     core = fleet.make_core()
-    writer = TraceWriter(out) if out is not None else None
+    writer = None
+    if out is not None:
+        from cpf.foxglove import channels_for
+
+        writer = TraceWriter(out, foxglove=channels_for(scn))
     try:
         if writer is not None:
             procs = [

@@ -6,7 +6,8 @@ open chunk at least every ``flush_interval`` seconds of wall time so a killed
 writer loses little.  ``log_time`` is the message's simulated time in ns (so
 traces of the simulator, a lockstep fleet and a realtime fleet line up);
 ``publish_time`` is the wall-clock receive time in ns for fleet traces, equal to
-``log_time`` for the simulator.
+``log_time`` for the simulator.  With ``foxglove`` the writer also derives, from each
+telemetry sample, channels in Foxglove's well-known schemas (:mod:`cpf.foxglove`).
 
 Reader layer: :func:`iter_messages` decodes JSON messages; :func:`read_metadata`
 returns the metadata records as dicts.
@@ -21,7 +22,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -29,6 +30,9 @@ from mcap.writer import CompressionType, Writer
 
 from cpf.errors import MessageError, TraceError
 from cpf.messages import KeyKind, parse_key
+
+if TYPE_CHECKING:
+    from cpf.foxglove import FoxgloveChannels
 
 LIBRARY = "cpf-fleet"
 METADATA_RUN = "cpf.run"
@@ -176,6 +180,7 @@ class TraceWriter:
         compression: CompressionType = CompressionType.ZSTD,
         flush_interval: float = 1.0,
         wall_clock: Callable[[], float] = time.monotonic,
+        foxglove: FoxgloveChannels | None = None,
     ) -> None:
         if isinstance(output, str | Path):
             self._stream: IO[bytes] = open(output, "wb")  # closed in finish()
@@ -193,6 +198,11 @@ class TraceWriter:
         self._last_flush = wall_clock()
         self._finished = False
         self.messages_written = 0
+        # derived channels in Foxglove's well-known schemas (cpf.foxglove), not counted
+        self._foxglove = foxglove
+        self._fox_schemas: dict[str, int] = {}
+        self._fox_channels: dict[str, int] = {}
+        self.derived_written = 0
 
     def channel(self, topic: str) -> int:
         """Channel id of ``topic``, registering schema and channel on first use."""
@@ -227,7 +237,35 @@ class TraceWriter:
             sequence=seq,
         )
         self.messages_written += 1
+        if self._foxglove is not None:
+            self._write_derived(topic, log_time_ns, data, publish_time_ns)
         self.maybe_flush()
+
+    def _write_derived(self, topic: str, log_time_ns: int, data: bytes,
+                       publish_time_ns: int | None) -> None:
+        from cpf.foxglove import schema_text
+
+        assert self._foxglove is not None
+        for dtopic, schema, payload in self._foxglove.derive(
+                topic, log_time_ns, data, first=self.derived_written == 0):
+            cid = self._fox_channels.get(dtopic)
+            if cid is None:
+                sid = self._fox_schemas.get(schema)
+                if sid is None:
+                    sid = self._writer.register_schema(name=schema, encoding="jsonschema",
+                                                       data=schema_text(schema))
+                    self._fox_schemas[schema] = sid
+                cid = self._writer.register_channel(topic=dtopic, message_encoding="json",
+                                                    schema_id=sid)
+                self._fox_channels[dtopic] = cid
+            seq = self._seq.get(cid, 0)
+            self._seq[cid] = seq + 1
+            self._writer.add_message(
+                channel_id=cid, log_time=log_time_ns, data=payload,
+                publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+                sequence=seq,
+            )
+            self.derived_written += 1
 
     def write_obj(self, topic: str, t: float, obj: Mapping[str, Any]) -> None:
         """Encode ``obj`` as compact JSON and write it at simulated time ``t`` (s)."""

@@ -425,8 +425,11 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
     keys = Keys(run.fleet)
     bounds = Bounds.of(fleet.configs, math.inf if run.forever else fleet.t_end)
     ingress = Ingress(keys, bounds, RejectLog(lambda _rec: None))
-    sink = LogSink(run.fleet, TraceWriter(run.out, flush_interval=FLUSH_S), report=say,
-                   ingress=ingress)
+    from cpf.foxglove import channels_for
+
+    sink = LogSink(run.fleet, TraceWriter(run.out, flush_interval=FLUSH_S,
+                                          foxglove=channels_for(fleet.scenario)),
+                   report=say, ingress=ingress)
     end = EndReason.ERROR
     session: Any = None
     sub: Any = None

@@ -314,7 +314,8 @@ def test_two_runs_at_once_do_not_see_each_other(fleet_dir: Path, cpf: CpfCli,
     assert infos[0].fleet != infos[1].fleet and infos[0].router_port != infos[1].router_port
     counts = []
     for info, (_rd, out, _l) in zip(infos, runs, strict=True):
-        topics = [m.topic for m in iter_messages(out)]
+        # the fleet's keys (the /foxglove/... channels are derived by the logger)
+        topics = [m.topic for m in iter_messages(out) if not m.topic.startswith("/foxglove/")]
         assert all(t.split("/")[1] == info.fleet for t in topics), "a key of the other run"
         counts.append(sum(t.endswith("/state") for t in topics))
     assert counts[0] == counts[1] == 3 * 61  # 61 samples (0..60 s) per vehicle, nothing more

@@ -313,7 +313,8 @@ def test_simulator_trace_passes_unchanged(paper_trace: Path, tmp_path: Path) -> 
     """Every message `cpf simulate` writes is valid for the logger and is copied verbatim."""
     path = tmp_path / "copy.mcap"
     sink = LogSink("paper", TraceWriter(path))
-    src = list(iter_messages(paper_trace))
+    # the fleet's messages (the /foxglove/... channels are derived by the writer itself)
+    src = [m for m in iter_messages(paper_trace) if not m.topic.startswith("/foxglove/")]
     for k, m in enumerate(src):
         assert sink.feed(m.topic, json.dumps(m.data).encode(), k) is None, m.topic
     sink.close(EndReason.ENDED)

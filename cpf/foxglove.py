@@ -1,0 +1,192 @@
+"""Channels that Foxglove's 3D and Map panels draw, derived from the telemetry as a trace is
+written (JSON-encoded, with Foxglove's well-known JSON schemas).
+
+For every telemetry sample of a real vehicle i (``cpf/F/vehicle/i/state``) the writer adds:
+
+* ``/foxglove/scene``: a ``foxglove.SceneUpdate`` with the entity ``vehicle-i`` -- an arrow
+  at the vessel's pose (heading psi) and its id as a label, with t, pf_error, xi and chi
+  as metadata -- replacing the previous one; the desired paths are one more
+  ``SceneUpdate`` (entities ``path-i``, line strips) at the first sample;
+* ``/foxglove/vehicle/i/pose``: a ``foxglove.PoseInFrame``;
+* ``/foxglove/vehicle/i/location``: a ``foxglove.LocationFix`` for the Map panel, the
+  local plane (x east, y north, m) placed on the WGS-84 sphere at ``origin`` (latitude,
+  longitude in degrees) by the local tangent-plane approximation (error below 1e-6
+  relative over a few km).
+
+The frame is ``world`` (x east, y north, z up); the pose's orientation is the yaw psi
+about z, ``(0, 0, sin(psi/2), cos(psi/2))``.  Time: every message carries the simulated
+time t of its sample, both in its ``timestamp`` (``sec``/``nsec``) and as its MCAP
+``log_time`` (ns), as for every channel of a cpf trace; Foxglove shows ``log_time`` as a
+date, so t = 0 s appears as 1970-01-01 00:00:00 UTC and t = 300 s as 00:05:00.  In a
+fleet trace ``publish_time`` is the wall-clock time at which the logger received the
+sample (ns since the epoch).
+
+The schemas are Foxglove's own, copied unchanged from the npm package
+``@foxglove/schemas`` 2.1.0 (MIT licence, see ``cpf/foxglove_schemas/README.md``);
+the tests validate every derived message against them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any
+
+from cpf.errors import MessageError
+from cpf.messages import KeyKind, parse_key
+
+SCENE_TOPIC = "/foxglove/scene"
+FRAME = "world"
+#: Mean radius of the WGS-84 ellipsoid, m (the local tangent plane's sphere).
+EARTH_RADIUS_M = 6_371_008.8
+#: The Map panel's origin of the local plane: latitude, longitude (deg) -- Lisbon, where
+#: the paper's authors work; any origin gives the same picture.
+DEFAULT_ORIGIN = (38.7369, -9.1427)
+SCHEMA_NAMES = ("foxglove.SceneUpdate", "foxglove.PoseInFrame", "foxglove.LocationFix")
+
+#: One derived message: (topic, schema name, JSON payload).
+Derived = tuple[str, str, bytes]
+
+
+def schema_text(name: str) -> bytes:
+    """Foxglove's JSON schema ``name`` (e.g. ``"foxglove.SceneUpdate"``) as shipped here."""
+    if name not in SCHEMA_NAMES:
+        raise KeyError(name)
+    return (resources.files("cpf") / "foxglove_schemas" / f"{name}.json").read_bytes()
+
+
+def _time(t_ns: int) -> dict[str, int]:
+    return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
+
+
+def _pose(x: float, y: float, psi: float) -> dict[str, Any]:
+    return {"position": {"x": x, "y": y, "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(psi / 2),
+                            "w": math.cos(psi / 2)}}
+
+
+_COLORS = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
+           (0.58, 0.4, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5),
+           (0.74, 0.74, 0.13), (0.09, 0.75, 0.81))
+
+
+def _color(vid: int, alpha: float = 1.0) -> dict[str, float]:
+    r, g, b = _COLORS[(vid - 1) % len(_COLORS)]
+    return {"r": r, "g": g, "b": b, "a": alpha}
+
+
+def _entity(t_ns: int, eid: str, **parts: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "timestamp": _time(t_ns), "frame_id": FRAME, "id": eid,
+        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [],
+    }
+    for kind in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts",
+                 "models"):
+        out[kind] = parts.get(kind, [])
+    if "metadata" in parts:
+        out["metadata"] = parts["metadata"]
+    return out
+
+
+def _dumps(obj: Mapping[str, Any]) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+@dataclass(frozen=True)
+class FoxgloveChannels:
+    """Derives the Foxglove channels of one trace (see the module docstring).
+
+    Attributes:
+        paths: desired path of each vehicle, ``{id: ((x, y), ...)}`` in m (drawn once).
+        origin: (latitude, longitude) in degrees of the local plane's origin.
+    """
+
+    paths: Mapping[int, Sequence[tuple[float, float]]] = field(default_factory=dict)
+    origin: tuple[float, float] = DEFAULT_ORIGIN
+
+    def latlon(self, x: float, y: float) -> tuple[float, float]:
+        """(latitude, longitude) in degrees of the point (x east, y north) in m."""
+        lat0, lon0 = self.origin
+        lat = lat0 + math.degrees(y / EARTH_RADIUS_M)
+        lon = lon0 + math.degrees(x / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+        return lat, lon
+
+    def path_scene(self, t_ns: int) -> bytes:
+        """The ``SceneUpdate`` drawing the desired paths (entities ``path-i``)."""
+        entities = [
+            _entity(t_ns, f"path-{vid}", lines=[{
+                "type": 0, "pose": _pose(0.0, 0.0, 0.0), "thickness": 0.5,
+                "scale_invariant": False, "color": _color(vid, 0.5), "colors": [],
+                "indices": [],
+                "points": [{"x": float(x), "y": float(y), "z": 0.0} for x, y in pts],
+            }])
+            for vid, pts in sorted(self.paths.items())
+        ]
+        return _dumps({"deletions": [], "entities": entities})
+
+    def derive(self, topic: str, t_ns: int, data: bytes, *, first: bool) -> Iterator[Derived]:
+        """The Foxglove messages of one message written on ``topic`` at ``t_ns``
+        (nothing for messages other than a real vehicle's telemetry); ``first``: no
+        telemetry was written before (the paths are drawn then)."""
+        try:
+            kind = parse_key(topic).kind
+        except MessageError:
+            return
+        if kind is not KeyKind.STATE:
+            return
+        try:
+            obj = json.loads(data)
+            vid = int(obj["id"])
+            eta = obj.get("eta")
+        except (ValueError, KeyError, TypeError):
+            return  # a malformed sample (the logger records and counts those)
+        if not (isinstance(eta, list) and len(eta) == 3
+                and all(isinstance(v, int | float) and math.isfinite(v) for v in eta)):
+            return  # a virtual vehicle has no pose
+        if first and self.paths:
+            yield SCENE_TOPIC, "foxglove.SceneUpdate", self.path_scene(t_ns)
+        x, y, psi = (float(v) for v in eta)
+        meta = [{"key": k, "value": str(obj.get(k))} for k in ("t", "pf_error", "xi", "chi")]
+        arrow = {"pose": _pose(x, y, psi), "shaft_length": 3.0, "shaft_diameter": 0.8,
+                 "head_length": 1.5, "head_diameter": 1.8, "color": _color(vid)}
+        label = {"pose": _pose(x, y + 2.5, 0.0), "billboard": True, "font_size": 14.0,
+                 "scale_invariant": True, "color": _color(vid), "text": str(vid)}
+        scene = {"deletions": [],
+                 "entities": [_entity(t_ns, f"vehicle-{vid}", arrows=[arrow], texts=[label],
+                                      metadata=meta)]}
+        yield SCENE_TOPIC, "foxglove.SceneUpdate", _dumps(scene)
+        yield (f"/foxglove/vehicle/{vid}/pose", "foxglove.PoseInFrame",
+               _dumps({"timestamp": _time(t_ns), "frame_id": FRAME,
+                       "pose": _pose(x, y, psi)}))
+        lat, lon = self.latlon(x, y)
+        yield (f"/foxglove/vehicle/{vid}/location", "foxglove.LocationFix",
+               _dumps({"timestamp": _time(t_ns), "frame_id": FRAME, "latitude": lat,
+                       "longitude": lon, "altitude": 0.0,
+                       "position_covariance": [0.0] * 9, "position_covariance_type": 0}))
+
+
+def channels_for(scenario: Any, *, samples_per_m: float = 0.5) -> FoxgloveChannels:
+    """The channels of a run of ``scenario`` (a :class:`cpf.scenario.Scenario`), with its
+    desired paths sampled every ``1 / samples_per_m`` m (at most 2000 points a path)."""
+    from cpf.errors import CpfError
+    from cpf.fleet import build_path
+
+    paths: dict[int, tuple[tuple[float, float], ...]] = {}
+    for v in scenario.vehicles:
+        if v.path is None:
+            continue
+        try:
+            path, _rep = build_path(scenario.path(v.path))
+        except CpfError:
+            continue
+        span = path.gamma_end - path.gamma_start
+        n = int(min(2000, max(2, span * samples_per_m)))
+        pts = []
+        for k in range(n + 1):
+            p = path.eval(path.gamma_start + span * k / n)
+            pts.append((round(float(p[0]), 4), round(float(p[1]), 4)))
+        paths[v.id] = tuple(pts)
+    return FoxgloveChannels(paths=paths)
