@@ -12,7 +12,9 @@
   noise floor; periods exceeding the bound marked;
 * ``network_timeline``: per edge, deliveries and drops (by reason) against t, and the
   delays; with more than :data:`MAX_EDGE_ROWS` edges, the delivery ratio per edge as a
-  heat map over time and the delay quantiles.
+  heat map over time and the delay quantiles;
+* ``acoustic_snr_range.png`` (acoustic networks): SNR and loss against range
+  (:func:`cpf.analysis.acoustic.acoustic_plot`, PNG whatever the format).
 
 Every formation or topology change is a labelled vertical line.  Up to
 :data:`MAX_SERIES` series have a legend inside the axes, up to :data:`MAX_LEGEND` a legend
@@ -34,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from cpf.analysis.acoustic import acoustic_plot
 from cpf.analysis.metrics import along_path_pairs, common_instants
 from cpf.analysis.run import Run
 
@@ -221,6 +224,7 @@ def make_plots(
         _along_path(run, summary, out, fmt, written)
         _coordination(summary, out, fmt, written)
         _network(run, summary, out, fmt, written)
+    written += acoustic_plot(run, summary, out)
     return written
 
 

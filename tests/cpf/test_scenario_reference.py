@@ -105,6 +105,8 @@ def variant_of(table: str, tbl: Mapping[str, Any]) -> str | None:
     """The variant of a table whose allowed keys depend on it (None: they do not)."""
     if table in ("network.delay", "network.loss"):
         return str(tbl["model"])
+    if table == "network.acoustic":
+        return str(tbl.get("model", "range"))
     if table == "network.windows[]":
         return str(tbl["kind"])
     if table == "paths.NAME.segments[]":
