@@ -407,6 +407,7 @@ def test_same_seed_same_trace_other_seed_other_drops() -> None:
     assert lost[0] != lost[1]
 
 
+@pytest.mark.slow
 def test_empirical_loss_of_a_long_lockstep_run_matches_mean_p_loss() -> None:
     # 3000 s at h = 10 s: 300 frames on the 40 m edge with p_loss ~0.22, 600 near-certain
     text = SONAR_TEXT.replace("duration = 300.0", "duration = 3000.0", 1)

@@ -30,9 +30,10 @@ ROOT = Path(__file__).resolve().parents[2]
 SCHEMA_DIR = ROOT / "cpf" / "foxglove_schemas"
 
 
-def _trace(tmp_path: Path, name: str) -> Path:
-    out = tmp_path / f"{name}.mcap"
-    simulate(build_fleet(load_scenario(ROOT / "scenarios" / f"{name}.toml")), out,
+@pytest.fixture(scope="module")
+def leader6_trace(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("fox") / "leader6.mcap"
+    simulate(build_fleet(load_scenario(ROOT / "scenarios" / "leader6.toml")), out,
              progress=None, summary=Summary())
     return out
 
@@ -55,8 +56,8 @@ def test_the_shipped_schemas_are_foxgloves_unchanged() -> None:
         jsonschema.Draft202012Validator.check_schema(schema)
 
 
-def test_every_derived_message_validates_against_foxglove_schemas(tmp_path: Path) -> None:
-    msgs = _messages(_trace(tmp_path, "paper"))
+def test_every_derived_message_validates_against_foxglove_schemas(paper_trace: Path) -> None:
+    msgs = _messages(paper_trace)  # cpf simulate scenarios/paper.toml (conftest)
     fox = [m for m in msgs if m[0].startswith("/foxglove/")]
     validators = {n: jsonschema.Draft202012Validator(json.loads(schema_text(n)))
                   for n in SCHEMA_NAMES}
@@ -79,9 +80,9 @@ def test_every_derived_message_validates_against_foxglove_schemas(tmp_path: Path
     assert sum(1 for m in fox if m[0] == SCENE_TOPIC) == n_states + 1
 
 
-def test_the_validation_can_fail(tmp_path: Path) -> None:
+def test_the_validation_can_fail(paper_trace: Path) -> None:
     """The schemas are strict enough to refuse what Foxglove would not draw."""
-    msgs = _messages(_trace(tmp_path, "paper"))
+    msgs = _messages(paper_trace)
     pose = next(json.loads(m[4]) for m in msgs if m[0].endswith("/pose"))
     v = jsonschema.Draft202012Validator(json.loads(schema_text("foxglove.PoseInFrame")))
     bad = dict(pose)
@@ -91,8 +92,8 @@ def test_the_validation_can_fail(tmp_path: Path) -> None:
     assert list(v.iter_errors(bad))
 
 
-def test_poses_and_map_positions_are_the_telemetry(tmp_path: Path) -> None:
-    msgs = _messages(_trace(tmp_path, "paper"))
+def test_poses_and_map_positions_are_the_telemetry(paper_trace: Path) -> None:
+    msgs = _messages(paper_trace)
     states = {(m[0].split("/")[3], m[3]): json.loads(m[4]) for m in msgs
               if m[0].endswith("/state")}
     lat0, lon0 = DEFAULT_ORIGIN
@@ -121,8 +122,10 @@ def test_poses_and_map_positions_are_the_telemetry(tmp_path: Path) -> None:
                             * math.cos(math.radians(lat0)), x, atol=1e-6)
 
 
-def test_the_paths_are_drawn_once_and_virtual_vehicles_have_no_pose(tmp_path: Path) -> None:
-    msgs = _messages(_trace(tmp_path, "leader6"))  # vehicle 1 is a virtual leader
+def test_the_paths_are_drawn_once_and_virtual_vehicles_have_no_pose(
+    leader6_trace: Path,
+) -> None:
+    msgs = _messages(leader6_trace)  # vehicle 1 is a virtual leader
     topics = {m[0] for m in msgs}
     assert "/foxglove/vehicle/1/pose" not in topics and "/foxglove/vehicle/2/pose" in topics
     scenes = [json.loads(m[4]) for m in msgs if m[0] == SCENE_TOPIC]

@@ -179,14 +179,16 @@ def test_out_is_not_overwritten_without_force(tmp_path: Path,
 
 
 def test_long_vectors_are_summarised(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["gains", "--topology", "ring", "--vehicles", "100", "--period", "10"]) == 0
+    # 24 vehicles: beyond the 10 shown (a directed ring: k_c* = ln 2 for any size, so
+    # K_c = ln 2 / 10 s for each, paper Sec. VII)
+    assert main(["gains", "--topology", "ring", "--vehicles", "24", "--period", "10"]) == 0
     text = capsys.readouterr().out
     assert max(len(line) for line in text.splitlines()) < 250
-    assert "(100 values, min 0.0693147, max 0.0693147; --json for all)" in text
-    assert "(99 eigenvalues, largest modulus" in text and "(100 edges)" in text
-    assert main(["gains", "--topology", "ring", "--vehicles", "100", "--period", "10",
+    assert "(24 values, min 0.0693147, max 0.0693147; --json for all)" in text
+    assert "(23 eigenvalues, largest modulus" in text and "(24 edges)" in text
+    assert main(["gains", "--topology", "ring", "--vehicles", "24", "--period", "10",
                  "--json"]) == 0
-    assert len(json.loads(capsys.readouterr().out)["Kc"]) == 100  # --json has them all
+    assert len(json.loads(capsys.readouterr().out)["Kc"]) == 24  # --json has them all
     assert summarise_vector([1.0, 2.0], [1, 2]) == "1: 1, 2: 2"
 
 

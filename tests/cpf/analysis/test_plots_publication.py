@@ -38,7 +38,7 @@ def test_png_is_300_dpi(golden: Path, tmp_path: Path) -> None:
 def test_cli_writes_pdf_and_svg(golden: Path, tmp_path: Path, fmt: str,
                                 capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "figs"
-    assert main(["analyze", str(golden / "lossy4.mcap"), "--plots", str(out),
+    assert main(["analyze", str(golden / "ring3.mcap"), "--plots", str(out),
                  "--format", fmt]) == 0
     files = sorted(out.iterdir())
     assert [p.name for p in files] == sorted(f"{n}.{fmt}" for n in NAMES)
@@ -59,6 +59,7 @@ def test_an_unknown_format_is_refused(golden: Path, tmp_path: Path,
     assert "invalid choice: 'jpg'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_thirty_vessels_get_envelopes_and_a_heat_map(tmp_path: Path) -> None:
     """30 vessels on a lossy ring (30 edges > MAX_EDGE_ROWS): path-following errors and
     formation errors as envelopes, the network as a heat map of the delivery ratio."""
