@@ -160,6 +160,8 @@ CORPUS: list[str] = [
     *(_net(f"[network.loss]\n{d}\n") for d in (
         'model = "none"', 'model = "bernoulli"\np = 0.1',
         'model = "gilbert-elliott"\np_gb = 0.05\np_bg = 0.5')),
+    PAPER.replace('compensation = "none"',
+                  'compensation = "none"\nlaw = "event"\n[coordination.event]\ndelta0 = 0.02'),
     _net("[network]\nseed = 3\n[network.duplicate]\np = 0.1\n[network.reorder]\np = 0.1\n"
          "[network.capacity]\nbitrate = 80.0\nframe_bits = 64\nchi_bits = 16\n"
          "chi_range = [-50.0, 50.0]\n[network.tdma]\nslot = 2.0\n"
