@@ -59,6 +59,7 @@ def comparable(df: pd.DataFrame) -> pd.DataFrame:
     return df.drop(columns=["wall_s"])
 
 
+@pytest.mark.integration  # dask worker processes
 def test_results_have_the_specified_columns(reference: pd.DataFrame) -> None:
     df = reference
     assert list(df.columns[:5]) == ["network.loss.p", "time.h", "point", "replicate", "seed"]
@@ -85,6 +86,7 @@ def test_gains_designed_once_per_graph_and_h(sweep_file: Path) -> None:
     assert len(plan.designs) == 2  # h = 5 and h = 10; loss and seed do not change the design
 
 
+@pytest.mark.integration  # dask worker processes
 def test_interrupted_sweep_resumed_equals_uninterrupted(
         sweep_file: Path, reference: pd.DataFrame, tmp_path: Path) -> None:
     plan = make_plan(load_sweep(sweep_file))
@@ -161,6 +163,7 @@ def dask_cluster(tmp_path: Path) -> Iterator[str]:
         log.close()
 
 
+@pytest.mark.integration  # dask worker processes
 def test_existing_scheduler_gives_identical_results(
         sweep_file: Path, reference: pd.DataFrame, tmp_path: Path, dask_cluster: str) -> None:
     from cpf.cli import main
