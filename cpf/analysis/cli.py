@@ -14,12 +14,26 @@ from typing import Any
 
 from cpf.errors import CpfError
 
+#: Top-level module -> the distribution that provides it (all in the default install).
+_DISTRIBUTIONS = {"matplotlib": "matplotlib", "rerun": "rerun-sdk"}
+
+
+def missing_dependency(exc: ModuleNotFoundError) -> str:
+    """One line naming what to install for a module that is not importable."""
+    top = (exc.name or "?").split(".")[0]
+    dist = _DISTRIBUTIONS[top]
+    return (f"module {top!r} is not installed; it is part of the default install: "
+            f"python3 -m pip install -e . (or: python3 -m pip install {dist})")
+
 
 def _analyze_one(path: str, args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     from cpf.analysis.run import load_run
     from cpf.analysis.summary import AnalysisOptions, analyze
 
     run = load_run(path)
+    if run.run_meta is None and run.fleet is None and not run.vehicle_ids:
+        raise CpfError(f"{path}: an MCAP file but not a cpf trace (no cpf.run metadata and no "
+                       "cpf/<fleet>/... topics)")
     opts = AnalysisOptions(settle_t=args.settle)
     return run, analyze(run, opts)
 
@@ -49,17 +63,21 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         except OSError as exc:
             print(f"cpf analyze: error: --export {args.export}: {exc}", file=sys.stderr)
             return 2
-    if args.plots:
-        from cpf.analysis.plots import make_plots
+    try:
+        if args.plots:
+            from cpf.analysis.plots import FigureFormat, make_plots
 
-        written += [str(p) for p in make_plots(run, summary, args.plots)]
-    if args.rrd:
-        try:
+            written += [str(p) for p in make_plots(run, summary, args.plots,
+                                                   fmt=FigureFormat(args.format))]
+        if args.rrd:
             from cpf.analysis.rerun_export import export_rrd
-        except ModuleNotFoundError as exc:  # pragma: no cover - rerun is a test dependency
-            print(f"cpf analyze: error: --rrd needs rerun-sdk ({exc})", file=sys.stderr)
-            return 2
-        written.append(str(export_rrd(run, summary, args.rrd)))
+
+            written.append(str(export_rrd(run, summary, args.rrd)))
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in _DISTRIBUTIONS:
+            raise
+        print(f"cpf analyze: error: {missing_dependency(exc)}", file=sys.stderr)
+        return 2
     if args.json:
         doc: dict[str, Any] = summary
         if other is not None:
@@ -118,7 +136,9 @@ def add_parsers(sub: Any) -> None:
         help="print the machine-readable summary (keys run, vehicles, along_path, formation, "
         "coordination, network, timing, faults, file, warnings)",
     )
-    p.add_argument("--plots", metavar="DIR", help="write the paper's figures as PNG into DIR")
+    p.add_argument("--plots", metavar="DIR", help="write the paper's figures into DIR")
+    p.add_argument("--format", choices=("png", "pdf", "svg"), default="png",
+                   help="file format of --plots (default png, 300 dpi)")
     p.add_argument("--rrd", metavar="FILE", help="write a Rerun recording (.rrd)")
     p.add_argument("--export", metavar="DIR", help="write the trace's tables (telemetry, "
                    "transmissions, network events, topology versions) as Parquet into DIR "

@@ -42,6 +42,12 @@ STATE_EXTRA = {
     "x": Field("x", "eta", FieldType.FLOAT, 0),
     "y": Field("y", "eta", FieldType.FLOAT, 1),
     "psi": Field("psi", "eta", FieldType.FLOAT, 2),
+    "u": Field("u", "nu", FieldType.FLOAT, 0),
+    "v": Field("v", "nu", FieldType.FLOAT, 1),
+    "r": Field("r", "nu", FieldType.FLOAT, 2),
+    "tau_u": Field("tau_u", "tau", FieldType.FLOAT, 0),
+    "tau_v": Field("tau_v", "tau", FieldType.FLOAT, 1),
+    "tau_r": Field("tau_r", "tau", FieldType.FLOAT, 2),
     "gamma": Field("gamma", "gamma", FieldType.OPT_FLOAT),
     "update": Field("update", "update", FieldType.BOOL),
     "topology_version": Field("topology_version", "topology_version", FieldType.INT),
@@ -245,6 +251,18 @@ class Run:
     def mode(self) -> str | None:
         """ "simulate", "lockstep", "realtime" or None when the metadata is missing."""
         return None if self.run_meta is None else self.run_meta.get("mode")
+
+    @property
+    def forever(self) -> bool:
+        """A ``cpf up`` fleet: it ran until ``cpf down``, not to the scenario's end."""
+        return self.run_meta is not None and self.run_meta.get("forever") == "true"
+
+    @property
+    def stopped_by_down(self) -> bool:
+        """A ``cpf up`` fleet whose logger was stopped by a signal (``cpf down``): its
+        normal end, which comes without the shim's end-of-run status."""
+        logger = self.raw.metadata.get("cpf.logger") or {}  # cpf.recorder.logger's record
+        return self.forever and logger.get("end") == "signal"
 
     @property
     def scenario_text(self) -> str | None:
@@ -555,6 +573,18 @@ class Run:
                     value = late
                 break
             out[vid] = value
+        return out
+
+    def late_counters(self) -> dict[int, tuple[IntArray, IntArray]]:
+        """Per vehicle: (log time ns, cumulative ``late`` counter) of every telemetry sample
+        that has the field, in time order (see :meth:`late_deliveries`)."""
+        out: dict[int, tuple[IntArray, IntArray]] = {}
+        for vid, topic in sorted(self.state_topics.items()):
+            pairs = [(t, o["late"]) for t, o in self._json_messages([topic])
+                     if isinstance(o.get("late"), int) and not isinstance(o.get("late"), bool)]
+            pairs.sort()
+            out[vid] = (np.array([t for t, _ in pairs], dtype=np.int64),
+                        np.array([n for _, n in pairs], dtype=np.int64))
         return out
 
     def message_counts(self) -> dict[str, int]:
