@@ -167,12 +167,17 @@ def render_acoustic(section: Mapping[str, Any] | None, *, max_rows: int = 12) ->
     return out
 
 
-def acoustic_plot(run: Run, summary: Mapping[str, Any], outdir: str | Path) -> list[Path]:
-    """Write ``acoustic_snr_range.png`` into ``outdir`` when the trace has acoustic
-    fields; returns the paths written."""
+def acoustic_plot(run: Run, summary: Mapping[str, Any], outdir: str | Path,
+                  fmt: Any = None) -> list[Path]:
+    """Write ``acoustic_snr_range.<fmt>`` (a :class:`cpf.analysis.plots.FigureFormat`;
+    PNG at the figures' resolution by default) into ``outdir`` when the trace has
+    acoustic fields; returns the paths written."""
     section = summary.get("acoustic")
     if not section:
         return []
+    from cpf.analysis.plots import PNG_DPI, FigureFormat, _metadata
+
+    fmt = FigureFormat.PNG if fmt is None else fmt
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -221,13 +226,13 @@ def acoustic_plot(run: Run, summary: Mapping[str, Any], outdir: str | Path) -> l
         f"{t['collision']} collisions", fontsize=10)
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / "acoustic_snr_range.png"
-    fig.savefig(path, dpi=100, metadata={
-        "Title": "acoustic channel: SNR and loss against range",
-        "Description": f"model={section['model']} edges={len(section['edges'])} "
-                       f"events={t['events']} lost_channel={t['lost_channel']} "
-                       f"expected={t['expected_channel_losses']:.3f} "
-                       f"half_duplex={t['half_duplex']} collision={t['collision']}",
-        "Software": "cpf analyze"})
+    path = out / f"acoustic_snr_range.{fmt.value}"
+    fig.savefig(path, format=fmt.value, dpi=PNG_DPI if fmt is FigureFormat.PNG else None,
+                metadata=_metadata(
+                    fmt, "acoustic channel: SNR and loss against range",
+                    f"model={section['model']} edges={len(section['edges'])} "
+                    f"events={t['events']} lost_channel={t['lost_channel']} "
+                    f"expected={t['expected_channel_losses']:.3f} "
+                    f"half_duplex={t['half_duplex']} collision={t['collision']}"))
     plt.close(fig)
     return [path]

@@ -14,7 +14,7 @@
   delays; with more than :data:`MAX_EDGE_ROWS` edges, the delivery ratio per edge as a
   heat map over time and the delay quantiles;
 * ``acoustic_snr_range.png`` (acoustic networks): SNR and loss against range
-  (:func:`cpf.analysis.acoustic.acoustic_plot`, PNG whatever the format).
+  (:func:`cpf.analysis.acoustic.acoustic_plot`).
 
 Every formation or topology change is a labelled vertical line.  Up to
 :data:`MAX_SERIES` series have a legend inside the axes, up to :data:`MAX_LEGEND` a legend
@@ -224,7 +224,7 @@ def make_plots(
         _along_path(run, summary, out, fmt, written)
         _coordination(summary, out, fmt, written)
         _network(run, summary, out, fmt, written)
-    written += acoustic_plot(run, summary, out)
+        written += acoustic_plot(run, summary, out, fmt)
     return written
 
 

@@ -75,6 +75,13 @@ def test_analyze_text_json_and_plot(sonar_trace: Path, tmp_path: Path,
     assert main(["analyze", str(sonar_trace), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["acoustic"]["totals"] == t
+    # like every figure: 300 dpi PNG by default, and in the format asked for
+    with Image.open(path) as im:
+        assert round(im.info["dpi"][0]) == 300
+    from cpf.analysis.plots import FigureFormat
+
+    (pdf,) = acoustic_plot(run, summary, tmp_path, FigureFormat.PDF)
+    assert pdf.name == "acoustic_snr_range.pdf" and pdf.read_bytes().startswith(b"%PDF")
 
 
 def test_no_acoustic_section_without_acoustic_fields(paper_trace: Path, tmp_path: Path) -> None:
