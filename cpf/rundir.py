@@ -59,7 +59,7 @@ class Mode(enum.Enum):
 
 
 _FLEET_RE = re.compile(r"^[a-z0-9_-]+$")
-_PROGRAM_RE = re.compile(r"^(shim|logger|vehicle-[1-9][0-9]*)$")
+_PROGRAM_RE = re.compile(r"^(shim|router|logger|vehicle-[1-9][0-9]*)$")
 
 
 @dataclass(frozen=True)

@@ -78,6 +78,11 @@ def _launch(args: argparse.Namespace, cmd: str, *, forever: bool) -> int:
                               "exist")
     elif not forever:
         return _fail(cmd, "--out FILE.mcap is required (the trace the logger writes)")
+    if getattr(args, "hosts", None) is not None:  # several hosts (cpf.deploy.multihost)
+        from cpf.deploy.multihost import run_on_lab
+
+        assert out is not None
+        return run_on_lab(args, mode=mode, speed=speed, out=out)
     try:
         run = prepare(args.scenario, out, mode, speed, forever, args.run_dir)
     except ScenarioError as exc:
@@ -138,6 +143,9 @@ def add_parsers(sub: Any) -> None:
                    help="realtime pacing: simulated seconds per wall second (default 1)")
     p.add_argument("--run-dir", metavar="DIR",
                    help="run directory to create (default runs/<fleet>-<time>-<hex>)")
+    p.add_argument("--hosts", metavar="LAB.toml",
+                   help="run across the hosts of a lab (network namespaces, as root; see "
+                        "docs/hosts.md), e.g. deploy/lab/three-hosts.toml")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
@@ -169,6 +177,10 @@ def add_parsers(sub: Any) -> None:
                                    "killed.")
     p.add_argument("--run-dir", metavar="DIR", help=_RUN_DIR_HELP)
     p.set_defaults(func=cmd_down)
+
+    from cpf.deploy import multihost
+
+    multihost.add_parsers(sub)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

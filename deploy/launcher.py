@@ -59,7 +59,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from cpf.deploy import fsview
 from cpf.deploy import programs as programs_mod
@@ -121,6 +121,9 @@ from cpf.rundir import (
     write_shared,
 )
 from cpf.scenario import Scenario, load_scenario
+
+if TYPE_CHECKING:
+    from cpf.deploy.bundle import Installed
 
 __all__ = ["Interrupted", "LaunchError", "Launcher", "PreparedRun", "Progress", "launch",
            "prepare", "prepare_run", "stop_on_signals"]
@@ -343,6 +346,10 @@ class Launcher:
         report: stream of the final table; default stdout.
         start_timeout: wall seconds each role may take to come alive.
         scenario: the run's scenario (None: loaded from the run directory).
+        host: one host's part of a run across several hosts (``cpf host``,
+            :mod:`cpf.deploy.bundle`): only its programs are started here; on the shim's
+            host the launcher also waits for the other hosts' processes to come alive.
+            None: every program runs here.
     """
 
     def __init__(
@@ -356,6 +363,7 @@ class Launcher:
         start_timeout: float = START_TIMEOUT_S,
         python: str = sys.executable,
         scenario: Scenario | None = None,
+        host: Installed | None = None,
     ) -> None:
         self.info = info
         self.stop = stop
@@ -366,6 +374,11 @@ class Launcher:
         self.python = python
         self.scenario = load_scenario(info.scenario_path) if scenario is None else scenario
         self.programs = fleet_programs(info, self.scenario.vehicle_ids)
+        #: processes of the run that other hosts start (waited for, never started here)
+        self.remote: tuple[Program, ...] = ()
+        self.host = host
+        if host is not None:
+            self.programs, self.remote = host.programs, host.remote
         self.keys = Keys(info.fleet)
         self.rpc = Supervisor(socket_path(info.run_dir))
         #: restarts per program seen during the run, and the last pid of each
@@ -378,6 +391,8 @@ class Launcher:
         self.liveness = Liveness(self.keys)
         self.pids: dict[str, int] = {}
         self.killed: list[str] = []
+        #: a host's router was stopped (cleanly) because its processes had all ended
+        self.router_retired = False
 
     # ------------------------------------------------------------------ output
     def say(self, text: str, end: str = "\n") -> None:
@@ -396,6 +411,8 @@ class Launcher:
         from cpf.fleet import build_fleet
         from cpf.rundir import write_run_design, write_vehicle_setups
 
+        if self.host is not None:
+            return  # a host bundle carries the run's design (cpf deploy render made it)
         try:
             fleet = build_fleet(self.scenario)
             write_run_design(self.info, fleet.design_json())
@@ -495,7 +512,8 @@ class Launcher:
 
     def _wait_alive(self, progs: Sequence[Program], t0: float) -> None:
         keys = {p.alive_key(self.info.fleet) for p in progs}
-        if not self.liveness.wait_seen(keys, self.start_timeout, lambda: self._check(progs),
+        local = [p for p in progs if p not in self.remote]  # supervisord knows these
+        if not self.liveness.wait_seen(keys, self.start_timeout, lambda: self._check(local),
                                        check_every=POLL_S, stop=self.stop):
             if self.stop.is_set():
                 raise Interrupted()
@@ -511,7 +529,15 @@ class Launcher:
 
     def start_fleet(self) -> None:
         """Start shim, logger and vehicles in order, each once the previous is alive."""
-        shim, logger, *vehicles = self.programs
+        if self.host is not None and not self.host.part.coordinator:
+            self._start_member()
+            return
+        shim, *rest = self.programs
+        others = [*rest, *self.remote]
+        if self.host is not None:
+            self._start_coordinator(shim, rest)
+            return
+        logger, *vehicles = others
         t0 = time.monotonic()
         self.say("starting shim ...", end="")
         self._start(shim)
@@ -528,13 +554,67 @@ class Launcher:
         self.say(f"all {len(self.programs)} processes alive in {time.monotonic() - t0:.1f} s: "
                  f"fleet {self.info.fleet}, run dir {self._rel(self.info.run_dir)}")
 
+    def _start_coordinator(self, shim: Program, rest: Sequence[Program]) -> None:
+        """The shim's host of a run across hosts: the shim, then what else runs here, then
+        wait until every process of every host is alive (the others start their own)."""
+        t0 = time.monotonic()
+        self.say("starting shim ...", end="")
+        self._start(shim)
+        self._connect(shim, t0 + self.start_timeout)
+        self._wait_alive([shim], t0)
+        t = time.monotonic()
+        if rest:
+            self.say(f"starting {', '.join(p.name for p in rest)} ...", end="")
+            self._start_many(rest)
+            self.say(" started")
+        self.write_processes()
+        self.say(f"waiting for {len(rest) + len(self.remote)} processes "
+                 f"({len(self.remote)} on other hosts) ...", end="")
+        self._wait_alive([*rest, *self.remote], t)
+        self.say(f"all {len(self.programs) + len(self.remote)} processes alive in "
+                 f"{time.monotonic() - t0:.1f} s: fleet {self.info.fleet}, run dir "
+                 f"{self._rel(self.info.run_dir)}")
+
+    def _start_member(self) -> None:
+        """A host without the shim: its router, once it listens its vehicles (the shim's
+        host waits for them to come alive through the routers)."""
+        router, *rest = self.programs
+        t0 = time.monotonic()
+        self.say("starting router ...", end="")
+        self._start(router)
+        while not _listening(self.info.router_port):
+            self._check([router])
+            if time.monotonic() - t0 > self.start_timeout:
+                raise LaunchError(f"the router does not listen on 127.0.0.1:"
+                                  f"{self.info.router_port} within {self.start_timeout:g} s; "
+                                  f"see {self._rel(router.log_file(self.info))}")
+            if self.stop.wait(CONNECT_RETRY_S):
+                raise Interrupted()
+        self.say(f" listening ({time.monotonic() - t0:.1f} s)")
+        if rest:
+            self.say(f"starting {', '.join(p.name for p in rest)} ...", end="")
+            self._start_many(rest)
+            self.say(" started")
+        self.write_processes()
+
     def write_processes(self) -> None:
         host = socket.gethostname()
-        write_processes(self.info, [
-            {"role": p.role.value, "id": p.ident, "pid": self.pids[p.name], "host": host,
-             "program": p.name}
-            for p in self.programs if p.name in self.pids
-        ])
+        rows: list[dict[str, Any]] = []
+        hosts = {} if self.host is None else self.host.part.program_hosts
+        for p in (*self.programs, *self.remote):
+            if p.name not in self.pids and p not in self.remote:
+                continue
+            row: dict[str, Any] = {"role": p.role.value, "id": p.ident,
+                                   "pid": self.pids.get(p.name), "host": hosts.get(p.name, host),
+                                   "program": p.name}
+            if self.host is not None:
+                row["machine"] = host
+            rows.append(row)
+        write_processes(self.info, rows)
+
+    def stop_programs_named(self, names: Sequence[str]) -> None:
+        outcome = stop_programs(self.rpc, [list(names)], say=self.say)
+        self.killed += [n for n in outcome.killed if n not in self.killed]
 
     def stop_programs(self) -> list[dict[str, Any]] | None:
         """Stop every running program: vehicles first, then the shim, the logger last;
@@ -556,9 +636,17 @@ class Launcher:
         restartable = {p.name for p in self.programs if programs_mod.restartable(self.info, p)}
         down_since: dict[str, float] = {}
         shim_done: float | None = None
+        router = _router_program(self.programs)
         while True:
             infos = self.rpc.all_info()
             self._note_restarts(infos)
+            if router is not None and all(i["statename"] in FINAL_STATES
+                                          and not program_failed(i)
+                                          for i in infos if i["name"] != router):
+                # a host's own processes have all ended: its router has nothing left to do
+                self.stop_programs_named([router])
+                self.router_retired = router not in self.killed
+                infos = self.rpc.all_info()
             if all(i["statename"] in FINAL_STATES for i in infos) and not any(
                     program_failed(i) and i["name"] in restartable
                     and time.monotonic() - down_since.get(i["name"], time.monotonic())
@@ -701,7 +789,11 @@ class Launcher:
                 infos = final if final is not None else (infos or [])
                 results = summarize(self.info, self.programs, infos, self.pids,
                                     killed=self.killed)
-                ok, rc = run_outcome(results, interrupted=interrupted, error=error,
+                # a host's router stopped once its processes ended is how it should end
+                judged = [r for r in results if not (
+                    self.router_retired and r.program == _router_program(self.programs)
+                    and r.state == "STOPPED" and r.exitstatus == 0)]
+                ok, rc = run_outcome(judged, interrupted=interrupted, error=error,
                                      leftovers=leftovers)
                 write_result(self.info, results, ok=ok, rc=rc, interrupted=interrupted,
                              error=error, leftovers=leftovers, restarts=self.restarts)
@@ -721,6 +813,20 @@ class Launcher:
         print(f"run {self.info.run_id}: {verdict(ok, interrupted)}; "
               f"trace {self._rel(self.info.out)}; "
               f"result {self._rel(self.info.path / RESULT_FILE)}", file=self.report, flush=True)
+
+
+def _router_program(programs: Sequence[Program]) -> str | None:
+    from cpf.deploy.bundle import ROUTER_PROGRAM
+
+    return ROUTER_PROGRAM if any(p.name == ROUTER_PROGRAM for p in programs) else None
+
+
+def _listening(port: int) -> bool:
+    """Whether something accepts TCP connections on 127.0.0.1:``port`` (a router's
+    readiness: zenoh binds its listeners before ``zenoh.open`` returns)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(1.0)
+        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 # --------------------------------------------------------------------------- signals
@@ -774,10 +880,11 @@ def stop_on_signals(stop: threading.Event) -> Iterator[None]:
 
 def launch(info: RunInfo, *, detach: bool, progress: IO[str] | None = None,
            report: IO[str] | None = None, start_timeout: float = START_TIMEOUT_S,
-           scenario: Scenario | None = None) -> int:
-    """``cpf run`` (detach=False) or ``cpf up`` (detach=True) of a prepared run."""
+           scenario: Scenario | None = None, host: Installed | None = None) -> int:
+    """``cpf run`` (detach=False) or ``cpf up`` (detach=True) of a prepared run; with
+    ``host``, one host's part of a run across several hosts (``cpf host``)."""
     stop = StopEvent()
     with stop_on_signals(stop):
         launcher = Launcher(info, stop=stop, detach=detach, progress=progress, report=report,
-                            start_timeout=start_timeout, scenario=scenario)
+                            start_timeout=start_timeout, scenario=scenario, host=host)
         return launcher.execute()

@@ -837,10 +837,26 @@ def declare_inputs(session: Any, keys: Keys, inbound: Inbound) -> list[Any]:
     ]
 
 
+#: A host bundle's router configuration (:mod:`cpf.deploy.bundle`): when the run directory
+#: has one, the shim's session is that host's router of a fleet across several hosts.
+HOST_ROUTER_FILE = "router.json5"
+
+
 def router_config_for_run(run: RunInfo, vehicle_ids: tuple[int, ...]) -> Any:
-    """The router of a run: loopback port, the run's credentials, the fleet ACL."""
+    """The router of a run: loopback port, the run's credentials, the fleet ACL; in a
+    host bundle, the bundle's ``router.json5`` (also listening for the other hosts'
+    routers, its ACL covering their links too)."""
+    import zenoh
+
     from cpf.network.zenoh_config import fleet_acl, router_config
 
+    host_cfg = run.path / HOST_ROUTER_FILE
+    if host_cfg.exists():
+        try:
+            return zenoh.Config.from_json5(host_cfg.read_text())
+        except (OSError, zenoh.ZError) as exc:
+            raise ShimError(f"{host_cfg}: cannot load the router's configuration: {exc}") \
+                from None
     acl = fleet_acl(run.fleet, vehicle_ids)
     return router_config(run.router_port, credentials_file=run.credentials_file, acl=acl)
 

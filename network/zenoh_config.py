@@ -579,3 +579,98 @@ def _check_key_expr(key_expr: str) -> None:
         raise ZenohConfigError(f"invalid key expression {key_expr!r}: {exc}") from None
     if canon != key_expr:
         raise ZenohConfigError(f"key expression {key_expr!r} is not canonical ({canon!r})")
+
+
+# --------------------------------------------------------------------------- several hosts
+#
+# One router per host (docs/hosts.md).  The shim's session is the router of the
+# coordinating host; it listens on 127.0.0.1 for its local clients and on the host's
+# address for the other hosts' routers.  Every other host runs a plain router that listens
+# on 127.0.0.1 only and connects to the shim's router (a star: the shim is the only path
+# between vehicles, so links between the other routers would carry nothing).  Verified on
+# 1.10.2 (tests/multihost): usrpwd authenticates a router link like a client (the
+# connecting router presents ``user``/``password``, the shim's router checks its
+# dictionary), and the ACL applies per transport, router links included.
+
+#: Lease (ms) of every transport of a multi-host router: a link silent this long is
+#: closed, and its liveliness tokens deleted (a host that vanishes without closing its
+#: TCP connection is noticed within it; a killed router closes its connection at once).
+HOST_LEASE_MS = 1500
+#: Keep-alive messages per lease (zenoh's default is 4).
+HOST_KEEP_ALIVE = 4
+
+
+def link_user(host: str) -> str:
+    """Zenoh user name the router of ``host`` authenticates its link with."""
+    user = f"router-{host}"
+    _check_user(user)
+    return user
+
+
+def link_rules(rules: Sequence[AclRule], username: str) -> tuple[AclRule, ...]:
+    """The rules of a router link: the union of the rules of the users behind it,
+    given to the link's user.  The shim's router thus confines a whole host to what its
+    own processes may do, whatever that host's router lets through."""
+    return tuple(AclRule(username, r.messages, r.key_exprs, r.flows, r.permission)
+                 for r in rules)
+
+
+def uplink_policy(fleet: str, shim_zid: str) -> dict[str, Any]:
+    """ACL entries (rules, subjects, policies to append) for a host router's link to the
+    shim's router, identified by its Zenoh id: everything of the fleet's key space, both
+    ways (the shim's router already confines every process behind it)."""
+    if not re.fullmatch(r"[0-9a-f]{1,32}", shim_zid):
+        raise ZenohConfigError(f"Zenoh id {shim_zid!r} must be 1-32 lower-case hex digits")
+    k = fleet_keys(fleet)
+    return {
+        "rules": [{"id": "uplink", "permission": "allow", "flows": ["ingress", "egress"],
+                   "messages": [m.value for m in AclMessage], "key_exprs": [k.everything]}],
+        "subjects": [{"id": "shim-router", "zids": [shim_zid]}],
+        "policies": [{"id": "policy:uplink", "rules": ["uplink"], "subjects": ["shim-router"]}],
+    }
+
+
+def host_router_config_dict(
+    *,
+    local_port: int,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    credentials_file: str | os.PathLike[str],
+    acl: Sequence[AclRule],
+    zid: str | None = None,
+    link_auth: tuple[str, str] | None = None,
+    uplink: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """JSON of one host's router in a multi-host fleet.
+
+    Args:
+        local_port: port on 127.0.0.1 for the host's own clients.
+        listen: further endpoints (``tcp/<address>:<port>``) for the other routers.
+        connect: the routers this one connects to (retried until they answer).
+        credentials_file: the usrpwd dictionary of everyone who connects to it.
+        acl: the rules of its local clients and of the links it accepts.
+        zid: its Zenoh id (hex); the shim's router has a fixed one, so the others can name
+            its link in their ACL.
+        link_auth: (user, password) it presents when it connects to another router.
+        uplink: :func:`uplink_policy` for the link it opens to the shim's router.
+    """
+    cfg = router_config_dict(local_port, credentials_file=credentials_file, acl=acl)
+    for ep in (*listen, *connect):
+        if not re.fullmatch(r"tcp/[0-9.]+:\d{1,5}", ep):
+            raise ZenohConfigError(f"endpoint {ep!r} is not tcp/<IPv4>:<port>")
+    cfg["listen"]["endpoints"] += list(listen)
+    cfg["connect"]["endpoints"] = list(connect)
+    if zid is not None:
+        if not re.fullmatch(r"[0-9a-f]{1,32}", zid):
+            raise ZenohConfigError(f"Zenoh id {zid!r} must be 1-32 lower-case hex digits")
+        cfg["id"] = zid
+    if link_auth is not None:
+        _check_user(link_auth[0])
+        _check_password(link_auth[1])
+        cfg["transport"]["auth"]["usrpwd"].update(user=link_auth[0], password=link_auth[1])
+    cfg["transport"]["link"] = {"tx": {"lease": HOST_LEASE_MS, "keep_alive": HOST_KEEP_ALIVE}}
+    if uplink is not None:
+        ac = cfg["access_control"]
+        for part in ("rules", "subjects", "policies"):
+            ac[part] = ac[part] + list(uplink[part])
+    return cfg
