@@ -226,7 +226,8 @@ def lab_down(hosts: HostsFile) -> list[str]:
                 _ip("link", "del", link)
                 done.append(f"link {link}")
             except LabError as exc:
-                errors.append(str(exc))
+                if _exists_link(link):  # else its namespace's end took it meanwhile
+                    errors.append(str(exc))
     if errors:
         raise LabError("; ".join(errors))
     state_file(lab).unlink(missing_ok=True)

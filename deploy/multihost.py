@@ -168,7 +168,7 @@ def run_on_lab(args: argparse.Namespace, *, mode: Any, speed: float, out: Path) 
     except LabError as exc:
         print(f"cpf run: error: {exc}", file=sys.stderr)
         return 1
-    python = os.path.realpath(sys.executable)
+    python = sys.executable  # the venv's own (its realpath would lose the venv)
     procs: dict[str, subprocess.Popen[bytes]] = {}
     pumps: list[threading.Thread] = []
     stop = StopEvent()

@@ -1,0 +1,169 @@
+"""The fleet across several hosts, proven on one machine with network namespaces as hosts
+(issue 11).  Marked ``multihost``: they need root and ``ip netns``; where that is missing
+they FAIL saying so, unless CPF_NO_NETNS=1 is set (then they are skipped)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from collections import defaultdict
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import ROOT, CpfCli, ShortScenario, leftovers
+
+from cpf.commands import Summary, simulate
+from cpf.deploy.hosts import HostsFile, load_hosts
+from cpf.deploy.lab import lab_down, namespace_pids, netns_available, read_state
+from cpf.fleet import build_fleet
+from cpf.scenario import load_scenario
+from cpf.trace import iter_messages, read_metadata
+
+pytestmark = pytest.mark.multihost
+THREE = ROOT / "deploy" / "lab" / "three-hosts.toml"
+
+
+def _require_netns() -> None:
+    why = netns_available()
+    if why is None:
+        return
+    if os.environ.get("CPF_NO_NETNS") == "1":
+        pytest.skip(f"CPF_NO_NETNS=1: network namespaces not used ({why})")
+    pytest.fail(f"the multihost tests need network namespaces, which are not available here: "
+                f"{why} (set CPF_NO_NETNS=1 to skip them explicitly)")
+
+
+def _exists(kind: str, name: str) -> bool:
+    return (Path("/run/netns", name) if kind == "ns" else Path("/sys/class/net", name)).exists()
+
+
+@pytest.fixture
+def lab(tmp_path: Path) -> Iterator[tuple[Path, HostsFile]]:
+    """The shipped three-host lab under a name of its own (other labs may run at once);
+    afterwards none of its namespaces or links may remain."""
+    _require_netns()
+    name = f"t{os.getpid() % 0xFFFFF:05x}"
+    path = tmp_path / "lab.toml"
+    path.write_text(THREE.read_text().replace('name = "cpf3"', f'name = "{name}"'))
+    hosts = load_hosts(path)
+    yield path, hosts
+    assert hosts.lab is not None
+    if read_state(hosts.lab) is not None:
+        lab_down(hosts)
+    names = [hosts.lab.bridge] + [hosts.lab.veth(h) for h in hosts.names]
+    assert not [n for n in names if _exists("link", n)]
+    assert not [h for h in hosts.names if _exists("ns", hosts.lab.namespace(h))]
+
+
+def _by_topic(path: Path, fleet: str) -> dict[str, list[dict[str, Any]]]:
+    out: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for m in iter_messages(path):
+        parts = m.topic.split("/", 2)
+        if parts[1] == fleet:
+            out[parts[2]].append(m.data)
+    return {k: sorted(v, key=lambda d: json.dumps(d, sort_keys=True)) for k, v in out.items()}
+
+
+@pytest.mark.timeout(120)
+def test_lab_up_and_down_leave_nothing(lab: tuple[Path, HostsFile], cpf: CpfCli) -> None:
+    path, hosts = lab
+    assert hosts.lab is not None
+    up = cpf.run("lab", "up", str(path), timeout=60)
+    assert up.returncode == 0, up.stderr
+    again = cpf.run("lab", "up", str(path), timeout=60)
+    assert again.returncode == 1 and "is up already" in again.stderr
+    for h in hosts.hosts:
+        ns = hosts.lab.namespace(h.name)
+        inside = subprocess.run(["ip", "-n", ns, "-o", "-4", "addr"], capture_output=True,
+                                text=True, check=True).stdout
+        assert f"{h.address}/24" in inside and "127.0.0.1/8" in inside
+    # the addresses exist only inside the namespaces
+    outside = subprocess.run(["ip", "-o", "-4", "addr"], capture_output=True, text=True,
+                             check=True).stdout
+    assert not any(h.address + "/" in outside for h in hosts.hosts)
+    # a process left in a namespace is removed with it
+    ns1 = hosts.lab.namespace("h1")
+    stray = subprocess.Popen(["ip", "netns", "exec", ns1, "sleep", "300"])
+    try:
+        deadline = time.monotonic() + 10
+        while stray.pid not in namespace_pids(ns1):
+            assert time.monotonic() < deadline
+        down = cpf.run("lab", "down", str(path), timeout=60)
+        assert down.returncode == 0, down.stderr
+        assert stray.wait(10) == -signal.SIGKILL
+    finally:
+        if stray.poll() is None:
+            stray.kill()
+    assert read_state(hosts.lab) is None
+    assert cpf.run("lab", "down", str(path), timeout=60).returncode == 1  # not up: refused
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("name", ["paper.toml", "paper-acoustic.toml"])
+def test_lockstep_across_three_hosts_equals_simulate(lab: tuple[Path, HostsFile], cpf: CpfCli,
+                                                     name: str) -> None:
+    """issue 11: every topic, every field of the lockstep run across three namespaces equals
+    `cpf simulate`; the trace's process list names each process's host."""
+    path, hosts = lab
+    scenario = ROOT / "scenarios" / name
+    out, rd = cpf.cwd / "hosts.mcap", cpf.cwd / "run"
+    res = cpf.run("run", str(scenario), "--hosts", str(path), "--out", str(out),
+                  "--run-dir", str(rd), timeout=240)
+    assert res.returncode == 0, res.stderr + res.stdout
+    assert leftovers(cpf.cwd) == []
+    assert hosts.lab is not None and read_state(hosts.lab) is None  # it brought it down
+    scn = load_scenario(scenario)
+    ref = cpf.cwd / "sim.mcap"
+    simulate(build_fleet(scn), ref, progress=None, summary=Summary())
+    fleet = json.loads((rd / "h1" / "run.json").read_text())["fleet"]
+    mine, theirs = _by_topic(out, fleet), _by_topic(ref, scn.fleet)
+    assert set(theirs) <= set(mine)
+    for rel, msgs in theirs.items():
+        assert mine[rel] == msgs, rel  # bit for bit: the same JSON numbers
+    meta = read_metadata(out)
+    assert meta["cpf.logger"]["rejected_total"] == "0"
+    procs = json.loads(meta["cpf.run"]["processes"])
+    where = {p["program"]: p["host"] for p in procs}
+    assert where == hosts.program_hosts(scn.vehicle_ids)
+    assert {where["shim"], where["logger"]} == {"h1"}
+    assert {where[f"vehicle-{i}"] for i in scn.vehicle_ids} == {"h2", "h3"}
+
+
+@pytest.mark.timeout(300)
+def test_a_host_whose_router_dies_is_detected_and_its_vehicles_reported_lost(
+        lab: tuple[Path, HostsFile], cpf: CpfCli, short_scenario: ShortScenario) -> None:
+    """issue 11: killing h3's router mid-run (realtime) is detected within 2 s: its vehicle
+    is reported lost with the remaining graph's reachability, in the trace; the run ends
+    with the fault reported, and nothing of the lab remains."""
+    path, hosts = lab
+    scenario = short_scenario(120.0)
+    out, rd = cpf.cwd / "hosts.mcap", cpf.cwd / "run"
+    run = cpf.start("run", str(scenario), "--hosts", str(path), "--out", str(out),
+                    "--run-dir", str(rd), "--mode", "realtime", "--speed", "10")
+    run.wait_line(r"^running \(realtime\)", timeout=120)
+    run.wait_line(r"t = \d+\.\d s \(", timeout=60)  # the shim's clock is running
+    procs = json.loads((rd / "h3" / "processes.json").read_text())
+    router = next(p["pid"] for p in procs if p["program"] == "router")
+    killed_ns = time.time_ns()
+    os.kill(router, signal.SIGKILL)
+    rc, _stdout = run.wait(timeout=200)
+    assert rc == 1, "".join(run.err)
+    assert leftovers(cpf.cwd) == []
+    shim_log = (rd / "h1" / "logs" / "shim.log").read_text()
+    assert "vehicle 2 left" in shim_log, shim_log
+    assert "router failed (terminated by SIGKILL" in "".join(run.err)
+    fleet = json.loads((rd / "h1" / "run.json").read_text())["fleet"]
+    sts = [m for m in iter_messages(out, [f"cpf/{fleet}/net/status"])]
+    gone = [m for m in sts if m.data.get("state") == "vehicle-lost"]
+    assert [m.data["vehicle"] for m in gone] == [2]
+    assert gone[0].data["lost"] == [2]
+    assert "remaining_globally_reachable" in gone[0].data
+    # detected within 2 s of the kill (the publish time is the wall clock of this machine)
+    lag_ns = gone[0].publish_time_ns - killed_ns
+    assert 0 <= lag_ns < 2_000_000_000, lag_ns
+    assert hosts.lab is not None and read_state(hosts.lab) is None
