@@ -141,7 +141,7 @@ def test_a_host_whose_router_dies_is_detected_and_its_vehicles_reported_lost(
     is reported lost with the remaining graph's reachability, in the trace; the run ends
     with the fault reported, and nothing of the lab remains."""
     path, hosts = lab
-    scenario = short_scenario(120.0)
+    scenario = short_scenario(60.0)
     out, rd = cpf.cwd / "hosts.mcap", cpf.cwd / "run"
     run = cpf.start("run", str(scenario), "--hosts", str(path), "--out", str(out),
                     "--run-dir", str(rd), "--mode", "realtime", "--speed", "10")
@@ -167,3 +167,128 @@ def test_a_host_whose_router_dies_is_detected_and_its_vehicles_reported_lost(
     lag_ns = gone[0].publish_time_ns - killed_ns
     assert 0 <= lag_ns < 2_000_000_000, lag_ns
     assert hosts.lab is not None and read_state(hosts.lab) is None
+
+
+# The shim's side of the confinement test: h1's router (the shim's configuration) with a
+# token alive/shim/0; it reports the chi samples it gets and, once vehicle 1 is alive,
+# writes to the inboxes of vehicle 3 and then of vehicle 1 (FIFO on one route).
+_SHIM_SIDE = r"""
+import json, sys, threading, zenoh
+bundle, fleet = sys.argv[1], sys.argv[2]
+k = f"cpf/{fleet}"
+got, alive, done = [], threading.Event(), threading.Event()
+with zenoh.open(zenoh.Config.from_json5(open(bundle + "/router.json5").read())) as s:
+    def on_chi(x):
+        got.append([str(x.key_expr), x.payload.to_bytes().decode()])
+        if got[-1][1] == "own":
+            done.set()
+    s.declare_subscriber(f"{k}/vehicle/*/chi", on_chi)
+    s.liveliness().declare_subscriber(f"{k}/alive/vehicle/1",
+                                      lambda x: alive.set(), history=True)
+    tok = s.liveliness().declare_token(f"{k}/alive/shim/0")
+    assert alive.wait(60) and done.wait(60), got
+    s.put(f"{k}/vehicle/3/inbox", b"secret-of-3")
+    s.put(f"{k}/vehicle/1/inbox", b"for-1")
+    print(json.dumps(got), flush=True)
+    sys.stdin.read()  # until the test has the other side's answer
+"""
+
+# h2's side: vehicle 1 (its own password) tries to publish as vehicle 3 and to read vehicle
+# 3's inbox through its own host's router; vehicle 3 itself listens to its inbox.
+_VEHICLE_SIDE = r"""
+import json, sys, threading, zenoh
+bundle, fleet = sys.argv[1], sys.argv[2]
+k = f"cpf/{fleet}"
+def client(user):
+    pw = open(f"{bundle}/secrets/{user}").read().strip()
+    return zenoh.open(zenoh.Config.from_json5(json.dumps({
+        "mode": "client", "connect": {"endpoints": ["tcp/127.0.0.1:7448"]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"user": user, "password": pw}}}})))
+spied, mine, legit = [], threading.Event(), []
+with client("vehicle-3") as v3, client("vehicle-1") as v1:
+    v3.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: legit.append(x.payload.to_bytes().decode()))
+    v1.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: spied.append(x.payload.to_bytes().decode()))
+    v1.declare_subscriber(f"{k}/vehicle/1/inbox", lambda x: mine.set())
+    shim = threading.Event()
+    v1.liveliness().declare_subscriber(f"{k}/alive/shim/0", lambda x: shim.set(), history=True)
+    v3tok = v3.liveliness().declare_token(f"{k}/alive/vehicle/3")
+    assert shim.wait(60)
+    v1.put(f"{k}/vehicle/3/chi", b"forged")
+    v1.put(f"{k}/vehicle/1/chi", b"own")
+    tok = v1.liveliness().declare_token(f"{k}/alive/vehicle/1")
+    assert mine.wait(60)
+    print(json.dumps({"spied": spied, "legit": legit}), flush=True)
+"""
+
+
+@pytest.mark.timeout(120)
+def test_a_vehicle_is_confined_to_its_own_keys_by_its_hosts_router(
+        lab: tuple[Path, HostsFile], tmp_path: Path) -> None:
+    """issue 11: through its own host's router a vehicle can neither publish as another
+    nor read another's inbox (the vehicles of h2 are 1 and 3)."""
+    import sys
+
+    from cpf.deploy.bundle import render_bundles
+    from cpf.deploy.lab import lab_up
+
+    _path, hosts = lab
+    assert hosts.lab is not None
+    b = render_bundles(ROOT / "scenarios" / "paper.toml", hosts, tmp_path / "b")
+    (tmp_path / "shim_side.py").write_text(_SHIM_SIDE)
+    (tmp_path / "vehicle_side.py").write_text(_VEHICLE_SIDE)
+    lab_up(hosts)
+    lab_ns = {h: hosts.lab.namespace(h) for h in hosts.names}
+
+    def in_ns(host: str, *argv: str, **kw: Any) -> subprocess.Popen[str]:
+        ns = lab_ns[host]
+        return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, *argv], text=True,
+                                **kw)
+
+    shim = in_ns("h1", str(tmp_path / "shim_side.py"), str(b.hosts["h1"]), b.fleet,
+                 stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    router = in_ns("h2", "-m", "cpf.deploy.router", "--run-dir", str(b.hosts["h2"]),
+                   stderr=subprocess.PIPE)
+    try:
+        assert router.stderr is not None
+        assert router.stderr.readline().startswith("router: up")  # it listens (readiness)
+        veh = in_ns("h2", str(tmp_path / "vehicle_side.py"), str(b.hosts["h2"]), b.fleet,
+                    stdout=subprocess.PIPE)
+        v_out, _ = veh.communicate(timeout=90)
+        assert veh.returncode == 0
+        assert shim.stdout is not None
+        s_line = shim.stdout.readline()
+        seen = json.loads(v_out)
+        chis = json.loads(s_line)
+        # the forged chi never reached the shim; vehicle 1's own did
+        assert chis == [[f"cpf/{b.fleet}/vehicle/1/chi", "own"]]
+        # vehicle 3's inbox reached vehicle 3 (so it did reach h2's router), not vehicle 1
+        assert seen == {"spied": [], "legit": ["secret-of-3"]}
+    finally:
+        for p in (shim, router):
+            p.terminate()
+            p.wait(10)
+
+
+@pytest.mark.timeout(300)
+def test_realtime_at_speed_10_across_three_hosts_converges_like_the_reference(
+        lab: tuple[Path, HostsFile], cpf: CpfCli) -> None:
+    path, _hosts = lab
+    out, rd = cpf.cwd / "hosts.mcap", cpf.cwd / "run"
+    res = cpf.run("run", str(ROOT / "scenarios" / "paper.toml"), "--hosts", str(path),
+                  "--out", str(out), "--run-dir", str(rd), "--mode", "realtime", "--speed",
+                  "10", timeout=240)
+    assert res.returncode == 0, res.stderr + res.stdout
+    fleet = json.loads((rd / "h1" / "run.json").read_text())["fleet"]
+    last: dict[int, dict[str, Any]] = {}
+    for m in iter_messages(out):
+        parts = m.topic.split("/")
+        if parts[1] == fleet and len(parts) == 5 and parts[4] == "state":
+            if int(parts[3]) not in last or m.data["seq"] > last[int(parts[3])]["seq"]:
+                last[int(parts[3])] = m.data
+    assert sorted(last) == [1, 2, 3]
+    # the criteria of the single-host realtime test (issue 3): xi_1 - xi_2 within 0.1 of 5,
+    # xi_2 - xi_3 within 0.1 of -5, every path error below 0.05 m at t = 300 s
+    assert abs(last[1]["xi"] - last[2]["xi"] - 5.0) < 0.1
+    assert abs(last[2]["xi"] - last[3]["xi"] + 5.0) < 0.1
+    assert all(s["pf_error"] < 0.05 for s in last.values()), last
