@@ -207,8 +207,9 @@ def client(user):
         "transport": {"auth": {"usrpwd": {"user": user, "password": pw}}}})))
 spied, mine, legit = [], threading.Event(), []
 with client("vehicle-3") as v3, client("vehicle-1") as v1:
-    v3.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: legit.append(x.payload.to_bytes().decode()))
-    v1.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: spied.append(x.payload.to_bytes().decode()))
+    text = lambda x: x.payload.to_bytes().decode()
+    v3.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: legit.append(text(x)))
+    v1.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: spied.append(text(x)))
     v1.declare_subscriber(f"{k}/vehicle/1/inbox", lambda x: mine.set())
     shim = threading.Event()
     v1.liveliness().declare_subscriber(f"{k}/alive/shim/0", lambda x: shim.set(), history=True)
