@@ -70,6 +70,7 @@ from cpf.deploy.accounts import (
     require_usable,
     take_back_trace,
 )
+from cpf.deploy.bundle import ROUTER_PROGRAM
 from cpf.deploy.programs import (
     CONF_FILE,
     DEFAULT_TRACE,
@@ -637,6 +638,10 @@ class Launcher:
         down_since: dict[str, float] = {}
         shim_done: float | None = None
         router = _router_program(self.programs)
+        # the pids started are the baseline: a program killed and restarted before the
+        # first look below is still seen as restarted
+        for name, pid in self.pids.items():
+            self.pids_seen.setdefault(name, pid)
         while True:
             infos = self.rpc.all_info()
             self._note_restarts(infos)
@@ -816,8 +821,6 @@ class Launcher:
 
 
 def _router_program(programs: Sequence[Program]) -> str | None:
-    from cpf.deploy.bundle import ROUTER_PROGRAM
-
     return ROUTER_PROGRAM if any(p.name == ROUTER_PROGRAM for p in programs) else None
 
 
