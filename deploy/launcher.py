@@ -61,6 +61,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO, TYPE_CHECKING, Any
 
+from cpf.agent import CoordinationLaw
 from cpf.deploy import fsview
 from cpf.deploy import programs as programs_mod
 from cpf.deploy.accounts import (
@@ -85,6 +86,7 @@ from cpf.deploy.programs import (
     render_config,
     socket_path,
     stop_order,
+    vehicle_path,
     warm_bytecode,
 )
 from cpf.deploy.report import (
@@ -108,7 +110,7 @@ from cpf.deploy.supervision import (
     spawn_supervisord,
     stop_programs,
 )
-from cpf.errors import MessageError
+from cpf.errors import MessageError, ScenarioError
 from cpf.messages import STATUS_REQUEST, Keys, Role, RunStatus, decode_status, user_name
 from cpf.network.liveness import Liveness, StopEvent
 from cpf.rundir import (
@@ -190,6 +192,13 @@ def prepare(
     from cpf.network.zenoh_config import free_tcp_port
 
     scn = load_scenario(Path(scenario_path).resolve())
+    run_mode = Mode(scn.time.mode.value) if mode is None else mode
+    if scn.coordination.law is CoordinationLaw.EVENT and (forever
+                                                          or run_mode is Mode.REALTIME):
+        # a realtime shim cannot know when an event-triggered vehicle has said its last
+        raise ScenarioError("coordination.law", 'the event law runs in a lockstep fleet only '
+                            '(found a realtime run); use --mode lockstep, cpf simulate or '
+                            'cpf sweep')
     tag = secrets.token_hex(3)
     fleet = f"{scn.fleet}-{tag}"
     if run_dir is None:
@@ -239,9 +248,14 @@ def prepare(
         write_credentials(info, users, owners=accounts.secret_owners(programs),
                           router_owner=accounts.programs["shim"].owner)
         make_private_dirs(info, {n: a.owner for n, a in accounts.programs.items()})
-    if os.path.realpath(python) == os.path.realpath(sys.executable):
-        warm_bytecode()  # ~100 programs must not each compile cpf at start-up
+    same_python = os.path.realpath(python) == os.path.realpath(sys.executable)
+    if same_python:
+        # ~100 programs must not each compile cpf at start-up (compileall's work, done
+        # also under PYTHONDONTWRITEBYTECODE, which would otherwise make every start
+        # compile every module)
+        warm_bytecode()
     conf = render_config(info, programs, python=python, pythonpath=str(import_root()),
+                         fast_vehicles=vehicle_path() if same_python else None,
                          users=None if accounts is None else accounts.users)
     (rd / CONF_FILE).write_text(conf)
     if accounts is not None:
