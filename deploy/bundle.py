@@ -134,6 +134,12 @@ class Bundles:
     coordinator: str
 
 
+def draw_zid() -> str:
+    """A fresh Zenoh id for the shim's router: 16 hex digits, the first not 0 (zenoh 1.10
+    refuses an id with a leading 0)."""
+    return format(2**60 + secrets.randbelow(2**64 - 2**60), "x")
+
+
 def _write_private(path: Path, text: str) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o600)
     with os.fdopen(fd, "w") as f:
@@ -191,7 +197,7 @@ def render_bundles(
     users += [user_name(Role.VEHICLE, i) for i in scn.vehicle_ids]
     users += [link_user(h) for h in members]
     creds = generate_credentials(users)
-    shim_zid = secrets.token_hex(8)
+    shim_zid = draw_zid()
     shim_endpoint = hosts.router_endpoint(hosts.shim)
     run_mode = Mode(scn.time.mode.value) if mode is None else mode
     root.mkdir(parents=True, exist_ok=True)

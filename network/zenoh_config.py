@@ -619,8 +619,9 @@ def uplink_policy(fleet: str, shim_zid: str) -> dict[str, Any]:
     """ACL entries (rules, subjects, policies to append) for a host router's link to the
     shim's router, identified by its Zenoh id: everything of the fleet's key space, both
     ways (the shim's router already confines every process behind it)."""
-    if not re.fullmatch(r"[0-9a-f]{1,32}", shim_zid):
-        raise ZenohConfigError(f"Zenoh id {shim_zid!r} must be 1-32 lower-case hex digits")
+    if not re.fullmatch(r"[1-9a-f][0-9a-f]{0,31}", shim_zid):
+        raise ZenohConfigError(f"Zenoh id {shim_zid!r} must be 1-32 lower-case hex digits, "
+                               "not starting with 0")
     k = fleet_keys(fleet)
     return {
         "rules": [{"id": "uplink", "permission": "allow", "flows": ["ingress", "egress"],
@@ -661,8 +662,9 @@ def host_router_config_dict(
     cfg["listen"]["endpoints"] += list(listen)
     cfg["connect"]["endpoints"] = list(connect)
     if zid is not None:
-        if not re.fullmatch(r"[0-9a-f]{1,32}", zid):
-            raise ZenohConfigError(f"Zenoh id {zid!r} must be 1-32 lower-case hex digits")
+        if not re.fullmatch(r"[1-9a-f][0-9a-f]{0,31}", zid):
+            raise ZenohConfigError(f"Zenoh id {zid!r} must be 1-32 lower-case hex digits, "
+                                   "not starting with 0")
         cfg["id"] = zid
     if link_auth is not None:
         _check_user(link_auth[0])

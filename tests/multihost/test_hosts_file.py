@@ -143,3 +143,25 @@ def test_a_bundle_holds_only_the_credentials_of_its_own_processes(tmp_path: Path
     assert read_host_part(b.hosts["h2"]).local == ("vehicle-1", "vehicle-3")
     assert "[program:router]" in (b.hosts["h2"] / "supervisord.conf").read_text()
     assert "[program:shim]" not in (b.hosts["h2"] / "supervisord.conf").read_text()
+
+
+def test_router_configs_take_only_valid_zenoh_ids() -> None:
+    """zenoh 1.10 refuses a hex id with a leading 0: the builders refuse it first, and the
+    ids the bundles draw never have one (drawn many times)."""
+    from cpf.network.zenoh_config import ZenohConfigError, host_router_config_dict
+
+    def cfg(zid: str) -> dict[str, Any]:
+        return host_router_config_dict(local_port=7448, credentials_file="/x",
+                                       acl=(), zid=zid)
+
+    import zenoh
+
+    good = cfg("9fa1")
+    zenoh.Config.from_json5(json.dumps(good))  # accepted by zenoh itself
+    with pytest.raises(ZenohConfigError, match="not starting with 0"):
+        cfg("0952bd2ca992e490")
+    from cpf.deploy.bundle import draw_zid
+
+    ids = [draw_zid() for _ in range(2000)]
+    assert all(len(i) == 16 and i[0] != "0" for i in ids)
+    cfg(ids[0])
