@@ -3,7 +3,7 @@
 Usage::
 
     python benchmarks/bench_fleet.py [--repeats 3] [--sizes 10,30,100] [--skip-compare]
-                                     [--skip-scale] [--keep DIR]
+                                     [--skip-scale] [--keep DIR] [--hosts LAB.toml]
 
 1. **Lockstep vs simulate** (the paper's scenario, 3 vehicles, 300 s): ``--repeats``
    times, interleaved, a real ``cpf run --mode lockstep`` (supervisord + shim/router +
@@ -29,6 +29,12 @@ Usage::
    every process of the run (launcher, supervisord, shim, logger, vehicles; sampled
    every 0.25 s with psutil while it runs), the CPU seconds per role (sampled; the total
    from ``wait4``), and ``cpf simulate`` of the same scenario for reference.
+
+With ``--hosts LAB.toml`` (as root; e.g. ``deploy/lab/four-hosts.toml``), benchmark 2 also
+runs every n across the hosts of that lab (``cpf run --hosts``: one network namespace per
+host, one Zenoh router per host linked to the shim's), right after the single-host run of
+the same n, and prints both rows (``1 host`` / ``lab``).  The lab's hosts share this
+machine's cores: the figures measure the cost of the routers and links, not a speed-up.
 
 Every run goes to a temporary directory that is removed at the end (``--keep DIR``
 keeps them under DIR instead).  The machine is shared and noisy: medians and ratios
@@ -258,16 +264,23 @@ def run_fleet(scenario: Path, run_dir: Path, out: Path, *, mode: str = "lockstep
               speed: float = 1.0, label: str = "", sample: bool = True,
               interval: float = SAMPLE_S,
               on_line: Callable[[str], None] | None = None,
-              allow_failure: bool = False) -> FleetRun:
+              allow_failure: bool = False, hosts: Path | None = None) -> FleetRun:
     """One ``cpf run`` of ``scenario`` in ``run_dir``, measured (see the module docstring).
 
     ``on_line`` is called (in a reader thread) with each line ``cpf run`` prints, as
     it prints it.  A run that fails raises BenchError, unless ``allow_failure`` and the
     run got through its run phase (the shim printed its grants line): then the figures
-    are returned with ``rc`` and ``failure`` set.
+    are returned with ``rc`` and ``failure`` set.  ``hosts``: run across the hosts of
+    this lab file (``cpf run --hosts``).
     """
     cmd = [sys.executable, "-m", "cpf.cli", "run", str(scenario), "--out", str(out),
            "--run-dir", str(run_dir), "--mode", mode, "--speed", repr(speed)]
+    shim_dir = run_dir
+    if hosts is not None:
+        from cpf.deploy.hosts import load_hosts
+
+        cmd += ["--hosts", str(hosts)]
+        shim_dir = run_dir / load_hosts(hosts).shim  # that host's bundle
     lines: list[tuple[float, str]] = []
     m0 = _machine_busy()
     t0 = time.perf_counter()
@@ -293,7 +306,7 @@ def run_fleet(scenario: Path, run_dir: Path, out: Path, *, mode: str = "lockstep
         sampler.stop()
     reader.join()
     text = "\n".join(s for _, s in lines)
-    shim_log = (run_dir / "logs" / "shim.log")
+    shim_log = (shim_dir / "logs" / "shim.log")
     shim_text = shim_log.read_text(errors="replace") if shim_log.exists() else ""
     m_alive = next(((t, _ALIVE_RE.search(s)) for t, s in lines if _ALIVE_RE.search(s)), None)
     m_shim = _SHIM_RE.search(shim_text)
@@ -580,33 +593,40 @@ def print_series(f: FleetRun, every: float) -> None:
             nxt = t + every
 
 
-def bench_scale(work: Path, sizes: Sequence[int], series: float | None) -> list[int]:
-    """Benchmark 2; returns the sizes whose run failed (each is reported, the others go on)."""
+def bench_scale(work: Path, sizes: Sequence[int], series: float | None,
+                hosts: Path | None = None) -> list[int]:
+    """Benchmark 2; returns the sizes whose run failed (each is reported, the others go on).
+    ``hosts``: each n also across the hosts of this lab file, right after its single-host
+    run (row ``lab``)."""
     print(f"== 2. scale: line_fleet_toml(n), ring, h = 10 s, 300 s simulated, lockstep, "
           f"once per n ({os.cpu_count()} cores)")
-    print(f"{'n':>4s} {'total':>7s} {'spawn->alive':>12s} {'launcher':>8s} "
+    print(f"{'n':>4s} {'where':>6s} {'total':>7s} {'spawn->alive':>12s} {'launcher':>8s} "
           f"{'shim/logger/veh':>16s} {'run phase':>9s} {'after run':>9s} {'peak RSS':>9s} "
           f"{'programs':>9s} {'PSS':>8s} {'procs':>5s} {'sim run':>8s} {'sim CPU':>7s} "
           f"{'phase/sim':>9s}")
     results: list[tuple[int, FleetRun, SimRun]] = []
     failed: list[int] = []
-    for n in sizes:
+    wheres: list[tuple[str, Path | None]] = [("1 host", None)]
+    if hosts is not None:
+        wheres.append(("lab", hosts))
+    for n, (where, lab) in itertools.product(sizes, wheres):
         scn = work / f"line{n}.toml"
         scn.write_text(line_fleet_toml(n, duration=300.0, fleet=f"line{n}"))
+        tag = "" if lab is None else "-lab"
         try:
-            f = run_fleet(scn, work / f"line{n}-fleet", work / f"line{n}-fleet.mcap",
-                          label=f"line {n}", allow_failure=True)
+            f = run_fleet(scn, work / f"line{n}-fleet{tag}", work / f"line{n}-fleet{tag}.mcap",
+                          label=f"line {n} ({where})", allow_failure=True, hosts=lab)
         except BenchError as exc:
-            print(f"{n:4d} FAILED: {exc.brief}", flush=True)
+            print(f"{n:4d} {where:>6s} FAILED: {exc.brief}", flush=True)
             failed.append(n)
             continue
         s = run_simulate(scn, work / f"line{n}-sim.mcap")
         results.append((n, f, s))
         if series is not None:
             print_series(f, series)
-        st = "/".join(f"{v:.1f}" for v in f.steps.values())
+        st = "/".join(f"{v:.1f}" for v in f.steps.values()) or "-"
         after = f.after_alive - f.run_phase
-        print(f"{n:4d} {f.wall_total:7.2f} {f.t_alive:12.2f} {f.launcher_alive:8.2f} "
+        print(f"{n:4d} {where:>6s} {f.wall_total:7.2f} {f.t_alive:12.2f} {f.launcher_alive:8.2f} "
               f"{st:>16s} {f.run_phase:9.2f} {after:9.2f} {f.peak_rss_mb:7.0f}MB "
               f"{f.peak_rss_programs_mb:7.0f}MB {f.peak_pss_mb:6.0f}MB {f.peak_procs:5d} "
               f"{s.wall_run:8.2f} "
@@ -620,10 +640,11 @@ def bench_scale(work: Path, sizes: Sequence[int], series: float | None) -> list[
         run_end = f.cpu_by_role_at_run_end
         run_cpu = {r: run_end[r] - alive[r] for r in ROLES}
         end_cpu = {r: f.cpu_by_role[r] - run_end[r] for r in ROLES}
-        print(f"  n = {n}: CPU s until all alive: {fmt_roles(alive)} "
+        n_label = f"{n} ({f.label.split('(')[-1].rstrip(')')})"
+        print(f"  n = {n_label}: CPU s until all alive: {fmt_roles(alive)} "
               f"({per_veh_start:.2f} s per vehicle)")
-        print(f"  n = {n}: CPU s in the run phase: {fmt_roles(run_cpu)}")
-        print(f"  n = {n}: CPU s after the run phase: {fmt_roles(end_cpu)}; total (wait4) "
+        print(f"  n = {n_label}: CPU s in the run phase: {fmt_roles(run_cpu)}")
+        print(f"  n = {n_label}: CPU s after the run phase: {fmt_roles(end_cpu)}; total (wait4) "
               f"{f.cpu_total:.1f} s over {f.wall_total:.1f} s wall = "
               f"{f.cpu_total / f.wall_total:.2f} cores busy (whole machine: "
               f"{f.machine_busy / f.wall_total:.2f}, i.e. "
@@ -634,7 +655,9 @@ def bench_scale(work: Path, sizes: Sequence[int], series: float | None) -> list[
     for _, f in big:
         verdict = "meets" if f.wall_total <= TARGET_100_WALL_S else "MISSES"
         failed_run = f"the run FAILED (rc {f.rc}); " if f.rc != 0 else ""
-        print(f"100 vehicles: {failed_run}{f.wall_total:.1f} s wall including start-up: "
+        where = f.label.split("(")[-1].rstrip(")")
+        print(f"100 vehicles ({where}): {failed_run}{f.wall_total:.1f} s wall including "
+              "start-up: "
               f"{verdict} the target of {TARGET_100_WALL_S:g} s "
               f"(ratio {f.wall_total / TARGET_100_WALL_S:.2f})")
     return failed
@@ -662,6 +685,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--series", type=float, default=None, metavar="S",
                     help="print each scale run's CPU per role every S wall seconds")
     ap.add_argument("--keep", type=Path, default=None, help="keep the runs under this directory")
+    ap.add_argument("--hosts", type=Path, default=None, metavar="LAB.toml",
+                    help="benchmark 2 also across the hosts of this lab (as root), e.g. "
+                         "deploy/lab/four-hosts.toml")
     args = ap.parse_args(argv)
     sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
     print(f"bench_fleet: {time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} cores, "
@@ -672,7 +698,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not args.skip_compare:
             bench_compare(work, args.repeats)
         if not args.skip_scale:
-            failed = bench_scale(work, sizes, args.series)
+            failed = bench_scale(work, sizes, args.series,
+                                 None if args.hosts is None else args.hosts.resolve())
     print(f"bench_fleet: done in {time.perf_counter() - t0:.0f} s")
     if failed:
         print(f"bench_fleet: the runs of {', '.join(map(str, failed))} vehicles failed",
