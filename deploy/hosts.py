@@ -8,7 +8,7 @@ A hosts file is TOML (see ``deploy/lab/three-hosts.toml`` and ``docs/hosts.md``)
     local_port = 7448      # TCP port on 127.0.0.1 where each host's local clients connect
 
     [lab]                  # only for `cpf lab up/down` (network namespaces on one machine)
-    name = "cpf3"          # prefix of the namespaces (cpf3-h1), bridge (cpf3) and links
+    name = "cpf3"          # prefix of the namespaces (cpf3-h1), bridge (cpf3-br), links
     prefix_len = 24        # the hosts' addresses form one subnet of this length
 
     [[host]]

@@ -22,7 +22,6 @@ import contextlib
 import json
 import os
 import shutil
-import signal
 import subprocess
 import time
 from collections.abc import Sequence
@@ -187,19 +186,32 @@ def namespace_pids(ns: str) -> list[int]:
 
 
 def _kill_all(namespaces: Sequence[str]) -> list[int]:
-    killed: list[int] = []
+    """SIGKILL every process in ``namespaces`` and wait (KILL_WAIT_S) until they are gone."""
+    import psutil
+
+    procs: list[psutil.Process] = []
     for ns in namespaces:
         if not _exists_ns(ns):
             continue
         for pid in namespace_pids(ns):
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-                killed.append(pid)
+            with contextlib.suppress(psutil.Error):
+                proc = psutil.Process(pid)
+                proc.kill()
+                procs.append(proc)
+    def dead(p: psutil.Process) -> bool:  # a zombie is dead: its parent reaps it
+        try:
+            return p.status() == psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return True
+
     deadline = time.monotonic() + KILL_WAIT_S
-    while time.monotonic() < deadline and any(
-            namespace_pids(ns) for ns in namespaces if _exists_ns(ns)):
-        time.sleep(0.05)  # polling the kernel's view: there is no event to wait on
-    return killed
+    alive = procs
+    while alive and time.monotonic() < deadline:
+        _gone, alive = psutil.wait_procs(alive, timeout=0.1)
+        alive = [p for p in alive if not dead(p)]
+    if alive:
+        raise LabError(f"processes {[p.pid for p in alive]} of the lab survived SIGKILL")
+    return [p.pid for p in procs]
 
 
 def lab_down(hosts: HostsFile) -> list[str]:
