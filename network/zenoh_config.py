@@ -598,6 +598,8 @@ def _check_key_expr(key_expr: str) -> None:
 HOST_LEASE_MS = 1500
 #: Keep-alive messages per lease (zenoh's default is 4).
 HOST_KEEP_ALIVE = 4
+#: Batches per priority queue of a multi-host router's transports (zenoh allows 1..16).
+HOST_QUEUE_BATCHES = 16
 
 
 def link_user(host: str) -> str:
@@ -670,7 +672,12 @@ def host_router_config_dict(
         _check_user(link_auth[0])
         _check_password(link_auth[1])
         cfg["transport"]["auth"]["usrpwd"].update(user=link_auth[0], password=link_auth[1])
-    cfg["transport"]["link"] = {"tx": {"lease": HOST_LEASE_MS, "keep_alive": HOST_KEEP_ALIVE}}
+    cfg["transport"]["link"] = {"tx": {
+        "lease": HOST_LEASE_MS, "keep_alive": HOST_KEEP_ALIVE,
+        # a router link carries the traffic of every process of a host: deeper queues than
+        # a client's (zenoh's default is 2 batches per priority), so that a burst of BLOCK
+        # samples (telemetry) does not crowd out the DROP ones (heartbeats)
+        "queue": {"size": {p: HOST_QUEUE_BATCHES for p in ("data_high", "data", "data_low")}}}}
     if uplink is not None:
         ac = cfg["access_control"]
         for part in ("rules", "subjects", "policies"):
