@@ -186,10 +186,17 @@ with zenoh.open(zenoh.Config.from_json5(open(bundle + "/router.json5").read())) 
     s.liveliness().declare_subscriber(f"{k}/alive/vehicle/1",
                                       lambda x: alive.set(), history=True)
     tok = s.liveliness().declare_token(f"{k}/alive/shim/0")
+    acked = threading.Event()
+    s.declare_subscriber(f"{k}/vehicle/1/state", lambda x: acked.set())
     assert alive.wait(60) and done.wait(60), got
-    s.put(f"{k}/vehicle/3/inbox", b"secret-of-3")
-    s.put(f"{k}/vehicle/1/inbox", b"for-1")
-    print(json.dumps(got), flush=True)
+    # until vehicle 1 acknowledges its own inbox message (on its own state key); each
+    # attempt writes both inboxes, in this order
+    for _ in range(60):
+        s.put(f"{k}/vehicle/3/inbox", b"secret-of-3")
+        s.put(f"{k}/vehicle/1/inbox", b"for-1")
+        if acked.wait(0.5):
+            break
+    print(json.dumps(sorted(set(map(tuple, got)))), flush=True)
     sys.stdin.read()  # until the test has the other side's answer
 """
 
@@ -205,21 +212,29 @@ def client(user):
         "mode": "client", "connect": {"endpoints": ["tcp/127.0.0.1:7448"]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"user": user, "password": pw}}}})))
-spied, mine, legit = [], threading.Event(), []
-with client("vehicle-3") as v3, client("vehicle-1") as v1:
-    text = lambda x: x.payload.to_bytes().decode()
-    v3.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: legit.append(text(x)))
-    v1.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: spied.append(text(x)))
-    v1.declare_subscriber(f"{k}/vehicle/1/inbox", lambda x: mine.set())
-    shim = threading.Event()
-    v1.liveliness().declare_subscriber(f"{k}/alive/shim/0", lambda x: shim.set(), history=True)
-    v3tok = v3.liveliness().declare_token(f"{k}/alive/vehicle/3")
+spied, mine, legit, shim = [], threading.Event(), [], threading.Event()
+text = lambda x: x.payload.to_bytes().decode()
+with client("vehicle-3") as v3:
+    # the router link is up once the shim's token shows
+    v3.liveliness().declare_subscriber(f"{k}/alive/shim/0", lambda x: shim.set(), history=True)
     assert shim.wait(60)
-    v1.put(f"{k}/vehicle/3/chi", b"forged")
-    v1.put(f"{k}/vehicle/1/chi", b"own")
-    tok = v1.liveliness().declare_token(f"{k}/alive/vehicle/1")
-    assert mine.wait(60)
-    print(json.dumps({"spied": spied, "legit": legit}), flush=True)
+    v3.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: legit.append(text(x)))
+    v3tok = v3.liveliness().declare_token(f"{k}/alive/vehicle/3")
+    with client("vehicle-1") as v1:
+        v1.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: spied.append(text(x)))
+        v1.declare_subscriber(f"{k}/vehicle/1/inbox", lambda x: mine.set())
+        tok = v1.liveliness().declare_token(f"{k}/alive/vehicle/1")
+        # until the shim answers on its own inbox: a put right after a session opens may
+        # leave before the session knows of any subscriber (and is then not sent)
+        for _ in range(120):
+            v1.put(f"{k}/vehicle/3/chi", b"forged")
+            v1.put(f"{k}/vehicle/1/chi", b"own")
+            if mine.wait(0.5):
+                break
+        assert mine.is_set()
+        v1.put(f"{k}/vehicle/1/state", b"got it")
+        # vehicle 3 is subscribed too: the other's inbox did reach this host's router
+        print(json.dumps({"spied": spied, "legit": sorted(set(legit))}), flush=True)
 """
 
 
@@ -262,8 +277,8 @@ def test_a_vehicle_is_confined_to_its_own_keys_by_its_hosts_router(
         seen = json.loads(v_out)
         chis = json.loads(s_line)
         # the forged chi never reached the shim; vehicle 1's own did
-        assert chis == [[f"cpf/{b.fleet}/vehicle/1/chi", "own"]]
-        # vehicle 3's inbox reached vehicle 3 (so it did reach h2's router), not vehicle 1
+        assert chis == [[f"cpf/{b.fleet}/vehicle/1/chi", "own"]]  # (each sent until answered)
+        # vehicle 3's inbox reached vehicle 3 (so it did reach h2's router), never vehicle 1
         assert seen == {"spied": [], "legit": ["secret-of-3"]}
     finally:
         for p in (shim, router):
