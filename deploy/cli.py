@@ -82,6 +82,11 @@ def _launch(args: argparse.Namespace, cmd: str, *, forever: bool) -> int:
             return _fail(cmd, f"--out {args.out}: exists (give --force to overwrite it)")
     elif not forever:
         return _fail(cmd, "--out FILE.mcap is required (the trace the logger writes)")
+    if getattr(args, "hosts", None) is not None:  # several hosts (cpf.deploy.multihost)
+        from cpf.deploy.multihost import run_on_lab
+
+        assert out is not None
+        return run_on_lab(args, mode=mode, speed=speed, out=out)
     try:
         runs_dir = None if args.runs_dir is None else runs_root(args.runs_dir, os.environ)
         run = prepare(args.scenario, out, mode, speed, forever, args.run_dir, runs_dir=runs_dir)
@@ -162,6 +167,9 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--run-dir", metavar="DIR",
                    help="run directory to create (default RUNS/<fleet>-<time>-<hex>)")
     p.add_argument("--runs-dir", metavar="RUNS", help=RUNS_DIR_HELP)
+    p.add_argument("--hosts", metavar="LAB.toml",
+                   help="run across the hosts of a lab (network namespaces, as root; see "
+                        "docs/hosts.md), e.g. deploy/lab/three-hosts.toml")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
@@ -206,6 +214,10 @@ def add_parsers(sub: Any) -> None:
                                    "and none named.")
     add_fleet_options(p)
     p.set_defaults(func=cmd_down)
+
+    from cpf.deploy import multihost
+
+    multihost.add_parsers(sub)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
