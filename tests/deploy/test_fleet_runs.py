@@ -160,7 +160,10 @@ def test_live_topology_change_and_refusal(fleet_dir: Path, cpf: CpfCli,
     t_eff = float(ans["t_effective"])
     assert t_eff % 10.0 == 0.0 and t_eff < 120.0  # an update instant t_k = k h
     rc, _ = run.wait(200)
-    assert rc == 0, run.err
+    # on a failure, say why: the launcher's last lines and the shim's and logger's logs
+    logs = {n: (rd / "logs" / f"{n}.log").read_text()[-3000:] for n in ("shim", "logger")
+            if (rd / "logs" / f"{n}.log").exists()}
+    assert rc == 0, (run.err[-3000:], logs)
     assert leftovers(fleet_dir) == []
     info = RunInfo.load(rd)
     tops = [m.data["version"] for m in iter_messages(out, [f"cpf/{info.fleet}/topology"])]
