@@ -118,14 +118,11 @@ def load_setup(run: RunInfo, vehicle: int) -> VehicleSetup:
     setup = load_vehicle_setup(run, vehicle)
     if setup is not None:
         return setup
-    from cpf.scenario import load_scenario
-
     fleet = load_run_fleet(run)
     if vehicle not in fleet.configs:
         raise CpfError(f"vehicle {vehicle} is not in scenario {run.scenario_path}")
     cfg = fleet.configs[vehicle]
-    return VehicleSetup(config=cfg,
-                        t_end=cfg.t0 + load_scenario(run.scenario_path).time.duration)
+    return VehicleSetup(config=cfg, t_end=cfg.t0 + fleet.scenario.time.duration)
 
 
 def load_core(run: RunInfo, vehicle: int) -> AgentCore:

@@ -195,14 +195,14 @@ class RunInfo:
             raise RunDirError(f"{p}: {exc}") from None
 
 
-def write_shared(path: Path, text: str) -> None:
+def write_shared(path: Path, data: str | bytes) -> None:
     """Write ``path`` atomically (``<name>.tmp``, then rename), mode 0644 whatever the
-    umask: a file of the run every process reads."""
+    umask: a file of the run every process reads (text, or bytes as they are)."""
     tmp = path.with_name(path.name + ".tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, SHARED_MODE)
-    with os.fdopen(fd, "w") as f:
+    with os.fdopen(fd, "wb") as f:
         os.fchmod(f.fileno(), SHARED_MODE)
-        f.write(text)
+        f.write(data.encode() if isinstance(data, str) else data)
     tmp.replace(path)
 
 
@@ -346,13 +346,7 @@ def write_vehicle_setups(info: RunInfo, configs: Mapping[int, Any], duration: fl
         data = pickle.dumps({"v": SETUP_VERSION, "vid": int(vid),
                              "setup": VehicleSetup(config=cfg, t_end=cfg.t0 + float(duration))},
                             protocol=pickle.HIGHEST_PROTOCOL)
-        path = setup_path(info, vid)
-        tmp = path.with_name(path.name + ".tmp")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, SHARED_MODE)
-        with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), SHARED_MODE)
-            f.write(data)
-        tmp.replace(path)
+        write_shared(setup_path(info, vid), data)
 
 
 def load_vehicle_setup(info: RunInfo, vid: int) -> VehicleSetup | None:

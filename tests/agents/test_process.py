@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 
 from cpf.agent import Delivery, TopologySwitch
-from cpf.errors import CausalityError, MessageError
+from cpf.errors import CausalityError, CpfError, MessageError
 from cpf.fleet import build_fleet
 from cpf.messages import Grant, decode_grant, encode_grant
 from cpf.scenario import load_scenario
@@ -144,3 +144,39 @@ def test_a_setup_file_may_hold_only_the_projects_classes(tmp_path: Path) -> None
     path.write_bytes(pickle.dumps({"v": 1, "vid": 2, "setup": None}))
     with pytest.raises(RunDirError, match="not a setup of vehicle 1"):
         load_vehicle_setup(info, 1)
+
+
+def test_a_vehicle_without_a_setup_file_builds_the_same_setup(tmp_path: Path) -> None:
+    """A vehicle started by hand on a run directory without setup files builds its setup
+    from the run's frozen scenario: the same configuration and end of run."""
+    import pickle
+
+    from cpf.agents.process import load_setup
+    from cpf.deploy.launcher import prepare_run
+    from cpf.rundir import write_vehicle_setups
+
+    info = prepare_run(ROOT / "scenarios" / "paper.toml", None, None, 1.0, False,
+                       tmp_path / "run")
+    built = load_setup(info, 2)
+    scn = load_scenario(info.scenario_path)
+    write_vehicle_setups(info, build_fleet(scn).configs, scn.time.duration)
+    written = load_setup(info, 2)
+    assert built.t_end == written.t_end == scn.time.t0 + scn.time.duration
+    assert pickle.dumps(built.config) == pickle.dumps(written.config)
+    with pytest.raises(CpfError, match="vehicle 9 is not in scenario"):
+        load_setup(info, 9)
+
+
+def test_run_profiled_writes_a_profile_only_when_asked(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import pstats
+
+    from cpf.rundir import PROFILE_ENV, run_profiled
+
+    monkeypatch.delenv(PROFILE_ENV, raising=False)
+    assert run_profiled(lambda: 7, "vehicle") == 7
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setenv(PROFILE_ENV, str(tmp_path))
+    assert run_profiled(lambda: 3, "vehicle") == 3
+    (prof,) = tmp_path.glob("vehicle-*.prof")
+    assert pstats.Stats(str(prof)).total_calls > 0  # type: ignore[attr-defined]

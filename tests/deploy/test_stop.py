@@ -98,6 +98,18 @@ def stub_run(tmp_path: Path) -> Iterator[tuple[RunInfo, Supervisor]]:
         assert not left, [p.pid for p in left]
 
 
+def test_start_many_names_each_program_supervisord_refused(
+        stub_run: tuple[RunInfo, Supervisor]) -> None:
+    """One multicall starts many programs; each one that cannot start is named with
+    supervisord's reason, the others are unaffected."""
+    _info, rpc = stub_run
+    failed = rpc.start_many(["no-such-program", "vehicle-1"])
+    assert set(failed) == {"no-such-program", "vehicle-1"}
+    assert "BAD_NAME" in failed["no-such-program"]
+    assert "ALREADY_STARTED" in failed["vehicle-1"]  # it is running: refused, untouched
+    assert rpc.info("vehicle-1")["statename"] == "RUNNING"
+
+
 def test_down_kills_a_stubborn_program_and_exits_1(stub_run: tuple[RunInfo, Supervisor]) -> None:
     info, _rpc = stub_run
     out, err = io.StringIO(), io.StringIO()
