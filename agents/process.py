@@ -49,6 +49,7 @@ from cpf.messages import (
     ChiMessage,
     End,
     Heartbeat,
+    InboxBatch,
     Keys,
     Reason,
     Role,
@@ -75,6 +76,9 @@ from cpf.rundir import (
 
 #: How often a blocked main loop wakes to check for SIGTERM, s (wall).
 POLL_S = 0.1
+#: A realtime vehicle integrates ahead to this fraction of a step dt before its next
+#: instant (the grid point one step before it; see run_realtime).
+PRE_STEP_FRACTION = 1.0 - 1e-6
 #: Exit status of a vehicle whose shim disappeared mid-run.
 EXIT_SHIM_LOST = 3
 #: Exit status of a vehicle that finished but never heard the shim's End.
@@ -396,10 +400,13 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         now_sim = t0 + (time.time() - wall0) * speed
         return now_sim if t_end is None else min(now_sim, t_end)
 
+    dt = core.config.dt
+    unsaved = False  # a transmission went out since the last checkpoint
+
     def step(until: float) -> None:
-        txs = outputs.publish(core.advance(until))
-        if txs:
-            ckpt.save(-1, core, b"")
+        nonlocal unsaved
+        if outputs.publish(core.advance(until)):
+            unsaved = True
 
     try:
         while True:
@@ -409,10 +416,24 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 tgt = target()
                 step(tgt)
                 if t_end is not None and tgt >= t_end:
+                    if unsaved:
+                        ckpt.save(-1, core, b"")
                     return await_end(inbox, stop, counters)
                 nxt = core.next_wake_time()
                 if t_end is not None:
                     nxt = min(nxt, t_end)
+                # Wake once about one step dt before the next instant and integrate up to
+                # there, so that at the instant only the last step and the outputs remain
+                # (the transmission leaves on time, and the fleet's CPU is not all wanted
+                # at the same wall instant).  The checkpoint of the last transmission is
+                # written then too, off the instant (a kill before it only makes the
+                # restarted vehicle publish again what receivers drop as replays).
+                ahead = nxt - dt * PRE_STEP_FRACTION
+                if ahead - core.t > 0.5 * dt:
+                    nxt = ahead
+                elif unsaved:
+                    ckpt.save(-1, core, b"")
+                    unsaved = False
                 timeout = min(POLL_S, max(0.0, (nxt - t0) / speed + wall0 - time.time()))
             raw = inbox.take(stop, timeout)
             if raw is None:
@@ -436,13 +457,15 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                     raise MessageError(Reason.SEQUENCE.value,
                                        f"{type(msg).__name__} before the start message")
                 step(target())
-                if isinstance(msg, TopologySwitch):
-                    core.queue(msg, at=max(msg.t_effective, core.t))
-                elif isinstance(msg, Delivery):
-                    core.queue(msg, at=max(msg.t_deliver, core.t))
-                    counters.deliveries += 1
-                else:
-                    raise MessageError(Reason.SEQUENCE.value, "End before the end of the run")
+                for item in msg.items if isinstance(msg, InboxBatch) else (msg,):
+                    if isinstance(item, TopologySwitch):
+                        core.queue(item, at=max(item.t_effective, core.t))
+                    elif isinstance(item, Delivery):
+                        core.queue(item, at=max(item.t_deliver, core.t))
+                        counters.deliveries += 1
+                    else:
+                        raise MessageError(Reason.SEQUENCE.value,
+                                           "End before the end of the run")
             except (MessageError, CpfError) as exc:
                 counters.reject(getattr(exc, "reason", "invalid"), str(exc))
     finally:

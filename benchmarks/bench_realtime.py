@@ -117,8 +117,10 @@ def collect(records: Sequence[Record]) -> Received:
         leaf = key.rsplit("/", 1)[-1]
         if leaf == "chi" and "wall_ns" in obj:
             chi[(int(obj["id"]), int(obj["seq"]))] = (float(obj["t"]), int(obj["wall_ns"]), recv)
-        elif leaf == "inbox" and obj.get("kind") == "delivery":
-            dels.append((_vid(key), int(obj["src"]), int(obj["seq"]), recv))
+        elif leaf == "inbox" and obj.get("kind") in ("delivery", "batch"):
+            for it in obj["items"] if obj["kind"] == "batch" else (obj,):
+                if it.get("kind") == "delivery":
+                    dels.append((_vid(key), int(it["src"]), int(it["seq"]), recv))
         elif leaf == "inbox" and obj.get("kind") == "start":
             starts.append(obj)
     return Received(chi=chi, deliveries=dels, starts=starts)
@@ -201,22 +203,42 @@ def jitter(rx: Received) -> Jitter:
                   [pct(r, 99) for r in ranks if r])
 
 
-def renice_shim(run_dir: Path, nice: int) -> str:
-    """Give every thread of the run's shim process the nice value ``nice`` (experiment)."""
+#: The module of each fleet role, as it appears on the process's command line.
+ROLE_MODULES = {"shim": "cpf.network.shim", "logger": "cpf.recorder.logger",
+                "vehicle": "cpf.agents.process"}
+
+
+def renice(run_dir: Path, nice: dict[str, int]) -> str:
+    """Give every thread of the run's processes of each role its nice value (experiment)."""
     import psutil
 
+    done: dict[str, int] = {}
     for p in psutil.process_iter(["cmdline"]):
         cmd = p.info["cmdline"] or []
-        if "cpf.network.shim" in cmd and str(run_dir) in cmd:
-            tids = [t.id for t in p.threads()]
-            for tid in tids:
-                os.setpriority(os.PRIO_PROCESS, tid, nice)
-            return f"shim pid {p.pid}: {len(tids)} threads at nice {nice}"
-    return "shim process not found"
+        if str(run_dir) not in cmd:
+            continue
+        for role, n in nice.items():
+            if ROLE_MODULES[role] in cmd:
+                for t in p.threads():
+                    os.setpriority(os.PRIO_PROCESS, t.id, n)
+                done[role] = done.get(role, 0) + 1
+    return ", ".join(f"{done.get(r, 0)} {r} process(es) at nice {n}" for r, n in nice.items())
+
+
+def parse_nice(items: list[str]) -> dict[str, int]:
+    """``ROLE=N`` options as {role: nice}; SystemExit naming a bad one."""
+    out: dict[str, int] = {}
+    for item in items:
+        role, _, n = item.partition("=")
+        if role not in ROLE_MODULES or not n.lstrip("-").isdigit():
+            raise SystemExit(f"bench_realtime: --nice {item!r}: want ROLE=N with ROLE one of "
+                             f"{', '.join(ROLE_MODULES)} and N an integer")
+        out[role] = int(n)
+    return out
 
 
 def bench_fleet_realtime(work: Path, n: int, duration: float, speed: float,
-                         topology: str = "complete", shim_nice: int | None = None,
+                         topology: str = "complete", nice: dict[str, int] | None = None,
                          tdma_slot: float | None = None) -> None:
     print(f"== A. realtime fleet: line_fleet_toml({n}), {topology} topology, h = 1 s, "
           f"{duration:g} s at speed {speed:g}, {os.cpu_count()} cores")
@@ -233,8 +255,8 @@ def bench_fleet_realtime(work: Path, n: int, duration: float, speed: float,
 
     def on_line(line: str) -> None:
         obs.on_line(line)
-        if shim_nice is not None and not reniced and line.startswith("all "):
-            reniced.append(renice_shim(run_dir, shim_nice))
+        if nice and not reniced and line.startswith("all "):
+            reniced.append(renice(run_dir, nice))
 
     try:
         f = run_fleet(scn, run_dir, work / "rt.mcap", mode="realtime", speed=speed,
@@ -299,8 +321,8 @@ VARIANTS = (Variant.DIRECT, Variant.INLINE, Variant.THREAD, Variant.SHIM)
 
 
 class Order:
-    SHIM = ("the shim's (Shim.on_sample per chi): per tx its net events, then its "
-            "deliveries encoded once")
+    SHIM = ("the shim's (Shim.on_sample per chi, then one message per receiver, then the "
+            "net events in one message)")
     OLD_SHIM = ("the shim's before the refactor: drain all, route each (net events), then "
                 "all deliveries")
     DELIVERIES_FIRST = "per tx: its deliveries, then its net events"
@@ -459,7 +481,7 @@ class RouterSide:
                         self.fwd[2].put(raw)
                         continue
                     self.shim_b.on_sample(Sample(self.key_b, raw, len(raw)))
-                    self.shim_b.flush_events()
+                    self.shim_b.send_due()
                 else:
                     o = int(key.split("/")[1].removeprefix("burst"))
                     by_order.setdefault(o, []).append((key, raw))
@@ -470,6 +492,7 @@ class RouterSide:
                 if order == Order.SHIM:
                     for key, raw in batch:
                         shim.on_sample(Sample(key, raw, len(raw)))
+                    shim.dispatch(shim.now_sim())  # one message per receiver
                     t_dl = time.perf_counter_ns()  # its last put is a delivery
                     shim.flush_events()  # then the net events (the main loop's order)
                     self.busy.append((o, len(batch), (t_dl - t_start) / 1e6,
@@ -639,13 +662,15 @@ def bench_micro(count: int, paced: int, gap: float, *, in_process: bool) -> None
             print(f"   {v:68s} p50 {pct(xs, 50):6.3f}  p99 {pct(xs, 99):6.3f} ms{extra}")
 
 
-def _src(msg: Any) -> int:
-    """The sender of a delivery decoded from an inbox."""
+def _srcs(msg: Any) -> list[int]:
+    """The senders of the deliveries of an inbox message (one, or a batch)."""
     from cpf.agent import Delivery
+    from cpf.messages import InboxBatch
 
-    if not isinstance(msg, Delivery):
+    items = msg.items if isinstance(msg, InboxBatch) else (msg,)
+    if not all(isinstance(d, Delivery) for d in items):
         raise BenchError(f"burst: not a delivery on an inbox: {msg!r}")
-    return msg.src
+    return [d.src for d in items]
 
 
 def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:
@@ -676,11 +701,14 @@ def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:
     expect = n * (n - 1)
     done = threading.Event()
     recv: list[tuple[bytes, int]] = []  # (payload, receive ns); decoded after the burst
+    got = [0]  # deliveries (a batch holds several)
 
     def on_b(sample: Any) -> None:
         now = time.perf_counter_ns()
-        recv.append((sample.payload.to_bytes(), now))
-        if len(recv) >= expect:
+        data = sample.payload.to_bytes()
+        recv.append((data, now))
+        got[0] += data.count(b'"kind":"delivery"')
+        if got[0] >= expect:
             done.set()
 
     subs = [b.declare_subscriber(Keys(_burst_fleet(o)).all_vehicles(KeyKind.INBOX), on_b)
@@ -692,6 +720,7 @@ def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:
     for k in range(bursts + warm):
         for o in range(len(ORDERS)):
             recv.clear()
+            got[0] = 0
             done.clear()
             sent: dict[int, int] = {}
             for i in ids:
@@ -702,9 +731,9 @@ def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:
             if not done.wait(5.0):
                 if k < warm:  # declarations still propagating
                     continue
-                raise BenchError(f"burst {k}: {len(recv)} of {expect} deliveries arrived")
+                raise BenchError(f"burst {k}: {got[0]} of {expect} deliveries arrived")
             if k >= warm:
-                lat = [(t - sent[_src(decode_inbox(p))]) / 1e6 for p, t in recv]
+                lat = [(t - sent[src]) / 1e6 for p, t in recv for src in _srcs(decode_inbox(p))]
                 res[o][0].extend(lat)
                 res[o][1].append(max(t for _, t in recv) / 1e6 - min(sent.values()) / 1e6)
             if gap:
@@ -737,8 +766,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--paced", type=int, default=150, help="paced pings per variant (B)")
     ap.add_argument("--gap", type=float, default=0.05,
                     help="wall s between paced pings and between bursts (default 0.05)")
-    ap.add_argument("--shim-nice", type=int, default=None, metavar="N",
-                    help="experiment: renice the shim's threads to N once the fleet is alive")
+    ap.add_argument("--nice", action="append", default=[], metavar="ROLE=N",
+                    help="experiment: renice the threads of every process of ROLE (shim, "
+                         "logger, vehicle) to N once the fleet is alive (repeatable)")
     ap.add_argument("--tdma-slot", type=float, default=None, metavar="S",
                     help="experiment: spread the transmissions with a TDMA frame of slot S")
     ap.add_argument("--bursts", type=int, default=100, help="bursts per order (C)")
@@ -762,12 +792,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.keep is not None:
             args.keep.mkdir(parents=True, exist_ok=True)
             bench_fleet_realtime(args.keep.resolve(), args.vehicles, args.duration, args.speed,
-                                 args.topology, args.shim_nice, args.tdma_slot)
+                                 args.topology, parse_nice(args.nice), args.tdma_slot)
         else:
             work = Path(tempfile.mkdtemp(prefix="cpf-bench-rt-"))
             try:
                 bench_fleet_realtime(work, args.vehicles, args.duration, args.speed,
-                                     args.topology, args.shim_nice, args.tdma_slot)
+                                     args.topology, parse_nice(args.nice), args.tdma_slot)
             finally:
                 shutil.rmtree(work, ignore_errors=True)
     print(f"bench_realtime: done in {time.perf_counter() - t0:.0f} s")

@@ -85,19 +85,23 @@ def _fleet(network: str) -> Fleet:
 
 
 class CountingPorts:
-    """The shim's ports: count the puts per kind instead of publishing them."""
+    """The shim's ports: count what is put per kind instead of publishing it (the items
+    of a batch each count: net events and deliveries, not messages)."""
 
     def __init__(self, net_event_key: str) -> None:
         self.net_event_key = net_event_key
         self.events = 0
         self.inbox = 0
+        self.messages = 0
         self.other: list[str] = []
 
     def put(self, key: str, data: bytes) -> None:
         if key == self.net_event_key:
-            self.events += 1
+            self.events += data.count(b'"outcome":')
+            self.messages += 1
         elif key.endswith("/inbox"):
-            self.inbox += 1
+            self.inbox += data.count(b'"kind":"delivery"')
+            self.messages += 1
         else:
             self.other.append(key)
 
@@ -154,7 +158,7 @@ def measure(network: str, periods: int) -> tuple[float, int, int]:
     for t, sample in payloads:
         clock.now = t
         shim.on_sample(sample)
-        shim.flush_events()  # the main loop's flush once its queue is drained
+        shim.send_due()  # the main loop, once its queue is drained (one chi at a time)
     shim.dispatch(payloads[-1][0] + 60.0)
     shim.flush_events()  # what the link models still hold back
     dt = time.perf_counter() - t0

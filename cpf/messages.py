@@ -46,7 +46,7 @@ import enum
 import json
 import math
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -287,10 +287,11 @@ class Limits:
     chi: int = 1024
     heartbeat: int = 512
     state: int = 64 * 1024
-    inbox: int = 4096
+    inbox: int = 32 * 1024
     grant: int = 4 * 1024 * 1024
     ack: int = 256 * 1024
     event: int = 4096
+    event_batch: int = 1024 * 1024
     status: int = 4 * 1024 * 1024
     control: int = 64 * 1024
     topology: int = 1024 * 1024
@@ -734,15 +735,44 @@ class End:
     t: float
 
 
-InboxMessage = Delivery | TopologySwitch | Start | End
+#: Items of one :class:`InboxBatch` at most (the shim sends a longer dispatch in several).
+INBOX_BATCH_MAX = 64
+
+
+@dataclass(frozen=True)
+class InboxBatch:
+    """Realtime: the deliveries and topology switches the shim has for one receiver at
+    one dispatch, in the order the receiver queues them (one put instead of one each).
+    At most :data:`INBOX_BATCH_MAX` items, and at least one."""
+
+    items: tuple[Delivery | TopologySwitch, ...]
+
+
+InboxMessage = Delivery | TopologySwitch | Start | End | InboxBatch
+
+_BATCH_HEAD = b'{"v":%d,"kind":"batch","items":[' % SCHEMA_VERSION
+
+
+def encode_inbox_item(item: Delivery | TopologySwitch) -> bytes:
+    """One delivery or switch as encoded alone (also an item of a batch)."""
+    return dumps(_delivery_obj(item) if isinstance(item, Delivery) else _switch_obj(item))
+
+
+def encode_batch(items: Sequence[bytes]) -> bytes:
+    """An :class:`InboxBatch` from its items encoded by :func:`encode_inbox_item` (the
+    shim encodes a delivery once for all its receivers)."""
+    if not 1 <= len(items) <= INBOX_BATCH_MAX:
+        raise MessageError(Reason.RANGE.value,
+                           f"a batch holds 1 to {INBOX_BATCH_MAX} items, not {len(items)}")
+    return _BATCH_HEAD + b",".join(items) + b"]}"
 
 
 def encode_inbox(msg: InboxMessage) -> bytes:
-    """A realtime inbox message (delivery, topology switch or start)."""
-    if isinstance(msg, Delivery):
-        return dumps(_delivery_obj(msg))
-    if isinstance(msg, TopologySwitch):
-        return dumps(_switch_obj(msg))
+    """A realtime inbox message (delivery, topology switch, batch of them, start, end)."""
+    if isinstance(msg, Delivery | TopologySwitch):
+        return encode_inbox_item(msg)
+    if isinstance(msg, InboxBatch):
+        return encode_batch([encode_inbox_item(i) for i in msg.items])
     if isinstance(msg, End):
         return dumps({"v": SCHEMA_VERSION, "kind": "end", "t": msg.t})
     return dumps({"v": SCHEMA_VERSION, "kind": "start", "wall0": msg.wall0, "t0": msg.t0,
@@ -765,6 +795,13 @@ def decode_inbox(raw: bytes | str) -> InboxMessage:
                          state_seq=_seq_or_none(obj, "state_seq"))
         if kind == "end":
             return End(t=_num(obj, "t"))
+        if kind == "batch":
+            items = _objects(obj, "items")
+            if not 1 <= len(items) <= INBOX_BATCH_MAX:
+                raise MessageError(Reason.RANGE.value, f"a batch of {len(items)} items (1 to "
+                                                       f"{INBOX_BATCH_MAX})")
+            return InboxBatch(tuple(_switch_from(i) if i.get("kind") == "switch"
+                                    else _delivery_from(i) for i in items))
         raise MessageError(Reason.TYPE.value, f"unknown inbox kind {str(kind)[:40]!r}")
 
     return _decode(raw, LIMITS.inbox, build)
@@ -922,6 +959,40 @@ def _opt_bounded(obj: Mapping[str, Any], name: str, lo: float, hi: float) -> flo
 
 def encode_net_event(ev: NetEvent) -> bytes:
     return dumps(net_event_obj(ev))
+
+
+#: Net events in one :func:`encode_net_events` batch at most.
+NET_EVENT_BATCH_MAX = 256
+
+_EVENTS_HEAD = b'{"v":%d,"kind":"events","events":[' % SCHEMA_VERSION
+
+
+def encode_net_events(encoded: Sequence[bytes]) -> bytes:
+    """1 to :data:`NET_EVENT_BATCH_MAX` net events, each encoded by
+    :func:`encode_net_event`, in one message on ``net/event`` (the shim's batches: one
+    put per realtime dispatch or lockstep round; the logger writes each event as its
+    own record, byte for byte as encoded alone)."""
+    if not 1 <= len(encoded) <= NET_EVENT_BATCH_MAX:
+        raise MessageError(Reason.RANGE.value, f"a batch holds 1 to {NET_EVENT_BATCH_MAX} "
+                                               f"net events, not {len(encoded)}")
+    return _EVENTS_HEAD + b",".join(encoded) + b"]}"
+
+
+def is_net_event_batch(raw: bytes) -> bool:
+    """Whether a ``net/event`` payload is a batch (:func:`encode_net_events`)."""
+    return raw.startswith(_EVENTS_HEAD)
+
+
+def split_net_events(raw: bytes | str) -> list[bytes]:
+    """The events of a batch, each as :func:`encode_net_event` encodes it alone (to be
+    decoded and checked one by one); MessageError if the batch itself is bad."""
+    obj = parse(raw, max_bytes=LIMITS.event_batch)
+    _kind(obj, "events")
+    items = _objects(obj, "events")
+    if not 1 <= len(items) <= NET_EVENT_BATCH_MAX:
+        raise MessageError(Reason.RANGE.value, f"a batch of {len(items)} net events (1 to "
+                                               f"{NET_EVENT_BATCH_MAX})")
+    return [dumps(item) for item in items]
 
 
 def decode_net_event(raw: bytes | str) -> NetEvent:

@@ -121,6 +121,8 @@ class NetworkCore:
         self.h = h
         self._link = link
         self._versions: list[TopologyAnnouncement] = [topology]
+        #: out-neighbours of each sender, by topology version (see receivers)
+        self._receivers: dict[int, dict[int, tuple[int, ...]]] = {}
         self._next_send = {i: float(first_sends[i]) for i in self.ids}
         self._pending: dict[int, list[Delivery | TopologySwitch]] = {i: [] for i in self.ids}
         self._positions: dict[int, Position] = {i: None for i in self.ids}
@@ -276,7 +278,16 @@ class NetworkCore:
 
     # ------------------------------------------------------------------ routing
     def receivers(self, src: int, t: float) -> tuple[int, ...]:
-        return tuple(sorted(i for j, i in self.active_topology(t).edges if j == src))
+        """The out-neighbours of ``src`` in the version holding at t (s), in id order."""
+        ann = self.active_topology(t)
+        out = self._receivers.get(ann.version)
+        if out is None:  # once per version: a scan of its edges for every sender
+            by_src: dict[int, list[int]] = {}
+            for j, i in ann.edges:
+                by_src.setdefault(j, []).append(i)
+            out = self._receivers[ann.version] = {j: tuple(sorted(v))
+                                                  for j, v in by_src.items()}
+        return out.get(src, ())
 
     def route(
         self, tx: Transmission, src_pos: Position = None, down: Collection[int] = ()

@@ -52,7 +52,9 @@ from cpf.agent import CoordinationLaw, Delivery, Telemetry, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.fleet import Fleet, build_fleet
 from cpf.messages import (
+    INBOX_BATCH_MAX,
     LIMITS,
+    NET_EVENT_BATCH_MAX,
     Ack,
     End,
     Grant,
@@ -69,9 +71,12 @@ from cpf.messages import (
     TopologyAnnouncement,
     decode_ack,
     decode_logger_done,
+    encode_batch,
     encode_grant,
     encode_inbox,
+    encode_inbox_item,
     encode_net_event,
+    encode_net_events,
     encode_reject,
     encode_status,
     encode_topology,
@@ -103,6 +108,9 @@ END_TIMEOUT_S = 30.0
 INBOUND_MAX = 200_000
 #: Wall seconds the main loop blocks before it checks its flags.
 POLL_S = 0.1
+#: Realtime: inbound events handled at most before the deliveries they made are sent
+#: (the chi that arrived together go out together, one message per receiver).
+DRAIN_MAX = 256
 #: Least wall seconds without a heartbeat before a vehicle counts as frozen (the bound
 #: is max(2 h / speed, this); lockstep: this).
 FREEZE_MIN_S = 2.0
@@ -259,6 +267,7 @@ class Shim:
         self._pending_control: list[Request] = []
         #: realtime net events not yet published (see flush_events)
         self._events_out: list[NetEvent] = []
+        self._inbox_keys = {i: self.keys.inbox(i) for i in self.ids}
         self._acks: dict[tuple[int, int], Reply] = {}
         # lockstep: the grant each vehicle has not acknowledged yet (n, payload, tokens
         # seen from it when it was sent) and the tokens seen per vehicle; when a vehicle
@@ -292,9 +301,10 @@ class Shim:
         """Net events and topology announcements of :func:`drive_lockstep`."""
         if rec.kind is RecordKind.NET_EVENT:
             assert isinstance(rec.payload, NetEvent)
-            self.ports.put(self.keys.net_event, encode_net_event(rec.payload))
+            self._events_out.append(rec.payload)  # sent in one batch after the round
         elif rec.kind is RecordKind.TOPOLOGY:
             assert isinstance(rec.payload, TopologyAnnouncement)
+            self.flush_events()
             self._announce(rec.payload)
 
     def _announce(self, ann: TopologyAnnouncement) -> None:
@@ -436,19 +446,27 @@ class Shim:
                 self.core.set_position(out.vehicle_id, (out.eta[0], out.eta[1]))
             return None
         if out is not None and self.run.mode is Mode.REALTIME:
-            # the deliveries first (what the receivers wait for); the net events when
-            # the inbound queue is drained (flush_events: what only the trace needs)
+            # routed now; the deliveries go out once the inbound queue is drained (one
+            # message per receiver for all the chi that came together: dispatch), then
+            # the net events (flush_events: what only the trace needs)
             self._events_out.extend(nev for _dst, _dl, nev in self.core.route(
                 out, self.core.position(out.src), down=self._lost))
-            self.dispatch(self.now_sim())
         return out
+
+    def send_due(self) -> None:
+        """Realtime, once the inbound queue is drained: the deliveries due by now (one
+        message per receiver), then the net events."""
+        self.dispatch(self.now_sim())
+        self.flush_events()
 
     def flush_events(self) -> None:
         """Publish the realtime net events held back by :meth:`on_sample` and
         :meth:`dispatch`, in their order (seq)."""
         events, self._events_out = self._events_out, []
-        for nev in events:
-            self.ports.put(self.keys.net_event, encode_net_event(nev))
+        for i in range(0, len(events), NET_EVENT_BATCH_MAX):
+            chunk = [encode_net_event(nev) for nev in events[i:i + NET_EVENT_BATCH_MAX]]
+            self.ports.put(self.keys.net_event,
+                           chunk[0] if len(chunk) == 1 else encode_net_events(chunk))
 
     def on_departure(self, key: str) -> None:
         try:
@@ -575,6 +593,7 @@ class Shim:
             self.rejects.tick()
 
         def after(T: float, acks: Mapping[int, Ack]) -> None:
+            self.flush_events()
             self.t = T
             self.grants += 1
             for i, a in acks.items():
@@ -652,15 +671,21 @@ class Shim:
         (sonar model) whose reception has ended are judged and their net events sent."""
         self._events_out.extend(nev for _dst, _dl, nev in self.core.settle(now))
         cache: dict[tuple[int, int, float, float], bytes] = {}
+        batches: dict[int, list[bytes]] = {}
         for dst, ev in self.core.due(now):
             if isinstance(ev, Delivery):
                 k = (ev.src, ev.seq, ev.t_deliver, ev.chi)
                 data = cache.get(k)
                 if data is None:
-                    data = cache[k] = encode_inbox(ev)
+                    data = cache[k] = encode_inbox_item(ev)
             else:
-                data = encode_inbox(ev)
-            self.ports.put(self.keys.inbox(dst), data)
+                data = encode_inbox_item(ev)
+            batches.setdefault(dst, []).append(data)
+        for dst, items in batches.items():
+            key = self._inbox_keys[dst]
+            for i in range(0, len(items), INBOX_BATCH_MAX):
+                chunk = items[i:i + INBOX_BATCH_MAX]
+                self.ports.put(key, chunk[0] if len(chunk) == 1 else encode_batch(chunk))
 
     def run_realtime(self) -> None:
         core = self.core
@@ -683,9 +708,9 @@ class Shim:
             nxt = core.next_due()
             wait = POLL_S if nxt is None else min(POLL_S, max(0.0, (nxt - now) / speed))
             if self.pump(wait) is not None:
-                while self.pump(0.0) is not None:  # drain what arrived meanwhile
-                    pass
-                self.flush_events()
+                for _ in range(DRAIN_MAX):  # what arrived meanwhile, then dispatch it all
+                    if self.pump(0.0) is None:
+                        break
 
     # ------------------------------------------------------------------ end
     def final_seqs(self, vid: int) -> dict[str, int]:
@@ -708,7 +733,8 @@ class Shim:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise ShimError(f"{what()} after {END_TIMEOUT_S:g} s")
-            self.pump(min(left, POLL_S))
+            if self.pump(min(left, POLL_S)) is not None and self.run.mode is Mode.REALTIME:
+                self.dispatch(self.now_sim())  # what the last transmissions made due
 
     def finish(self) -> None:
         """Close the books: wait for every vehicle's last transmission and telemetry

@@ -74,6 +74,8 @@ from cpf.messages import (
     decode_topology,
     encode_logger_done,
     encode_reject,
+    is_net_event_batch,
+    split_net_events,
     user_name,
 )
 from cpf.network.ingress import SEQ_WINDOW, Bounds, Ingress, RejectLog
@@ -231,7 +233,19 @@ class LogSink:
 
     # ------------------------------------------------------------------ input
     def feed(self, key: str, payload: bytes, wall_ns: int) -> str | None:
-        """Take one received message; None if written, else the reason it was rejected."""
+        """Take one received message; None if written, else the reason it was rejected.
+
+        A batch of net events (:func:`cpf.messages.encode_net_events`) is taken as its
+        events, one by one."""
+        if key == self.keys.net_event and is_net_event_batch(payload):
+            try:
+                events = split_net_events(payload)
+            except MessageError as exc:
+                self.received += 1
+                self._reject(key, exc.reason, exc.detail, payload, wall_ns)
+                return exc.reason
+            bad = [why for ev in events if (why := self.feed(key, ev, wall_ns)) is not None]
+            return bad[0] if bad else None
         self.received += 1
         try:
             acc = validate(self.keys, key, payload, self.ingress)

@@ -279,3 +279,72 @@ def test_sequence_window_refuses_far_jumps_without_adopting_them() -> None:
         st.check("a", 10**18)
     st.check("a", 1)  # the forged number was not adopted
     assert st.last["a"] == 1
+
+
+# --------------------------------------------------------------------------- batches
+def test_inbox_batch_round_trips_and_holds_items_as_encoded_alone() -> None:
+    from cpf.messages import INBOX_BATCH_MAX, InboxBatch, encode_batch, encode_inbox_item
+
+    dl = Delivery(t_deliver=10.0, src=2, chi=3.25, t_send=10.0, seq=1)
+    sw = TopologySwitch(t_effective=20.0, version=2, neighbors=(1, 3), kc=0.4)
+    batch = InboxBatch((dl, sw, dl))
+    data = encode_inbox(batch)
+    assert decode_inbox(data) == batch
+    # the shim's way: the items encoded once, then framed
+    assert encode_batch([encode_inbox_item(i) for i in batch.items]) == data
+    assert json.loads(data)["items"][0] == json.loads(encode_inbox(dl))
+    full = encode_batch([encode_inbox_item(dl)] * INBOX_BATCH_MAX)
+    assert len(full) <= LIMITS.inbox  # the largest batch of deliveries fits the limit
+    assert len(decode_inbox(full).items) == INBOX_BATCH_MAX  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(("items", "reason"), [
+    ([], "range"),
+    ([json.loads(encode_inbox(Start(1.0, 0.0, 1.0)))], "type"),  # only deliveries, switches
+    ([{"kind": "delivery", "src": 1}], "missing"),
+    ([json.loads(encode_inbox(Delivery(1.0, 2, 0.5, 1.0, 0)))] * 65, "range"),
+    (["x"], "type"),
+])
+def test_bad_inbox_batches_are_refused(items: list[Any], reason: str) -> None:
+    raw = json.dumps({"v": 1, "kind": "batch", "items": items}).encode()
+    with pytest.raises(MessageError) as err:
+        decode_inbox(raw)
+    assert err.value.reason == reason
+
+
+def test_inbox_batch_encoder_refuses_an_empty_or_oversized_batch() -> None:
+    from cpf.messages import INBOX_BATCH_MAX, encode_batch
+
+    for n in (0, INBOX_BATCH_MAX + 1):
+        with pytest.raises(MessageError):
+            encode_batch([b"{}"] * n)
+
+
+def test_net_event_batch_splits_into_each_event_as_encoded_alone() -> None:
+    from cpf.messages import encode_net_events, is_net_event_batch, split_net_events
+
+    evs = [NetEvent(seq=k, src=2, dst=1, tx_seq=k, t_send=0.1 * k, outcome=Outcome.DELIVERED,
+                    t_deliver=0.1 * k + 1 / 3, delay=1 / 3) for k in range(5)]
+    evs.append(NetEvent(seq=5, src=2, dst=3, tx_seq=5, t_send=0.5, outcome=Outcome.DROPPED,
+                        reason="loss", range_m=1234.5678, p_loss=0.1 + 0.2))
+    alone = [encode_net_event(e) for e in evs]
+    batch = encode_net_events(alone)
+    assert is_net_event_batch(batch) and not is_net_event_batch(alone[0])
+    assert split_net_events(batch) == alone  # byte for byte: floats round-trip
+    assert [decode_net_event(b) for b in split_net_events(batch)] == evs
+
+
+@pytest.mark.parametrize(("raw", "reason"), [
+    (b'{"v":1,"kind":"events","events":[]}', "range"),
+    (b'{"v":1,"kind":"events","events":[1]}', "type"),
+    (b'{"v":1,"kind":"events"}', "missing"),
+    (b'{"v":1,"kind":"events","events":[' + b",".join([b"{}"] * 257) + b"]}", "range"),
+    (b'{"v":1,"kind":"events","events":[' + b'{"a":' * 10 + b"1" + b"}" * 10 + b"]}", "depth"),
+    (b'{"v":1,"kind":"events","events":[' + b"{}," * 400_000 + b"{}]}", "size"),
+])
+def test_bad_net_event_batches_are_refused(raw: bytes, reason: str) -> None:
+    from cpf.messages import split_net_events
+
+    with pytest.raises(MessageError) as err:
+        split_net_events(raw)
+    assert err.value.reason == reason

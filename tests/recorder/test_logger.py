@@ -505,3 +505,33 @@ def test_mutated_messages_never_crash_the_sink(tmp_path: Path) -> None:
     sink.close(EndReason.SIGNAL)
     assert sink.received == n and sink.written + sink.rejected_total == n
     assert sink.rejected_total > 0
+
+
+def test_net_event_batches_are_written_event_by_event(tmp_path: Path) -> None:
+    from cpf.messages import encode_net_events
+
+    path = tmp_path / "t.mcap"
+    sink = new_sink(path)
+    key = key_net_event(F)
+
+    def ev(seq: int) -> bytes:
+        return encode_net_event(NetEvent(seq=seq, src=2, dst=1, tx_seq=seq, t_send=0.1 * seq,
+                                         outcome=Outcome.DELIVERED, t_deliver=0.1 * seq + 1 / 3,
+                                         delay=1 / 3))
+
+    assert sink.feed(key, encode_net_events([ev(0), ev(1), ev(2)]), WALL) is None
+    assert sink.feed(key, ev(3), WALL) is None  # a single event still passes
+    # a batch holding a reused seq: that event is refused, the others are written
+    assert sink.feed(key, encode_net_events([ev(1), ev(4)]), WALL) == "sequence"
+    bad = encode_net_events([ev(5)])[:-3] + b"]}"  # a damaged batch: refused as a whole
+    assert sink.feed(key, bad, WALL) == "json"
+    sink.close(EndReason.SIGNAL)
+    written = [m for m in messages(path) if m.topic == key]
+    assert [m.data["seq"] for m in written] == [0, 1, 2, 3, 4]
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        raw = [m.data for _s, c, m in make_reader(f).iter_messages(topics=[key])]
+    assert raw == [ev(k) for k in range(5)]  # byte for byte, as encoded alone
+    assert sink.received == 7 and sink.written == 5  # each event counts, the bad batch once
+    assert sink.rejected == {"sequence": 1, "json": 1}

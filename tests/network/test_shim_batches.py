@@ -1,0 +1,132 @@
+"""The realtime shim's batches (issue 10): the deliveries of the chi that came together go
+out as one inbox message per receiver, and the net events as one message, on the shim's
+own ports (no Zenoh); what the batches hold is what single messages held."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from cpf.agent import Delivery, Transmission
+from cpf.fleet import build_fleet
+from cpf.messages import (
+    INBOX_BATCH_MAX,
+    NET_EVENT_BATCH_MAX,
+    ChiMessage,
+    InboxBatch,
+    Outcome,
+    decode_inbox,
+    decode_net_event,
+    encode_chi,
+    is_net_event_batch,
+    split_net_events,
+)
+from cpf.network.shim import Inbound, Sample, Shim
+from cpf.rundir import Mode, RunInfo
+from cpf.scenario import parse_scenario
+
+from benchmarks.scenarios import line_fleet_toml
+
+
+class Ports:
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, bytes]] = []
+
+    def put(self, key: str, data: bytes) -> None:
+        self.puts.append((key, data))
+
+    def grant(self, vid: int, n: int, data: bytes) -> None:
+        raise AssertionError("no grants in realtime")
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def realtime_shim(n: int) -> tuple[Shim, Ports]:
+    text = line_fleet_toml(n, duration=60.0, h=1.0, topology="complete", mode="realtime",
+                           fleet="batches")
+    fleet = build_fleet(parse_scenario(text))
+    run = RunInfo(run_id="t-batches", fleet=fleet.scenario.fleet, scenario_path="",
+                  mode=Mode.REALTIME, speed=1.0, forever=False, router_port=7447, out="",
+                  run_dir="")
+    ports = Ports()
+    return Shim(run, fleet, ports, Inbound(), threading.Event(), lambda s: None,
+                clock=Clock()), ports
+
+
+def send(shim: Shim, vid: int, seq: int = 0) -> None:
+    raw = encode_chi(ChiMessage(Transmission(src=vid, seq=seq, t=float(seq), chi=0.5 * vid),
+                                wall_ns=time.time_ns()))
+    shim.on_sample(Sample(shim.keys.chi(vid), raw, len(raw)))
+
+
+def inbox_items(shim: Shim, ports: Ports, vid: int) -> list[list[Delivery]]:
+    """The deliveries of each message put to vehicle ``vid``'s inbox."""
+    out = []
+    for key, data in ports.puts:
+        if key == shim.keys.inbox(vid):
+            msg = decode_inbox(data)
+            items = msg.items if isinstance(msg, InboxBatch) else (msg,)
+            assert all(isinstance(d, Delivery) for d in items)
+            out.append(list(items))  # type: ignore[arg-type]
+    return out
+
+
+def events(shim: Shim, ports: Ports) -> tuple[int, list[int]]:
+    """(messages on net/event, the seq of each event in them, in order)."""
+    msgs = [d for k, d in ports.puts if k == shim.keys.net_event]
+    seqs = []
+    for d in msgs:
+        for one in split_net_events(d) if is_net_event_batch(d) else [d]:
+            ev = decode_net_event(one)
+            assert ev.outcome is Outcome.DELIVERED
+            seqs.append(ev.seq)
+    return len(msgs), seqs
+
+
+def test_chi_that_came_together_reach_each_receiver_in_one_message() -> None:
+    shim, ports = realtime_shim(5)
+    for vid in range(1, 6):
+        send(shim, vid)  # drained together: routed, nothing sent yet
+    assert ports.puts == []
+    shim.send_due()
+    for dst in range(1, 6):
+        (batch,) = inbox_items(shim, ports, dst)
+        assert [d.src for d in batch] == [j for j in range(1, 6) if j != dst]
+        assert all(d.t_deliver == 0.0 and d.chi == 0.5 * d.src for d in batch)
+    n_msgs, seqs = events(shim, ports)
+    assert n_msgs == 1 and seqs == list(range(20))  # 5 x 4 edges, in routing order
+    # the inbox messages go before the net events (what the receivers wait for first)
+    assert ports.puts[-1][0] == shim.keys.net_event
+
+
+def test_a_chi_alone_makes_single_messages() -> None:
+    shim, ports = realtime_shim(2)  # one edge each way
+    send(shim, 1)
+    shim.send_due()
+    assert [len(m) for m in inbox_items(shim, ports, 2)] == [1]
+    assert inbox_items(shim, ports, 1) == []
+    (ev,) = [d for k, d in ports.puts if k == shim.keys.net_event]
+    assert not is_net_event_batch(ev)  # one event: the message of a single event
+    assert events(shim, ports) == (1, [0])
+
+
+def test_long_dispatches_are_split_into_bounded_batches() -> None:
+    n = INBOX_BATCH_MAX + 6  # each receiver gets n - 1 = 69 deliveries at once
+    shim, ports = realtime_shim(n)
+    for vid in range(1, n + 1):
+        send(shim, vid)
+    shim.send_due()
+    for dst in (1, n):
+        msgs = inbox_items(shim, ports, dst)
+        assert [len(m) for m in msgs] == [INBOX_BATCH_MAX, n - 1 - INBOX_BATCH_MAX]
+        assert [d.src for m in msgs for d in m] == [j for j in range(1, n + 1) if j != dst]
+    total = n * (n - 1)
+    n_msgs, seqs = events(shim, ports)
+    assert seqs == list(range(total))
+    assert n_msgs == -(-total // NET_EVENT_BATCH_MAX)
