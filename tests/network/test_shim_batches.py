@@ -7,6 +7,7 @@ from __future__ import annotations
 import threading
 import time
 
+from benchmarks.scenarios import line_fleet_toml
 from cpf.agent import Delivery, Transmission
 from cpf.fleet import build_fleet
 from cpf.messages import (
@@ -24,8 +25,6 @@ from cpf.messages import (
 from cpf.network.shim import Inbound, Sample, Shim
 from cpf.rundir import Mode, RunInfo
 from cpf.scenario import parse_scenario
-
-from benchmarks.scenarios import line_fleet_toml
 
 
 class Ports:
