@@ -71,8 +71,8 @@ def inbox_items(shim: Shim, ports: Ports, vid: int) -> list[list[Delivery]]:
         if key == shim.keys.inbox(vid):
             msg = decode_inbox(data)
             items = msg.items if isinstance(msg, InboxBatch) else (msg,)
-            assert all(isinstance(d, Delivery) for d in items)
-            out.append(list(items))  # type: ignore[arg-type]
+            out.append([d for d in items if isinstance(d, Delivery)])
+            assert len(out[-1]) == len(items)
     return out
 
 
