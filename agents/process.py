@@ -31,9 +31,11 @@ import os
 import pickle
 import queue
 import signal
+import struct
 import sys
 import threading
 import time
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -145,9 +147,16 @@ class Resume:
 
 
 class Checkpoint:
-    """The vehicle's checkpoint: written atomically (a temporary file, then rename)
-    after each grant it applied and before it acknowledges it, in its own private
-    directory of the run, and read back only by the same vehicle after a restart.
+    """The vehicle's checkpoint: written after each grant it applied and before it
+    acknowledges it, in its own private directory of the run, and read back only by the
+    same vehicle after a restart.
+
+    Two slots, ``checkpoint-0`` and ``checkpoint-1``, are written in turn, in place
+    (no rename, no truncation to zero: on ext4 both force the data out, 0.5-6 ms per
+    grant against 0.03 ms; BENCHMARKS.md, issue 10).  A slot is a header (magic,
+    sequence number, length, CRC-32 of the payload) and the pickled state; the loader
+    takes the valid slot with the highest sequence number, so a kill in the middle of a
+    write leaves the previous checkpoint in the other slot.
 
     A kill between the outputs and the checkpoint makes the restarted vehicle apply
     the grant again from the previous checkpoint and publish the same outputs again
@@ -158,19 +167,67 @@ class Checkpoint:
     """
 
     VERSION = 1
+    MAGIC = b"CPFK"
+    #: magic, sequence number, payload length, CRC-32 of the payload
+    HEADER = struct.Struct("<4sQQI")
 
     def __init__(self, directory: Path, vid: int) -> None:
-        self.path = directory / "checkpoint.pkl"
+        self.path = directory / "checkpoint-0"
+        self.slots = (self.path, directory / "checkpoint-1")
         self.vid = vid
+        self._fds: list[int] = []
+        self._seq = -1  # the last written (or loaded) slot's sequence number
 
     def save(self, n: int, core: AgentCore, ack: bytes) -> None:
         data = pickle.dumps({"v": self.VERSION, "vid": self.vid, "n": n, "core": core,
                              "ack": ack}, protocol=pickle.HIGHEST_PROTOCOL)
-        tmp = self.path.with_suffix(".tmp")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, self.path)
+        if not self._fds:
+            self._fds = [os.open(slot, os.O_RDWR | os.O_CREAT, 0o600) for slot in self.slots]
+        self._seq += 1
+        fd = self._fds[self._seq % 2]
+        blob = self.HEADER.pack(self.MAGIC, self._seq, len(data), zlib.crc32(data)) + data
+        os.pwrite(fd, blob, 0)
+        os.ftruncate(fd, len(blob))
+
+    def close(self) -> None:
+        for fd in self._fds:
+            os.close(fd)
+        self._fds = []
+
+    def _read(self, slot: Path) -> tuple[int, bytes] | None:
+        """(sequence number, payload) of a valid slot; None if absent or damaged."""
+        try:
+            raw = slot.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise CpfError(f"{slot}: cannot read the checkpoint: {exc.strerror}") from None
+        size = self.HEADER.size
+        if len(raw) < size:
+            return None
+        magic, seq, length, crc = self.HEADER.unpack_from(raw)
+        data = raw[size:size + length]
+        if magic != self.MAGIC or len(data) != length or zlib.crc32(data) != crc:
+            return None  # a write that a kill interrupted
+        return seq, data
+
+    def load(self) -> Resume | None:
+        """The last checkpoint, or None when there is none (a first start)."""
+        found = [r for r in map(self._read, self.slots) if r is not None]
+        if not found:
+            if any(slot.exists() for slot in self.slots):
+                raise CpfError(f"{self.path.parent}: no valid checkpoint slot (both damaged)")
+            return None
+        seq, raw = max(found)
+        try:
+            obj = pickle.loads(raw)  # written by this vehicle, in its private directory
+        except (pickle.UnpicklingError, EOFError, AttributeError, ValueError) as exc:
+            raise CpfError(f"{self.path}: damaged checkpoint: {exc}") from None
+        if (not isinstance(obj, dict) or obj.get("v") != self.VERSION
+                or obj.get("vid") != self.vid or not isinstance(obj.get("core"), AgentCore)):
+            raise CpfError(f"{self.path}: not a checkpoint of vehicle {self.vid}")
+        self._seq = seq  # the next save goes to the other slot
+        return Resume(n=int(obj["n"]), core=obj["core"], ack=bytes(obj["ack"]))
 
     def count_restart(self) -> int:
         """Count one more restart of this vehicle in this run; the count so far."""
@@ -185,23 +242,6 @@ class Checkpoint:
         tmp.write_text(str(n))
         os.replace(tmp, counter)
         return n
-
-    def load(self) -> Resume | None:
-        """The last checkpoint, or None when there is none (a first start)."""
-        try:
-            raw = self.path.read_bytes()
-        except FileNotFoundError:
-            return None
-        except OSError as exc:
-            raise CpfError(f"{self.path}: cannot read the checkpoint: {exc.strerror}") from None
-        try:
-            obj = pickle.loads(raw)  # written by this vehicle, in its private directory
-        except (pickle.UnpicklingError, EOFError, AttributeError, ValueError) as exc:
-            raise CpfError(f"{self.path}: damaged checkpoint: {exc}") from None
-        if (not isinstance(obj, dict) or obj.get("v") != self.VERSION
-                or obj.get("vid") != self.vid or not isinstance(obj.get("core"), AgentCore)):
-            raise CpfError(f"{self.path}: not a checkpoint of vehicle {self.vid}")
-        return Resume(n=int(obj["n"]), core=obj["core"], ack=bytes(obj["ack"]))
 
 
 def state_dir(run: RunInfo, vid: int) -> Path:

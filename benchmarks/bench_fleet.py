@@ -407,9 +407,10 @@ def grant_timeline(records: Sequence[Record]) -> Timeline:
         if leaf == "chi":
             t = float(data["t"])
             chi_last[t] = max(chi_last.get(t, 0), recv)
-        elif leaf == "event":
-            t = float(data["t_send"])
-            ev_last[t] = max(ev_last.get(t, 0), recv)
+        elif leaf == "event":  # one event, or a batch of them (the observer's stamps)
+            for ev in data["events"] if data.get("kind") == "events" else (data,):
+                t = float(ev["t_send"])
+                ev_last[t] = max(ev_last.get(t, 0), recv)
         if leaf in ("chi", "state"):
             msgs.append((float(data["t"]), recv))
     ts = sorted(chi_last)

@@ -180,3 +180,53 @@ def test_run_profiled_writes_a_profile_only_when_asked(
     assert run_profiled(lambda: 3, "vehicle") == 3
     (prof,) = tmp_path.glob("vehicle-*.prof")
     assert pstats.Stats(str(prof)).total_calls > 0  # type: ignore[attr-defined]
+
+
+# --------------------------------------------------------------------------- checkpoints
+def _core(vid: int = 1) -> Any:
+    fleet = build_fleet(load_scenario(ROOT / "scenarios" / "paper.toml"))
+    return fleet.make_agents()[vid]
+
+
+def test_checkpoint_slots_alternate_and_the_newest_valid_one_is_loaded(tmp_path: Path) -> None:
+    from cpf.agents.process import Checkpoint
+
+    core = _core()
+    ck = Checkpoint(tmp_path, 1)
+    assert ck.load() is None  # a first start
+    for n in range(3):
+        core.advance(10.0 * (n + 1))
+        ck.save(n, core, f"ack{n}".encode())
+    ck.close()
+    res = Checkpoint(tmp_path, 1).load()
+    assert res is not None and res.n == 2 and res.ack == b"ack2"
+    assert res.core.t == core.t and res.core.telemetry(False) == core.telemetry(False)
+    # a kill in the middle of writing the newest slot (n = 2 went to slot 0): the other
+    # slot still holds n = 1
+    slot0 = tmp_path / "checkpoint-0"
+    raw = slot0.read_bytes()
+    slot0.write_bytes(raw[: len(raw) // 2])
+    res = Checkpoint(tmp_path, 1).load()
+    assert res is not None and res.n == 1
+    # the next save after a resume goes to the slot that did not hold it
+    ck = Checkpoint(tmp_path, 1)
+    res = ck.load()
+    assert res is not None
+    ck.save(7, res.core, b"ack7")
+    ck.close()
+    assert Checkpoint(tmp_path, 1).load().n == 7  # type: ignore[union-attr]
+    assert len((tmp_path / "checkpoint-1").read_bytes()) < len(raw) + 64  # rewritten in place
+
+
+def test_damaged_or_foreign_checkpoints_are_refused(tmp_path: Path) -> None:
+    from cpf.agents.process import Checkpoint
+
+    ck = Checkpoint(tmp_path, 1)
+    ck.save(0, _core(), b"")
+    ck.close()
+    with pytest.raises(CpfError, match="not a checkpoint of vehicle 2"):
+        Checkpoint(tmp_path, 2).load()
+    bad = Checkpoint.HEADER.pack(b"CPFK", 0, 10, 12345) + b"x" * 10  # its CRC is wrong
+    (tmp_path / "checkpoint-0").write_bytes(bad)
+    with pytest.raises(CpfError, match="both damaged"):
+        Checkpoint(tmp_path, 1).load()
