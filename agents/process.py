@@ -26,7 +26,6 @@ never fatal.
 
 from __future__ import annotations
 
-import argparse
 import os
 import pickle
 import queue
@@ -614,7 +613,17 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
     return rc
 
 
-def _cli(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str]) -> tuple[Path, int]:
+    """(run directory, vehicle id) of the command line.
+
+    The form supervisord uses, ``--run-dir DIR --vehicle N``, is read directly
+    (argparse and gettext cost a vehicle 10 ms at start, 1 CPU-s for 100 vehicles);
+    anything else (``--help``, an error, another order) goes through argparse."""
+    if (len(argv) == 4 and argv[0] == "--run-dir" and argv[2] == "--vehicle"
+            and argv[3].isdigit() and argv[1] and not argv[1].startswith("-")):
+        return Path(argv[1]), int(argv[3])
+    import argparse
+
     p = argparse.ArgumentParser(
         prog="python -m cpf.agents.process",
         description="One vehicle of a fleet run (started by 'cpf run'/'cpf up').",
@@ -622,15 +631,20 @@ def _cli(argv: list[str] | None = None) -> int:
     p.add_argument("--run-dir", required=True, type=Path, help="the run directory")
     p.add_argument("--vehicle", required=True, type=int, help="vehicle id")
     args = p.parse_args(argv)
+    return args.run_dir, args.vehicle
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    run_dir, vehicle = parse_args(sys.argv[1:] if argv is None else argv)
     import zenoh
 
     try:
-        return main(args.run_dir, args.vehicle)
+        return main(run_dir, vehicle)
     except CpfError as exc:
-        print(f"agent {args.vehicle}: error: {exc}", file=sys.stderr)
+        print(f"agent {vehicle}: error: {exc}", file=sys.stderr)
         return 2
     except zenoh.ZError as exc:
-        print(f"agent {args.vehicle}: error: Zenoh: {exc}", file=sys.stderr)
+        print(f"agent {vehicle}: error: Zenoh: {exc}", file=sys.stderr)
         return 1
 
 

@@ -318,10 +318,13 @@ def gains_from_graph(
     return out
 
 
-def add_gains_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Register the ``gains`` subcommand (sets ``func=run_gains``)."""
-    from cpf.gains import DEFAULT_K_MAX
+#: ``cpf.gains.DEFAULT_K_MAX`` as the help text says it (a test checks they agree).
+K_MAX_HELP = "5"
 
+
+def add_gains_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Register the ``gains`` subcommand (sets ``func=run_gains``).  Nothing of
+    :mod:`cpf.gains` (scipy) is imported here: every ``cpf`` command builds this parser."""
     parser = subparsers.add_parser(
         "gains",
         help="coordination gains by the SOCP (15) of the paper",
@@ -351,7 +354,8 @@ def add_gains_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentPar
     parser.add_argument("--leader", type=int, help="leader id for --topology star")
     parser.add_argument("--period", type=float, metavar="H", help="update period h, s")
     parser.add_argument(
-        "--k-max", type=float, default=DEFAULT_K_MAX, help=f"cap on k_c (default {DEFAULT_K_MAX})"
+        "--k-max", type=float, default=None,
+        help=f"cap on k_c (default: the scenario's k_max with --scenario, else {K_MAX_HELP})"
     )
     parser.add_argument(
         "--per-vehicle", action="store_true", help="also search per-vehicle gains for (13)"
@@ -432,10 +436,12 @@ def run_gains(args: argparse.Namespace) -> int:
             graph = scenario_graph(scn)
             if args.period is None:
                 args.period = scn.time.h
-            if scn.coordination.k_max is not None and args.k_max == DEFAULT_K_MAX:
+            if args.k_max is None:
                 args.k_max = scn.coordination.k_max
         else:
             graph = graph_from_args(args, rng)
+        if args.k_max is None:
+            args.k_max = DEFAULT_K_MAX
         if args.period is None:
             raise CoordinationParameterError("--period", "the update period h (s) is required")
         result = gains_from_graph(graph, args.period, args.k_max, args.per_vehicle, rng)

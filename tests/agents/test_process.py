@@ -87,7 +87,7 @@ def test_a_vehicle_process_imports_neither_numpy_nor_the_scenario_loader() -> No
 
     code = ("import sys, cpf.agents.process, cpf.network.zenoh_config\n"
             "heavy = [m for m in ('numpy', 'scipy', 'cvxpy', 'cpf.scenario', 'cpf.links',"
-            " 'cpf.sim', 'tomllib') if m in sys.modules]\n"
+            " 'cpf.sim', 'tomllib', 'argparse') if m in sys.modules]\n"
             "print(','.join(heavy))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=60)
@@ -230,3 +230,30 @@ def test_damaged_or_foreign_checkpoints_are_refused(tmp_path: Path) -> None:
     (tmp_path / "checkpoint-0").write_bytes(bad)
     with pytest.raises(CpfError, match="both damaged"):
         Checkpoint(tmp_path, 1).load()
+
+
+@pytest.mark.parametrize("argv", [
+    ["--run-dir", "/r/x", "--vehicle", "12"],
+    ["--vehicle", "12", "--run-dir", "/r/x"],
+    ["--run-dir=/r/x", "--vehicle=12"],
+])
+def test_the_vehicle_command_line_reads_the_same_either_way(argv: list[str]) -> None:
+    from cpf.agents.process import parse_args
+
+    assert parse_args(argv) == (Path("/r/x"), 12)
+
+
+@pytest.mark.parametrize(("argv", "code", "needle"), [
+    (["--run-dir", "/r/x", "--vehicle", "x"], 2, "--vehicle: invalid int value: 'x'"),
+    (["--run-dir", "/r/x"], 2, "the following arguments are required: --vehicle"),
+    (["--help"], 0, "One vehicle of a fleet run"),
+])
+def test_the_vehicle_command_line_refuses_or_helps_through_argparse(
+        argv: list[str], code: int, needle: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from cpf.agents.process import parse_args
+
+    with pytest.raises(SystemExit) as ex:
+        parse_args(argv)
+    out = capsys.readouterr()
+    assert ex.value.code == code
+    assert needle in out.out + out.err

@@ -294,3 +294,17 @@ def test_gains_module_is_pure() -> None:
     for name in ("add_gains_parser", "run_gains", "graph_from_args", "gains_from_graph"):
         assert not hasattr(cpf.gains, name)
     assert "argparse" not in vars(cpf.gains)
+
+
+def test_the_cli_parser_names_the_default_cap_and_imports_no_scipy() -> None:
+    import subprocess
+    import sys
+
+    from cpf.commands import K_MAX_HELP
+
+    assert K_MAX_HELP == f"{DEFAULT_K_MAX:g}"
+    code = ("import sys; from cpf.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('scipy', 'cvxpy', 'cpf.gains') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"  # every cpf command builds the parser: it must stay light
