@@ -1112,6 +1112,10 @@ class RunState(enum.Enum):
     VEHICLE_FROZEN = "vehicle-frozen"  # no heartbeat for longer than the freeze bound
     VEHICLE_RESUMED = "vehicle-resumed"  # heartbeats again; ``since``: when it froze
     VEHICLE_REJOINED = "vehicle-rejoined"  # restarted and back; ``since``: when it left
+    #: realtime: the fleet does not keep up with its speed: a transmission (of
+    #: ``vehicle``) or a delivery (the shim's, no vehicle) of instant ``since`` went
+    #: more than h after it, at ``t``
+    BEHIND = "behind"
     FAULT = "fault"  # the run failed; ``faults`` says why
     ENDED = "ended"
 
@@ -1133,7 +1137,8 @@ class RunStatus:
         vehicles with their intervals; the failure of a ``fault`` status).
         vehicle: with the ``vehicle-*`` states: the vehicle concerned.
         since: with ``vehicle-resumed``/``vehicle-rejoined``: the simulated time at which
-        the outage began, s (the status's ``t`` is when it ended).
+        the outage began, s (the status's ``t`` is when it ended); with ``behind``: the
+        instant of the late message.
     """
 
     state: RunState

@@ -119,6 +119,10 @@ FREEZE_MIN_S = 2.0
 SWITCH_LEAD_WALL_S = 1.0
 #: Exit status: the run failed (a vehicle stopped answering, the logger left, ...).
 EXIT_FAULT = 1
+#: Realtime: a transmission that reaches the shim, or a delivery that leaves it, more
+#: than this many periods h after its instant means that the fleet does not keep up with
+#: its speed (a fault of the run: status ``behind``).
+BEHIND_PERIODS = 1.0
 #: Exit status: the run completed but faults happened (a vehicle froze, was lost or
 #: restarted); each is in the trace (``net/status``) and in the shim's log.
 EXIT_FAULTS = 5
@@ -260,6 +264,11 @@ class Shim:
         self.grants = 0
         self.ending = False
         self.faults: list[str] = []
+        #: realtime lateness beyond BEHIND_PERIODS h, by who was late: (count, worst s)
+        self._behind: dict[str, tuple[int, float]] = {}
+        self.behind_bound = BEHIND_PERIODS * fleet.scenario.time.h
+        self._rejoined_at: dict[int, float] = {}  # realtime: when each vehicle rejoined
+        self._last_dispatch = fleet.scenario.time.t0  # realtime: the loop's last pass (s)
         #: the logger's end-of-trace message, once it came
         self.logger_done: LoggerDone | None = None
         self._ended: bytes | None = None
@@ -371,10 +380,30 @@ class Shim:
                 self.status(RunState.VEHICLE_RESUMED, vehicle=hb.vid, since=since)))
 
     def close_faults(self) -> None:
-        """At the end: a vehicle still frozen is a fault too."""
+        """At the end: a vehicle still frozen is a fault too; how late the fleet was."""
         for vid, since in sorted(self._frozen.items()):
             self.faults.append(f"vehicle {vid} frozen since t = {since:.3f} s, at the end")
         self._frozen.clear()
+        for who, (n, worst) in self._behind.items():
+            self.faults.append(f"{who}: {n} message(s) more than h = "
+                               f"{self.behind_bound:g} s late, the worst by {worst:.3f} s")
+        self._behind.clear()
+
+    def fell_behind(self, who: str, vid: int | None, what: str, t: float, lag: float) -> None:
+        """Realtime: ``who``'s message of instant t went ``lag`` s (simulated, more than
+        the bound) after it.  The first time for ``who``: a fault line, a log line and a
+        ``behind`` status; then counted (see :meth:`close_faults`)."""
+        n, worst = self._behind.get(who, (0, 0.0))
+        self._behind[who] = (n + 1, max(worst, lag))
+        if n:
+            return
+        msg = (f"the fleet does not keep up with speed {self.run.speed:g}: {who}'s {what} "
+               f"of t = {t:.3f} s went {lag:.3f} s late (simulated), more than h = "
+               f"{self.behind_bound:g} s")
+        self.faults.append(msg)
+        self.log(f"shim: {msg}")
+        self.ports.put(self.keys.net_status, encode_status(
+            self.status(RunState.BEHIND, vehicle=vid, since=t)))
 
     def watch_heartbeats(self) -> None:
         """Report each vehicle whose heartbeats stopped for longer than the freeze
@@ -446,6 +475,10 @@ class Shim:
                 self.core.set_position(out.vehicle_id, (out.eta[0], out.eta[1]))
             return None
         if out is not None and self.run.mode is Mode.REALTIME:
+            if (now - out.t > self.behind_bound
+                    and out.t >= self._rejoined_at.get(out.src, -math.inf)):
+                self.fell_behind(f"vehicle {out.src}", out.src, "transmission", out.t,
+                                 now - out.t)
             # routed now; the deliveries go out once the inbound queue is drained (one
             # message per receiver for all the chi that came together: dispatch), then
             # the net events (flush_events: what only the trace needs)
@@ -527,6 +560,9 @@ class Shim:
                       state_seq=self.ingress.last.get(self.keys.state(vid), -1))
         inbox = self.keys.inbox(vid)
         self.ports.put(inbox, encode_inbox(start))
+        # what it publishes of the instants it missed is late by the outage (recorded as
+        # such), not because the fleet cannot keep up
+        self._rejoined_at[vid] = self.now_sim()
         now = self.core.active_topology(self.t)
         for ann in self.core.versions:
             if ann.version >= now.version:
@@ -672,8 +708,10 @@ class Shim:
         self._events_out.extend(nev for _dst, _dl, nev in self.core.settle(now))
         cache: dict[tuple[int, int, float, float], bytes] = {}
         batches: dict[int, list[bytes]] = {}
+        first = math.inf  # the earliest delivery instant sent now
         for dst, ev in self.core.due(now):
             if isinstance(ev, Delivery):
+                first = min(first, ev.t_deliver)
                 k = (ev.src, ev.seq, ev.t_deliver, ev.chi)
                 data = cache.get(k)
                 if data is None:
@@ -686,6 +724,12 @@ class Shim:
             for i in range(0, len(items), INBOX_BATCH_MAX):
                 chunk = items[i:i + INBOX_BATCH_MAX]
                 self.ports.put(key, chunk[0] if len(chunk) == 1 else encode_batch(chunk))
+        # how long the shim let a due delivery wait: since its instant, or since the
+        # loop's previous pass if it came later (what arrived late is the sender's lag)
+        lag = now - max(first, self._last_dispatch)
+        self._last_dispatch = now
+        if lag > self.behind_bound and not self.ending:
+            self.fell_behind("the shim", None, "delivery", first, lag)
 
     def run_realtime(self) -> None:
         core = self.core

@@ -19,6 +19,10 @@
   logger's ``{key: {"expected_last_seq", "last_seq"}}``), ``logger_end`` (the logger's
   end reason when it is not ``"ended"``, else None) and ``file_damage`` (what the reader
   found wrong with the file, and a ``cpf recover`` origin; see ``file.damage``);
+* ``behind``: the realtime fleet did not keep up with its speed: one entry per late
+  party, ``{"vehicle": i or None (the shim), "t": the late message's instant, "at": when
+  it went}`` from the ``behind`` statuses (the first one of each party; the shim's fault
+  lines count them all);
 * ``run_failed``: why the run failed (the last ``fault`` status's last fault), or None;
 * ``clean``: True iff all of the above are empty, zero or None.
 """
@@ -163,6 +167,15 @@ def _run_failed(status: Iterable[Mapping[str, Any]]) -> str | None:
     return reason
 
 
+def _behind(status: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    out = []
+    for st in status:
+        if st.get("state") == "behind":
+            out.append({"vehicle": _vehicle(st.get("vehicle")), "t": _time(st.get("since")),
+                        "at": _time(st.get("t"))})
+    return out
+
+
 def faults(run: Run) -> dict[str, Any]:
     """The ``faults`` section of :func:`cpf.analysis.summary.analyze` (module doc)."""
     status = run.status()
@@ -173,6 +186,7 @@ def faults(run: Run) -> dict[str, Any]:
         "late_deliveries": {"vehicles": late, "total": sum(late.values())},
         "rejected": {src: _rejected(run.rejects(src)) for src in ("net", "logger")},
         "trace_gaps": _trace_gaps(run),
+        "behind": _behind(status),
         "run_failed": _run_failed(status),
     }
     g = out["trace_gaps"]
@@ -184,6 +198,7 @@ def faults(run: Run) -> dict[str, Any]:
         or g["missing_at_end"]
         or g["logger_end"] is not None
         or g["file_damage"]
+        or out["behind"]
         or out["run_failed"] is not None
     )
     return out
@@ -228,6 +243,10 @@ def render_faults(f: Mapping[str, Any], *, max_rows: int = 12) -> list[str]:
             out.append(f"  vehicle {v} lost at t = {a} s, not back")
     if len(veh) > max_rows:
         out.append(f"  ... {len(veh) - max_rows} more outages (see --json)")
+    for b in f.get("behind", []):
+        who = "the shim" if b["vehicle"] is None else f"vehicle {b['vehicle']}"
+        out.append(f"  not keeping up with the speed: {who}'s message of t = {_t(b['t'])} s "
+                   f"went at t = {_t(b['at'])} s")
     late = f["late_deliveries"]
     if late["total"]:
         per = ", ".join(f"vehicle {v}: {n}" for v, n in late["vehicles"].items())

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import Any
 
 from benchmarks.scenarios import line_fleet_toml
 from cpf.agent import Delivery, Transmission
@@ -129,3 +130,50 @@ def test_long_dispatches_are_split_into_bounded_batches() -> None:
     n_msgs, seqs = events(shim, ports)
     assert seqs == list(range(total))
     assert n_msgs == -(-total // NET_EVENT_BATCH_MAX)
+
+
+# --------------------------------------------------------------------------- keeping up
+def statuses(shim: Shim, ports: Ports) -> list[Any]:
+    from cpf.messages import decode_status
+
+    return [decode_status(d) for k, d in ports.puts if k == shim.keys.net_status]
+
+
+def test_a_fleet_that_does_not_keep_up_is_a_fault_with_a_status() -> None:
+    from cpf.messages import RunState
+
+    shim, ports = realtime_shim(3)  # h = 1 s, speed 1: now_sim = the clock
+    clock = shim.clock
+    assert isinstance(clock, Clock)
+    clock.now = 0.9
+    send(shim, 1, seq=0)  # 0.9 s after its instant: late, but within h
+    assert shim.faults == [] and statuses(shim, ports) == []
+    clock.now = 2.6
+    send(shim, 2, seq=1)  # t = 1 s, 1.6 s late: more than h
+    send(shim, 2, seq=2)  # t = 2 s, 0.6 s late: fine
+    clock.now = 4.5
+    send(shim, 2, seq=3)  # t = 3 s, 1.5 s late again: counted, not reported twice
+    (st,) = statuses(shim, ports)
+    assert st.state is RunState.BEHIND and st.vehicle == 2 and st.since == 1.0
+    assert shim.faults == ["the fleet does not keep up with speed 1: vehicle 2's transmission "
+                           "of t = 1.000 s went 1.600 s late (simulated), more than h = 1 s"]
+    # the shim itself: vehicle 1's deliveries of t = 0 s (routed at 0.9 s) sent at 4.5 s
+    shim.send_due()
+    assert [s.vehicle for s in statuses(shim, ports)] == [2, None]
+    shim.close_faults()
+    assert shim.faults[-2:] == [
+        "vehicle 2: 2 message(s) more than h = 1 s late, the worst by 1.600 s",
+        "the shim: 1 message(s) more than h = 1 s late, the worst by 4.500 s"]
+
+
+def test_what_a_rejoined_vehicle_publishes_of_its_outage_is_not_falling_behind() -> None:
+    shim, ports = realtime_shim(3)
+    clock = shim.clock
+    assert isinstance(clock, Clock)
+    clock.now = 5.2
+    shim.send_due()  # the loop runs
+    shim.rejoin_realtime(2)  # back at t = 5.2 s after an outage
+    ports.puts.clear()
+    send(shim, 2, seq=2)  # t = 2 s, its catch-up: late by the outage, recorded as such
+    shim.send_due()
+    assert shim.faults == [] and statuses(shim, ports) == []

@@ -39,6 +39,7 @@ CLEAN: dict[str, Any] = {
         "logger": {"by_reason": {}, "total": 0},
     },
     "trace_gaps": {"sequence": {}, "missing_at_end": {}, "logger_end": None, "file_damage": []},
+    "behind": [],
     "run_failed": None,
 }
 
@@ -138,6 +139,8 @@ def _faulty(path: Path) -> Path:
         (23.25, _status(S.VEHICLE_RESUMED, 23.25, vehicle=3, since=20.0)),
         (40.0, _status(S.VEHICLE_FROZEN, 40.0, vehicle=1)),
         (50.0, _status(S.VEHICLE_LOST, 50.0, vehicle=3)),
+        (52.0, _status(S.BEHIND, 52.0, vehicle=1, since=50.5)),  # a transmission 1.5 s late
+        (53.0, _status(S.BEHIND, 53.0, since=51.0)),  # the shim's deliveries
         (55.0, _status(S.FAULT, 55.0, faults=["v2 left", LOGGER_LEFT])),
     ]
     no_count = json.dumps(
@@ -205,6 +208,7 @@ FAULTY: dict[str, Any] = {
         "logger_end": "signal",
         "file_damage": [],
     },
+    "behind": [{"vehicle": 1, "t": 50.5, "at": 52.0}, {"vehicle": None, "t": 51.0, "at": 53.0}],
     "run_failed": LOGGER_LEFT,
 }
 
@@ -227,6 +231,8 @@ def test_faults_in_the_text_summary(tmp_path: Path) -> None:
         "  vehicle 3 frozen from t = 20 s to t = 23.25 s",
         "  vehicle 1 frozen from t = 40 s to the end",
         "  vehicle 3 lost at t = 50 s, not back",
+        "  not keeping up with the speed: vehicle 1's message of t = 50.5 s went at t = 52 s",
+        "  not keeping up with the speed: the shim's message of t = 51 s went at t = 53 s",
         "  late deliveries: 5 (vehicle 2: 3, vehicle 3: 2)",
         "  rejected by the shim: 6 (sequence: 1, size: 5)",
         "  rejected by the logger: 2 (json: 2)",
