@@ -453,7 +453,8 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 timeout = POLL_S
             else:
                 tgt = target()
-                step(tgt)
+                if tgt >= core.t:  # the start message comes a little before t0
+                    step(tgt)
                 if t_end is not None and tgt >= t_end:
                     if unsaved:
                         ckpt.save(-1, core, b"")
@@ -495,7 +496,8 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 if wall0 is None:
                     raise MessageError(Reason.SEQUENCE.value,
                                        f"{type(msg).__name__} before the start message")
-                step(target())
+                if target() >= core.t:
+                    step(target())
                 for item in msg.items if isinstance(msg, InboxBatch) else (msg,):
                     if isinstance(item, TopologySwitch):
                         core.queue(item, at=max(item.t_effective, core.t))

@@ -119,6 +119,8 @@ FREEZE_MIN_S = 2.0
 SWITCH_LEAD_WALL_S = 1.0
 #: Exit status: the run failed (a vehicle stopped answering, the logger left, ...).
 EXIT_FAULT = 1
+#: Realtime: wall seconds from the start message to t0 (the vehicles' first instant).
+START_LEAD_S = 0.2
 #: Realtime: a transmission that reaches the shim, or a delivery that leaves it, more
 #: than this many periods h after its instant means that the fleet does not keep up with
 #: its speed (a fault of the run: status ``behind``).
@@ -736,12 +738,13 @@ class Shim:
         t_end = None if self.run.forever else self.fleet.t_end
         speed = self.run.speed
         self.announce_new()
-        self._wall0 = self.clock()
+        # t0 a little ahead: every vehicle has the start message before its first instant
+        self._wall0 = self.clock() + START_LEAD_S
         start = encode_inbox(Start(wall0=self._wall0, t0=self._t0, speed=speed))
         for i in self.ids:
             self.ports.put(self.keys.inbox(i), start)
         while True:
-            now = self.now_sim()
+            now = max(self.now_sim(), self._t0)
             self.t = now
             self.handle_control(now)
             self.dispatch(now)
