@@ -354,7 +354,8 @@ class Shim:
 
     # ------------------------------------------------------------------ events
     def now_sim(self) -> float:
-        return self._t0 + (self.clock() - self._wall0) * self.run.speed
+        """Realtime: now on the simulated clock, s (t0 until t0's wall time has come)."""
+        return self._t0 + max(0.0, self.clock() - self._wall0) * self.run.speed
 
     def pump(self, timeout: float) -> Event | None:
         """Handle one event (waiting at most ``timeout`` s); raise on stop or overflow."""
@@ -744,7 +745,7 @@ class Shim:
         for i in self.ids:
             self.ports.put(self.keys.inbox(i), start)
         while True:
-            now = max(self.now_sim(), self._t0)
+            now = self.now_sim()
             self.t = now
             self.handle_control(now)
             self.dispatch(now)

@@ -25,14 +25,25 @@ def _results(rd: Path) -> dict[str, dict[str, Any]]:
 def test_complete_graph_of_10_at_speed_60_does_not_hang(cpf: CpfCli) -> None:
     """10 vehicles, complete graph, h = 1 s, realtime at 60 x: this hung the shim (a
     callback holding the shim's lock while its own subscriber's queue filled).  Every
-    transmission must be routed and recorded: 121 per vehicle x 9 receivers."""
+    transmission must be routed and recorded: 121 per vehicle x 9 receivers.  On a busy
+    machine the fleet may not keep up with 60 x (16.7 ms of wall time per period): then
+    the run must say so and fail with that fault only, never report success."""
     scn = line_fleet(cpf.cwd / "fleet.toml", 10, duration=120.0, h=1.0, topology="complete",
                       mode="realtime")
     rd, out = cpf.cwd / "run", cpf.cwd / "rt.mcap"
     res = cpf.run("run", str(scn), "--out", str(out), "--run-dir", str(rd), "--mode",
                   "realtime", "--speed", "60", timeout=200)
-    assert res.returncode == 0, res.stderr + res.stdout
     info = RunInfo.load(rd)
+    status = [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/net/status"])]
+    behind = [st for st in status if st["state"] == "behind"]
+    if res.returncode != 0:
+        assert behind, res.stderr + res.stdout
+        assert "does not keep up with speed 60" in res.stderr + res.stdout
+        faults = status[-1]["faults"]  # the 'ended' status: nothing else went wrong
+        assert status[-1]["state"] == "ended" and faults
+        assert all("does not keep up" in f for f in faults), faults
+    else:
+        assert behind == []
     events = [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/net/event"])]
     assert len(events) == 121 * 10 * 9
     assert all(e["outcome"] == "delivered" for e in events)
