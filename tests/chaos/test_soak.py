@@ -1,5 +1,5 @@
 """Soak: 10 vehicles on a complete graph, h = 1 s, loss and duplication on, realtime for
-10 minutes of simulated time at 30 x.  Every transmission must be accounted for, edge by
+10 minutes of simulated time at 10 x.  Every transmission must be accounted for, edge by
 edge, as delivered or dropped with a reason; nothing rejected, nothing missing."""
 
 from __future__ import annotations
@@ -14,7 +14,10 @@ from cpf.rundir import RunInfo
 from cpf.trace import iter_messages, read_metadata
 
 DURATION = 600.0  # s simulated: the issue's "at least 10 minutes"
-SPEED = "30"  # the highest this 2-core machine sustains with margin (60 ran 120 s fine)
+#: What this 2-core machine sustains with margin while other work loads both cores: at
+#: 30 x a period is 33 ms of wall time, and under load a transmission sometimes went more
+#: than a period late (the shim's keep-up watchdog then fails the run); 10 x gives 100 ms.
+SPEED = "10"
 N = 10
 
 
