@@ -37,14 +37,15 @@ from __future__ import annotations
 import enum
 import heapq
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 
 from cpf.errors import CausalityError, CpfError, DivergenceError
 from cpf.formation import FormationComponent
 from cpf.pathfollow import PFGains, lyapunov, pf_control
 from cpf.paths import CompositePath, Reparam, closest_gamma
-from cpf.vehicle import VesselModel, plant_derivative
+from cpf.vehicle import VesselModel, _f_paper_coeffs, plant_derivative
 
 #: Two instants closer than this are the same instant (s).  Event times are computed
 #: as t0 + k*h etc. and may differ from grid points t0 + m*dt by rounding only.
@@ -410,6 +411,8 @@ class AgentCore:
         self._hat: dict[int, tuple[float, float]] = {j: (chi0, c.t0) for j in c.neighbors}
         self._hat_sum0 = 0.0
         self._recompute_hat_sum()
+        # the fused RK4 step of the paper's vessel (bit-identical to _rk4 over _deriv)
+        self._step = None if plant is None else paper_vessel_step(plant, c.v_L, c.formation)
         #: events refused because their instant was already past (causality)
         self.causality_rejects = 0
         #: deliveries ignored because the sender is not (or no longer) a neighbour
@@ -778,8 +781,125 @@ class AgentCore:
                 nxt = grid
                 self._m += 1
             if nxt - self._t > TIME_TOL:
-                self._x = self._rk4(self._t, self._x, nxt - self._t)
+                step = self._step
+                if step is None:
+                    self._x = self._rk4(self._t, self._x, nxt - self._t)
+                else:
+                    d = len(self._hat)
+                    self._x = step(self._t, self._x, nxt - self._t, self._hat_sum0,
+                                   d * self._slope, d, self._kc)
             self._t = nxt
             self._arrive(out)
         return out
 
+
+
+# =========================================================================== hot path
+#: One RK4 step of a vessel agent: ``step(t, x, h, hs0, ds, d, kc) -> x_next`` with x the
+#: state (eta, nu, chi), h the step (s) and the coordination terms held over the step
+#: (``hat_sum0``, ``d v_L``, ``d`` and ``k_c``, see :meth:`AgentCore._coordination`).
+VesselStep = Callable[[float, tuple[float, ...], float, float, float, int, float],
+                      tuple[float, ...]]
+
+
+def paper_vessel_step(plant: PlantConfig, v_L: float,
+                      formation: FormationComponent) -> VesselStep | None:
+    """The fused RK4 step of a vessel whose model is the paper's (:meth:`VesselModel.paper`),
+    or None for another model.
+
+    It performs exactly the floating-point operations of :meth:`AgentCore._rk4` over
+    :meth:`AgentCore._deriv` (coordination law, :func:`cpf.pathfollow.pf_control`,
+    :func:`cpf.vehicle.plant_derivative` and the paper's ``f``), in the same order, so
+    its result is bit-identical; what it saves is the calls, tuples and attribute
+    look-ups between them (``f(nu, eta)`` and ``cos``/``sin(psi)`` are computed once per
+    derivative instead of twice: same arguments, same values).
+    """
+    f = plant.model.f
+    if not (isinstance(f, partial) and f.func is _f_paper_coeffs and not f.keywords
+            and len(f.args) == 1):
+        return None
+    X_u, X_uu, Y_v, Y_vv, N_r, N_rr, m_u, m_v = f.args[0]
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = plant.model.M_flat
+    a, b, cc, dd, e, ff, g, hh, ii = plant.model.M_inv_flat
+    k1x, k1y, k1p = plant.gains.K1
+    k2x, k2y, k2p = plant.gains.K2
+    gamma_R = plant.reparam.gamma_R_of_xi
+    path_eval = plant.path.eval
+    form_at = formation.at
+    const_phi = not formation.starts  # then at(t) = (initial, 0.0, 0.0) for every t
+    phi0 = formation.initial
+    cos = math.cos
+    sin = math.sin
+    remainder = math.remainder
+    two_pi = 2.0 * math.pi  # as cpf.pathfollow._TWO_PI
+    pi = math.pi
+
+    def deriv(t: float, x: float, y: float, psi: float, u: float, v: float, r: float,
+              chi: float, hs0: float, ds: float, d: int, kc: float
+              ) -> tuple[float, float, float, float, float, float, float]:
+        if const_phi:
+            phi, phid, phidd = phi0, 0.0, 0.0
+        else:
+            phi, phid, phidd = form_at(t)
+        chi_dot = v_L - kc * (d * chi - (hs0 + ds * t))
+        gamma, R = gamma_R(chi + phi)
+        v_d = R * (v_L + phid)
+        v_d_dot = R * phidd
+        xd, yd, psid, xp, yp, psip, xpp, ypp, psipp = path_eval(gamma)
+        c = cos(psi)
+        s = sin(psi)
+        ex = x - xd
+        ey = y - yd
+        ep = remainder(psi - psid, two_pi)
+        if ep <= -pi:
+            ep += two_pi
+        z1x = c * ex + s * ey
+        z1y = c * ey - s * ex
+        t0 = c * xp + s * yp
+        t1 = c * yp - s * xp
+        tt0 = c * xpp + s * ypp
+        tt1 = c * ypp - s * xpp
+        z2x = u - (t0 * v_d - k1x * z1x)
+        z2y = v - (t1 * v_d - k1y * z1y)
+        z2p = r - (psip * v_d - k1p * ep)
+        rv = r * v_d
+        w0 = -k1x * (u + r * z1y) + rv * t1 + t0 * v_d_dot + (k1x * t0 + tt0 * v_d) * v_d
+        w1 = -k1y * (v - r * z1x) - rv * t0 + t1 * v_d_dot + (k1y * t1 + tt1 * v_d) * v_d
+        w2 = -k1p * r + psip * v_d_dot + (k1p * psip + psipp * v_d) * v_d
+        f0 = (X_u + X_uu * abs(u)) * u - m_v * r * v
+        f1 = (Y_v + Y_vv * abs(v)) * v + m_u * r * u
+        f2 = (N_r + N_rr * abs(r)) * r
+        g0 = f0 + (-z1x - k2x * z2x - f0 + (m00 * w0 + m01 * w1 + m02 * w2))
+        g1 = f1 + (-z1y - k2y * z2y - f1 + (m10 * w0 + m11 * w1 + m12 * w2))
+        g2 = f2 + (-ep - k2p * z2p - f2 + (m20 * w0 + m21 * w1 + m22 * w2))
+        return (c * u - s * v, s * u + c * v, r,
+                a * g0 + b * g1 + cc * g2, dd * g0 + e * g1 + ff * g2,
+                g * g0 + hh * g1 + ii * g2, chi_dot)
+
+    def step(t: float, xs: tuple[float, ...], h: float, hs0: float, ds: float, d: int,
+             kc: float) -> tuple[float, ...]:
+        h2 = 0.5 * h
+        h6 = h / 6.0
+        x0, x1, x2, x3, x4, x5, x6 = xs
+        a0, a1, a2, a3, a4, a5, a6 = deriv(t, x0, x1, x2, x3, x4, x5, x6, hs0, ds, d, kc)
+        th = t + h2
+        b0, b1, b2, b3, b4, b5, b6 = deriv(
+            th, x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2, x3 + h2 * a3, x4 + h2 * a4,
+            x5 + h2 * a5, x6 + h2 * a6, hs0, ds, d, kc)
+        c0, c1, c2, c3, c4, c5, c6 = deriv(
+            th, x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2, x3 + h2 * b3, x4 + h2 * b4,
+            x5 + h2 * b5, x6 + h2 * b6, hs0, ds, d, kc)
+        d0, d1, d2, d3, d4, d5, d6 = deriv(
+            t + h, x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, x4 + h * c4,
+            x5 + h * c5, x6 + h * c6, hs0, ds, d, kc)
+        return (
+            x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0),
+            x1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1),
+            x2 + h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2),
+            x3 + h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3),
+            x4 + h6 * (a4 + 2.0 * b4 + 2.0 * c4 + d4),
+            x5 + h6 * (a5 + 2.0 * b5 + 2.0 * c5 + d5),
+            x6 + h6 * (a6 + 2.0 * b6 + 2.0 * c6 + d6),
+        )
+
+    return step
