@@ -386,6 +386,7 @@ class AgentCore:
         self._tm_seq = 0
         self._k_send = 0  # index of the next transmission instant
         self._k_first = config.first_send_index()
+        self._tx_next = config.clock_instant(self._k_first)  # send_instant(self._k_send)
         # the predictor's slope: v_L (7), or 0 for the zero-order hold
         self._slope = 0.0 if c.law is CoordinationLaw.ZOH else c.v_L
         self._event = c.law is CoordinationLaw.EVENT
@@ -463,7 +464,7 @@ class AgentCore:
         for the event law the next grid instant not yet checked (a possible one)."""
         if self._event:
             return self.config.t0 + (self._checked_m + 1) * self.config.dt
-        return self.send_instant(self._k_send)
+        return self._tx_next
 
     def position(self) -> tuple[float, float] | None:
         """Current position (x, y), m, inertial frame; None for a virtual vehicle."""
@@ -706,7 +707,8 @@ class AgentCore:
         """Outputs due on arriving at the current instant."""
         c = self.config
         t = self._t
-        if not all(math.isfinite(v) for v in self._x):
+        # a finite sum has finite terms (inf and nan propagate); else check each term
+        if not math.isfinite(sum(self._x)) and not all(math.isfinite(v) for v in self._x):
             # checked where the state leaves the agent: a non-finite value persists, so
             # it cannot reach a sample or a transmission unseen
             raise DivergenceError(
@@ -715,7 +717,7 @@ class AgentCore:
                 "unstable configuration)"
             )
         is_send = self._event_due(t) if self._event else (
-            abs(t - self.send_instant(self._k_send)) <= TIME_TOL)
+            abs(t - self._tx_next) <= TIME_TOL)
         while c.t0 + self._q_sample * c.telemetry_period < t - TIME_TOL:
             self._q_sample += 1
         is_sample = abs(t - (c.t0 + self._q_sample * c.telemetry_period)) <= TIME_TOL
@@ -728,6 +730,7 @@ class AgentCore:
             out.append(Transmission(src=self.vehicle_id, seq=self._tx_seq, t=t, chi=self._x[-1]))
             self._tx_seq += 1
             self._k_send += 1
+            self._tx_next = self.send_instant(self._k_send)
             self._own_hat = (self._x[-1], t)
 
     def _event_due(self, t: float) -> bool:
@@ -750,7 +753,7 @@ class AgentCore:
         c = self.config
         nxt = min(
             c.t0 + (self._m + 1) * c.dt,
-            self.next_send_time(),
+            c.t0 + (self._checked_m + 1) * c.dt if self._event else self._tx_next,
             c.t0 + self._q_sample * c.telemetry_period,
         )
         if self._queue:
@@ -772,10 +775,12 @@ class AgentCore:
             nxt = self._next_event_time()
             if nxt > t_grant + TIME_TOL:
                 break
-            self._apply_due_events()
-            nxt = self._next_event_time()
-            if nxt > t_grant + TIME_TOL:
-                break
+            q = self._queue
+            if q and q[0].t <= self._t + TIME_TOL:  # else _apply_due_events has nothing to do
+                self._apply_due_events()
+                nxt = self._next_event_time()
+                if nxt > t_grant + TIME_TOL:
+                    break
             grid = c.t0 + (self._m + 1) * c.dt
             if abs(nxt - grid) <= TIME_TOL:
                 nxt = grid

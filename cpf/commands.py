@@ -183,17 +183,22 @@ def progress_printer(
 
 
 def simulate(
-    fleet: Fleet, out: Path | None, *, progress: Callable[[float], None] | None, summary: Summary
+    fleet: Fleet, out: Path | None, *, progress: Callable[[float], None] | None, summary: Summary,
+    foxglove: bool = True,
 ) -> RunStats:
-    """Run ``fleet`` in one process, writing the MCAP trace to ``out`` (if given)."""
+    """Run ``fleet`` in one process, writing the MCAP trace to ``out`` (if given), with
+    the derived Foxglove channels (:mod:`cpf.foxglove`) unless ``foxglove`` is false."""
     scn = fleet.scenario
     agents = fleet.make_agents()
     core = fleet.make_core()
     writer = None
     if out is not None:
-        from cpf.foxglove import channels_for
+        if foxglove:
+            from cpf.foxglove import channels_for
 
-        writer = TraceWriter(out, foxglove=channels_for(scn))
+            writer = TraceWriter(out, foxglove=channels_for(scn))
+        else:
+            writer = TraceWriter(out)
     try:
         if writer is not None:
             procs = [
@@ -245,7 +250,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     )
     wall = time.perf_counter()
     try:
-        stats = simulate(fleet, out, progress=prog, summary=summary)
+        stats = simulate(fleet, out, progress=prog, summary=summary,
+                         foxglove=not args.no_foxglove)
     except (CpfError, OSError) as exc:
         print(f"cpf simulate: error: {exc}", file=sys.stderr)
         return 1
@@ -277,6 +283,12 @@ def add_simulate_parser(sub: Any) -> None:
     p.add_argument("scenario", help="scenario TOML file (see scenarios/paper.toml)")
     p.add_argument("--out", "-o", metavar="FILE.mcap", help="MCAP trace to write")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.add_argument(
+        "--no-foxglove",
+        action="store_true",
+        help="leave out the channels derived for Foxglove (/foxglove/scene, "
+        "/foxglove/vehicle/ID/pose and /location); the fleet's topics are unchanged",
+    )
     p.add_argument(
         "--settle",
         type=float,

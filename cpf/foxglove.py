@@ -32,6 +32,8 @@ import json
 import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
+from json.encoder import encode_basestring_ascii  # type: ignore[attr-defined]
 from importlib import resources
 from typing import Any
 
@@ -95,6 +97,24 @@ def _dumps(obj: Mapping[str, Any]) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
 
 
+@lru_cache(maxsize=1024)
+def _vehicle_parts(vid: int) -> tuple[str, str, str]:
+    """The constant JSON text around one vessel's scene entity: (start of the entity up
+    to its timestamp, after the arrow's pose up to the label's pose, after the label's
+    pose up to the metadata)."""
+    color = json.dumps(_color(vid), separators=(",", ":"))
+    return ('{"deletions":[],"entities":[{"timestamp":',
+            ',"shaft_length":3.0,"shaft_diameter":0.8,"head_length":1.5,'
+            f'"head_diameter":1.8,"color":{color}}}],"cubes":[],"spheres":[],'
+            '"cylinders":[],"lines":[],"triangles":[],"texts":[{"pose":',
+            f',"billboard":true,"font_size":14.0,"scale_invariant":true,"color":{color},'
+            f'"text":{json.dumps(str(vid))}}}],"models":[]}}]}}')
+
+
+_META_KEYS = ("t", "pf_error", "xi", "chi")
+_COVARIANCE = "[" + ",".join(["0.0"] * 9) + "]"
+
+
 @dataclass(frozen=True)
 class FoxgloveChannels:
     """Derives the Foxglove channels of one trace (see the module docstring).
@@ -131,6 +151,8 @@ class FoxgloveChannels:
         """The Foxglove messages of one message written on ``topic`` at ``t_ns``
         (nothing for messages other than a real vehicle's telemetry); ``first``: no
         telemetry was written before (the paths are drawn then)."""
+        if not topic.endswith("/state"):  # every telemetry key does (cpf.messages.Keys)
+            return
         try:
             kind = parse_key(topic).kind
         except MessageError:
@@ -149,23 +171,57 @@ class FoxgloveChannels:
         if first and self.paths:
             yield SCENE_TOPIC, "foxglove.SceneUpdate", self.path_scene(t_ns)
         x, y, psi = (float(v) for v in eta)
-        meta = [{"key": k, "value": str(obj.get(k))} for k in ("t", "pf_error", "xi", "chi")]
+        yield from self._encode(t_ns, vid, x, y, psi,
+                                tuple((k, str(obj.get(k))) for k in _META_KEYS))
+
+    def sample_objects(self, t_ns: int, vid: int, x: float, y: float, psi: float,
+                       meta: Sequence[tuple[str, str]]) -> list[tuple[str, str, Any]]:
+        """The messages of one vessel sample at ``t_ns`` as (topic, schema, object): the
+        definition of what :meth:`derive` writes (it encodes the same objects directly,
+        to the bytes of ``json.dumps(obj, separators=(",", ":"))``; the tests compare).
+        ``meta``: (key, value) pairs shown with the entity (t, pf_error, xi, chi)."""
         arrow = {"pose": _pose(x, y, psi), "shaft_length": 3.0, "shaft_diameter": 0.8,
                  "head_length": 1.5, "head_diameter": 1.8, "color": _color(vid)}
         label = {"pose": _pose(x, y + 2.5, 0.0), "billboard": True, "font_size": 14.0,
                  "scale_invariant": True, "color": _color(vid), "text": str(vid)}
         scene = {"deletions": [],
                  "entities": [_entity(t_ns, f"vehicle-{vid}", arrows=[arrow], texts=[label],
-                                      metadata=meta)]}
-        yield SCENE_TOPIC, "foxglove.SceneUpdate", _dumps(scene)
+                                      metadata=[{"key": k, "value": v} for k, v in meta])]}
+        lat, lon = self.latlon(x, y)
+        return [
+            (SCENE_TOPIC, "foxglove.SceneUpdate", scene),
+            (f"/foxglove/vehicle/{vid}/pose", "foxglove.PoseInFrame",
+             {"timestamp": _time(t_ns), "frame_id": FRAME, "pose": _pose(x, y, psi)}),
+            (f"/foxglove/vehicle/{vid}/location", "foxglove.LocationFix",
+             {"timestamp": _time(t_ns), "frame_id": FRAME, "latitude": lat,
+              "longitude": lon, "altitude": 0.0, "position_covariance": [0.0] * 9,
+              "position_covariance_type": 0}),
+        ]
+
+    def _encode(self, t_ns: int, vid: int, x: float, y: float, psi: float,
+                meta: Sequence[tuple[str, str]]) -> Iterator[Derived]:
+        """:meth:`sample_objects`, JSON-encoded by hand (x, y, psi finite: floats are
+        written by ``float.__repr__`` as :mod:`json` does)."""
+        head, mid, tail = _vehicle_parts(vid)
+        stamp = f'{{"sec":{t_ns // 1_000_000_000},"nsec":{t_ns % 1_000_000_000}}}'
+        pose = (f'{{"position":{{"x":{x!r},"y":{y!r},"z":0.0}},"orientation":{{"x":0.0,'
+                f'"y":0.0,"z":{math.sin(psi / 2)!r},"w":{math.cos(psi / 2)!r}}}}}')
+        label = (f'{{"position":{{"x":{x!r},"y":{(y + 2.5)!r},"z":0.0}},"orientation":'
+                 f'{{"x":0.0,"y":0.0,"z":{math.sin(0.0)!r},"w":{math.cos(0.0)!r}}}}}')
+        meta_text = ",".join(
+            f'{{"key":{encode_basestring_ascii(k)},"value":{encode_basestring_ascii(v)}}}'
+            for k, v in meta)
+        scene = (f'{head}{stamp},"frame_id":"{FRAME}","id":"vehicle-{vid}","lifetime":'
+                 f'{{"sec":0,"nsec":0}},"frame_locked":false,"metadata":[{meta_text}],'
+                 f'"arrows":[{{"pose":{pose}{mid}{label}{tail}')
+        yield SCENE_TOPIC, "foxglove.SceneUpdate", scene.encode()
         yield (f"/foxglove/vehicle/{vid}/pose", "foxglove.PoseInFrame",
-               _dumps({"timestamp": _time(t_ns), "frame_id": FRAME,
-                       "pose": _pose(x, y, psi)}))
+               f'{{"timestamp":{stamp},"frame_id":"{FRAME}","pose":{pose}}}'.encode())
         lat, lon = self.latlon(x, y)
         yield (f"/foxglove/vehicle/{vid}/location", "foxglove.LocationFix",
-               _dumps({"timestamp": _time(t_ns), "frame_id": FRAME, "latitude": lat,
-                       "longitude": lon, "altitude": 0.0,
-                       "position_covariance": [0.0] * 9, "position_covariance_type": 0}))
+               (f'{{"timestamp":{stamp},"frame_id":"{FRAME}","latitude":{lat!r},'
+                f'"longitude":{lon!r},"altitude":0.0,"position_covariance":{_COVARIANCE},'
+                '"position_covariance_type":0}').encode())
 
 
 def channels_for(scenario: Any, *, samples_per_m: float = 0.5) -> FoxgloveChannels:
