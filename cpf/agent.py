@@ -37,6 +37,7 @@ from __future__ import annotations
 import enum
 import heapq
 import math
+from bisect import bisect_right
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
@@ -828,7 +829,8 @@ def paper_vessel_step(plant: PlantConfig, v_L: float,
     a, b, cc, dd, e, ff, g, hh, ii = plant.model.M_inv_flat
     k1x, k1y, k1p = plant.gains.K1
     k2x, k2y, k2p = plant.gains.K2
-    gamma_R = plant.reparam.gamma_R_of_xi
+    xb, anchors = plant.reparam.anchor_table()
+    interior, lines = plant.path.line_table()
     path_eval = plant.path.eval
     form_at = formation.at
     const_phi = not formation.starts  # then at(t) = (initial, 0.0, 0.0) for every t
@@ -847,10 +849,20 @@ def paper_vessel_step(plant: PlantConfig, v_L: float,
         else:
             phi, phid, phidd = form_at(t)
         chi_dot = v_L - kc * (d * chi - (hs0 + ds * t))
-        gamma, R = gamma_R(chi + phi)
+        xi = chi + phi
+        ga, xa, R = anchors[bisect_right(xb, xi)]  # Reparam.gamma_R_of_xi
+        gamma = ga + R * (xi - xa)
         v_d = R * (v_L + phid)
         v_d_dot = R * phidd
-        xd, yd, psid, xp, yp, psip, xpp, ypp, psipp = path_eval(gamma)
+        line = lines[bisect_right(interior, gamma)]  # CompositePath.eval
+        if line is None:
+            xd, yd, psid, xp, yp, psip, xpp, ypp, psipp = path_eval(gamma)
+        else:
+            g0, lx0, ly0, psid, xp, yp = line
+            dl = gamma - g0
+            xd = lx0 + xp * dl
+            yd = ly0 + yp * dl
+            psip = xpp = ypp = psipp = 0.0
         c = cos(psi)
         s = sin(psi)
         ex = x - xd

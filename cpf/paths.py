@@ -290,6 +290,14 @@ class CompositePath:
         """Index of the segment used at ``gamma`` (right-continuous at joints)."""
         return bisect_right(self._interior, gamma)
 
+    def line_table(self) -> tuple[list[float], tuple[tuple[float, ...] | None, ...]]:
+        """For hot loops that inline :meth:`eval` on lines: (the interior joints, to
+        index segments with ``bisect_right``; per segment ``(g0, x0, y0, psi0, cos psi0,
+        sin psi0)`` for a line, where ``eval(g) = (x0 + c d, y0 + s d, psi0, c, s, 0, 0,
+        0, 0)`` with ``d = g - g0``, or None for an arc (call :meth:`eval`)).  Read-only."""
+        return self._interior, tuple(
+            p[1:] if p[0] == _KIND_LINE else None for p in self._params)
+
     def eval(self, gamma: float) -> PathSample:
         """``eta_d(gamma)`` and its first and second gamma-derivatives, plain floats.
 
@@ -517,6 +525,12 @@ class Reparam:
     def R_of_xi(self, xi: float) -> float:
         """``R(xi) = d gamma / d xi`` (right-continuous at breaks)."""
         return self._anchors[bisect_right(self._xb, xi)][2]
+
+    def anchor_table(self) -> tuple[list[float], tuple[tuple[float, float, float], ...]]:
+        """For hot loops that inline :meth:`gamma_R_of_xi`: (the xi breaks, the anchors
+        ``(g, x, R)`` indexed by ``bisect_right`` on them; ``gamma = g + R (xi - x)``).
+        Read-only."""
+        return self._xb, self._anchors
 
     def gamma_R_of_xi(self, xi: float) -> tuple[float, float]:
         """``(gamma(xi), R(xi))`` with a single lookup."""
