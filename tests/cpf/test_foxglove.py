@@ -140,3 +140,50 @@ def test_the_paths_are_drawn_once_and_virtual_vehicles_have_no_pose(
 @pytest.mark.parametrize("name", SCHEMA_NAMES)
 def test_schema_names_are_the_well_known_ones(name: str) -> None:
     assert name.startswith("foxglove.") and (SCHEMA_DIR / f"{name}.json").is_file()
+
+
+def test_no_foxglove_drops_exactly_the_derived_channels(tmp_path: Path, paper_trace: Path,
+                                                        paper_scenario_path: Path) -> None:
+    """``cpf simulate --no-foxglove``: the same trace without the /foxglove/ channels and
+    their schemas; every other channel holds the same messages, byte for byte."""
+    from cpf.cli import main
+
+    out = tmp_path / "plain.mcap"
+    assert main(["simulate", str(paper_scenario_path), "--out", str(out), "-q",
+                 "--no-foxglove"]) == 0
+    full, plain = _messages(paper_trace), _messages(out)
+    derived = [m for m in full if m[0].startswith("/foxglove/")]
+    assert {m[0] for m in derived} == {SCENE_TOPIC} | {
+        f"/foxglove/vehicle/{i}/{leaf}" for i in (1, 2, 3) for leaf in ("pose", "location")}
+    assert [m for m in full if not m[0].startswith("/foxglove/")] == plain
+    assert not any(m[0].startswith("/foxglove/") or m[1].startswith("foxglove.")
+                   for m in plain)
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    assert not any(s.name.startswith("foxglove.") for s in summary.schemas.values())
+
+
+@pytest.mark.parametrize(
+    ("x", "y", "psi", "meta"),
+    [
+        (-9.0, 61.0, 0.0, (("t", "0.0"), ("pf_error", "1.0"), ("xi", "-9.0"), ("chi", "-9.0"))),
+        (-0.0, 1e-300, -math.pi, (("t", "1e-05"), ("pf_error", "None"), ("xi", "nan"),
+                                  ("chi", 'a "quoted" \\ \u00e9 value'))),
+        (123456.789, -2.5, 3 * math.pi + 0.1, (("t", "1e+20"),)),
+        (5e-324, -1.7e308, 1e-17, ()),
+    ],
+)
+def test_hand_encoding_is_json_dumps_of_the_objects(x: float, y: float, psi: float,
+                                                   meta: tuple[tuple[str, str], ...]) -> None:
+    """derive's hand-written JSON = json.dumps(separators=(",", ":")) of sample_objects,
+    byte for byte (the trace's content must not depend on the encoder)."""
+    from cpf.foxglove import FoxgloveChannels
+
+    fx = FoxgloveChannels()
+    for vid, t_ns in ((3, 0), (12, 1_234_567_890_123), (1, 999_999_999)):
+        got = list(fx._encode(t_ns, vid, x, y, psi, meta))
+        want = [(topic, schema, json.dumps(obj, separators=(",", ":"),
+                                           allow_nan=False).encode())
+                for topic, schema, obj in fx.sample_objects(t_ns, vid, x, y, psi, meta)]
+        assert got == want
