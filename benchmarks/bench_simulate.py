@@ -40,7 +40,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.scenarios import line_fleet_toml  # noqa: E402
+from benchmarks.scenarios import line_fleet_toml
 
 TARGET = 2500.0
 N_VEHICLES = 30

@@ -33,8 +33,8 @@ import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from json.encoder import encode_basestring_ascii  # type: ignore[attr-defined]
 from importlib import resources
+from json.encoder import encode_basestring_ascii
 from typing import Any
 
 from cpf.errors import MessageError

@@ -98,6 +98,8 @@ class RunInfo:
         router_port: TCP port of the shim's router on 127.0.0.1.
         out: absolute path of the MCAP file the logger writes.
         run_dir: absolute path of this directory.
+        foxglove: the logger adds the channels derived for Foxglove (:mod:`cpf.foxglove`)
+            to the trace (``cpf run --no-foxglove``: false).
     """
 
     run_id: str
@@ -110,6 +112,7 @@ class RunInfo:
     out: str
     run_dir: str
     v: int = 1
+    foxglove: bool = True
 
     def __post_init__(self) -> None:
         if not _FLEET_RE.match(self.fleet):
@@ -188,11 +191,18 @@ class RunInfo:
                 router_port=int(raw["router_port"]),
                 out=str(raw["out"]),
                 run_dir=str(raw["run_dir"]),
+                foxglove=_flag(raw.get("foxglove", True), "foxglove"),
             )
         except KeyError as exc:
             raise RunDirError(f"{p}: missing field {exc.args[0]!r}") from None
         except ValueError as exc:
             raise RunDirError(f"{p}: {exc}") from None
+
+
+def _flag(value: Any, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, found {value!r}")
+    return value
 
 
 def write_shared(path: Path, data: str | bytes) -> None:

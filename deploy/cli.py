@@ -85,11 +85,15 @@ def _launch(args: argparse.Namespace, cmd: str, *, forever: bool) -> int:
     if getattr(args, "hosts", None) is not None:  # several hosts (cpf.deploy.multihost)
         from cpf.deploy.multihost import run_on_lab
 
+        if args.no_foxglove:
+            return _fail(cmd, "--no-foxglove is not supported with --hosts (yet)")
+
         assert out is not None
         return run_on_lab(args, mode=mode, speed=speed, out=out)
     try:
         runs_dir = None if args.runs_dir is None else runs_root(args.runs_dir, os.environ)
-        run = prepare(args.scenario, out, mode, speed, forever, args.run_dir, runs_dir=runs_dir)
+        run = prepare(args.scenario, out, mode, speed, forever, args.run_dir, runs_dir=runs_dir,
+                      foxglove=not args.no_foxglove)
     except ScenarioError as exc:
         return _fail(cmd, f"{args.scenario}: {exc}")
     except (LaunchError, CpfError, OSError) as exc:
@@ -143,6 +147,11 @@ def add_fleet_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs-dir", metavar="DIR", help=RUNS_DIR_HELP)
 
 
+NO_FOXGLOVE_HELP = ("the logger leaves out the channels derived for Foxglove "
+                    "(/foxglove/scene, /foxglove/vehicle/ID/pose and /location); the fleet's "
+                    "topics are unchanged")
+
+
 def add_parsers(sub: Any) -> None:
     """Add ``run``, ``up``, ``status`` and ``down`` to the ``cpf`` subcommands."""
     p = sub.add_parser(
@@ -170,6 +179,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--hosts", metavar="LAB.toml",
                    help="run across the hosts of a lab (network namespaces, as root; see "
                         "docs/hosts.md), e.g. deploy/lab/three-hosts.toml")
+    p.add_argument("--no-foxglove", action="store_true", help=NO_FOXGLOVE_HELP)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
@@ -189,6 +199,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--run-dir", metavar="DIR",
                    help="run directory to create (default RUNS/<fleet>-<time>-<hex>)")
     p.add_argument("--runs-dir", metavar="RUNS", help=RUNS_DIR_HELP)
+    p.add_argument("--no-foxglove", action="store_true", help=NO_FOXGLOVE_HELP)
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("fleets", help="the fleets that are up: name, mode, since, processes up",

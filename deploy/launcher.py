@@ -176,6 +176,7 @@ def prepare(
     *,
     python: str = sys.executable,
     runs_dir: Path | None = None,
+    foxglove: bool = True,
 ) -> PreparedRun:
     """Create the run directory of a new run of ``scenario_path``.
 
@@ -191,6 +192,7 @@ def prepare(
         python: the interpreter the programs run with.
         runs_dir: where new run directories go; None: :func:`cpf.rundir.runs_root`
             (``$CPF_RUNS_DIR``, else the per-user XDG state directory).
+        foxglove: the logger adds the channels derived for Foxglove (``--no-foxglove``).
     """
     from cpf.network.zenoh_config import free_tcp_port
 
@@ -223,6 +225,7 @@ def prepare(
         router_port=free_tcp_port(),
         out=str(out_path),
         run_dir=str(rd),
+        foxglove=foxglove,
     )
     programs = fleet_programs(info, scn.vehicle_ids)
     # Least privilege (deploy/accounts.py): as root, every program runs as its own system

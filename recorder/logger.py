@@ -432,10 +432,12 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
     keys = Keys(run.fleet)
     bounds = Bounds.of(fleet.configs, math.inf if run.forever else fleet.t_end)
     ingress = Ingress(keys, bounds, RejectLog(lambda _rec: None))
-    from cpf.foxglove import channels_for
+    fox = None
+    if run.foxglove:
+        from cpf.foxglove import channels_for
 
-    sink = LogSink(run.fleet, TraceWriter(run.out, flush_interval=FLUSH_S,
-                                          foxglove=channels_for(fleet.scenario)),
+        fox = channels_for(fleet.scenario)
+    sink = LogSink(run.fleet, TraceWriter(run.out, flush_interval=FLUSH_S, foxglove=fox),
                    report=say, ingress=ingress)
     end = EndReason.ERROR
     session: Any = None

@@ -303,13 +303,15 @@ def test_two_runs_at_once_do_not_see_each_other(fleet_dir: Path, cpf: CpfCli,
                                                 short_scenario: ShortScenario) -> None:
     """Two fleets of the same scenario started together: each has its own fleet name, port
     and credentials; both succeed, and each trace holds only its own run's keys, exactly
-    the messages of one run."""
+    the messages of one run.  The second runs with ``--no-foxglove``: its logger writes
+    the same fleet topics and none of the derived /foxglove/ channels."""
     scenario = short_scenario(60.0)
     runs = []
     for k in (1, 2):
         rd = fleet_dir / f"run{k}"
         runs.append((rd, fleet_dir / f"t{k}.mcap", cpf.start(
-            "run", str(scenario), "--out", str(fleet_dir / f"t{k}.mcap"), "--run-dir", str(rd))))
+            "run", str(scenario), "--out", str(fleet_dir / f"t{k}.mcap"), "--run-dir", str(rd),
+            *(["--no-foxglove"] if k == 2 else []))))
     for _rd, _out, launched in runs:
         rc, _ = launched.wait(240)
         assert rc == 0, launched.err
@@ -323,3 +325,9 @@ def test_two_runs_at_once_do_not_see_each_other(fleet_dir: Path, cpf: CpfCli,
         assert all(t.split("/")[1] == info.fleet for t in topics), "a key of the other run"
         counts.append(sum(t.endswith("/state") for t in topics))
     assert counts[0] == counts[1] == 3 * 61  # 61 samples (0..60 s) per vehicle, nothing more
+    fox = [{m.topic for m in iter_messages(out) if m.topic.startswith("/foxglove/")}
+           for _rd, out, _l in runs]
+    assert fox[0] == {"/foxglove/scene"} | {f"/foxglove/vehicle/{i}/{leaf}" for i in (1, 2, 3)
+                                            for leaf in ("pose", "location")}
+    assert fox[1] == set()
+    assert infos[0].foxglove and not infos[1].foxglove

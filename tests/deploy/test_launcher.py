@@ -68,6 +68,25 @@ def test_prepare_run_writes_run_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     assert (rd / CONF_FILE).is_file() and a.logs_dir.is_dir()
 
 
+def test_run_json_carries_the_foxglove_opt_out(tmp_path: Path) -> None:
+    """``cpf run --no-foxglove`` reaches the logger through run.json; a run.json written
+    before the field existed means the channels are on; a bad value is refused by name."""
+    from cpf.deploy.launcher import prepare
+    from cpf.rundir import RUN_FILE, RunDirError
+
+    info = prepare(PAPER, None, None, 1.0, False, tmp_path / "r", foxglove=False).info
+    assert RunInfo.load(info.run_dir) == info and not info.foxglove
+    raw = json.loads((tmp_path / "r" / RUN_FILE).read_text())
+    assert raw["foxglove"] is False
+    del raw["foxglove"]
+    (tmp_path / "r" / RUN_FILE).write_text(json.dumps(raw))
+    assert RunInfo.load(info.run_dir).foxglove
+    raw["foxglove"] = "no"
+    (tmp_path / "r" / RUN_FILE).write_text(json.dumps(raw))
+    with pytest.raises(RunDirError, match="foxglove must be true or false, found 'no'"):
+        RunInfo.load(info.run_dir)
+
+
 def test_prepare_run_refuses_used_run_dir_and_bad_scenario(tmp_path: Path) -> None:
     used = tmp_path / "used"
     used.mkdir()
