@@ -428,6 +428,20 @@ class AgentCore:
         self._last_seq: dict[int, int] = {}
         self._pos_at_send: tuple[float, float] | None = None
 
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict[str, object]:
+        """The agent's state without its fused step (a closure, rebuilt from the config
+        on unpickling): vehicle processes checkpoint their AgentCore with pickle."""
+        state = self.__dict__.copy()
+        del state["_step"]
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        plant = self.config.plant
+        self._step = (None if plant is None
+                      else paper_vessel_step(plant, self.config.v_L, self.config.formation))
+
     # ------------------------------------------------------------------ queries
     @property
     def t(self) -> float:
@@ -761,6 +775,39 @@ class AgentCore:
             nxt = min(nxt, self._queue[0].t)
         return nxt
 
+    def _grid_run(self, t_grant: float) -> None:
+        """Integrate over the grid points t0 + m dt that lie more than TIME_TOL before
+        the agent's next own event (send, sample, queued event) and not after ``t_grant``
+        (s): what :meth:`advance`'s loop does at such a point (no event is due, the
+        arrival has nothing to output) without its checks, so bit-identical to it."""
+        c = self.config
+        step = self._step
+        assert step is not None
+        q = self._queue
+        limit = min(self._tx_next, c.t0 + self._q_sample * c.telemetry_period,
+                    q[0].t if q else math.inf) - TIME_TOL
+        end = t_grant + TIME_TOL
+        t0, dt = c.t0, c.dt
+        m, t, x = self._m, self._t, self._x
+        d = len(self._hat)
+        hs0, ds, kc = self._hat_sum0, d * self._slope, self._kc
+        isfinite = math.isfinite
+        while True:
+            grid = t0 + (m + 1) * dt
+            if not (grid < limit and grid <= end):
+                break
+            m += 1
+            if grid - t > TIME_TOL:
+                x = step(t, x, grid - t, hs0, ds, d, kc)
+            t = grid
+            if not isfinite(sum(x)):
+                break
+        self._m, self._t, self._x = m, t, x
+        if not isfinite(sum(x)):
+            nothing: list[Output] = []
+            self._arrive(nothing)  # raises DivergenceError at t if a term is not finite
+            assert not nothing  # no own event at t (t < limit)
+
     def advance(self, t_grant: float) -> list[Output]:
         """Integrate up to the grant ``t_grant`` (s) and return the outputs on the way.
 
@@ -772,7 +819,13 @@ class AgentCore:
             self._started = True
             self._arrive(out)
         c = self.config
+        # the fused vessel step on a periodic law: between two own events (sends, samples,
+        # queued events, the grant) the loop below would only integrate from grid point
+        # to grid point; this does exactly that, without the loop's checks
+        fast = self._step is not None and not self._event
         while True:
+            if fast:
+                self._grid_run(t_grant)
             nxt = self._next_event_time()
             if nxt > t_grant + TIME_TOL:
                 break

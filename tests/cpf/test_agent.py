@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 from numpy.testing import assert_allclose
@@ -249,3 +250,24 @@ def test_fleet_refuses_gains_too_fast_for_the_step() -> None:
     huge = text.replace('gains = "auto"', 'gains = "explicit"\nKc = [1000.0, 1000.0, 1000.0]')
     with pytest.raises(ScenarioError, match="does not converge"):
         build_fleet(parse_scenario(huge))
+
+
+def test_a_pickled_agent_resumes_bit_identically() -> None:
+    """Vehicle processes checkpoint their AgentCore with pickle: the fused vessel step (a
+    closure) is rebuilt on unpickling, and the resumed agent's outputs are those of an
+    agent that was never pickled, bit for bit."""
+    import pickle
+
+    from cpf.fleet import build_fleet
+    from cpf.scenario import load_scenario
+
+    root = Path(__file__).resolve().parents[2]
+    fleet = build_fleet(load_scenario(root / "scenarios" / "paper.toml"))
+    a, b = fleet.make_agents()[1], fleet.make_agents()[1]
+    assert a._step is not None  # the paper's vessel takes the fused step
+    a.advance(35.0)
+    b.advance(35.0)
+    c = pickle.loads(pickle.dumps(b))
+    assert c._step is not None
+    assert c.advance(120.0) == a.advance(120.0)
+    assert c._x == a._x
