@@ -210,12 +210,20 @@ def simulate(
         keys = Keys(scn.fleet)
 
         def sink(rec: Record) -> None:
+            sample = None
             if rec.kind is RecordKind.STATE:
-                assert isinstance(rec.payload, Telemetry)
-                summary.observe(rec.payload)
+                tm = rec.payload
+                assert isinstance(tm, Telemetry)
+                summary.observe(tm)
+                if writer is not None:
+                    # what the Foxglove derivation reads of the encoded sample, as decoded
+                    # JSON gives it (floats round-trip through JSON exactly)
+                    sample = {"id": tm.vehicle_id, "t": tm.t, "pf_error": tm.pf_error,
+                              "eta": None if tm.eta is None else list(tm.eta),
+                              "xi": tm.xi, "chi": tm.chi}
             if writer is not None:
                 topic, data = record_to_wire(keys, rec)
-                writer.write(topic, seconds_to_ns(rec.t), data)
+                writer.write(topic, seconds_to_ns(rec.t), data, sample=sample)
 
         stats = run_lockstep(agents, core, sink, progress=progress)
     finally:

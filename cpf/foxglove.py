@@ -111,7 +111,15 @@ def _vehicle_parts(vid: int) -> tuple[str, str, str]:
             f'"text":{json.dumps(str(vid))}}}],"models":[]}}]}}')
 
 
-_META_KEYS = ("t", "pf_error", "xi", "chi")
+@lru_cache(maxsize=4096)
+def _is_state_key(topic: str) -> bool:
+    """Whether ``topic`` is a vehicle's telemetry key (cached: a trace has few topics)."""
+    if not topic.endswith("/state"):  # every telemetry key does (cpf.messages.Keys)
+        return False
+    try:
+        return parse_key(topic).kind is KeyKind.STATE
+    except MessageError:
+        return False
 _COVARIANCE = "[" + ",".join(["0.0"] * 9) + "]"
 
 
@@ -147,32 +155,34 @@ class FoxgloveChannels:
         ]
         return _dumps({"deletions": [], "entities": entities})
 
-    def derive(self, topic: str, t_ns: int, data: bytes, *, first: bool) -> Iterator[Derived]:
+    def derive(self, topic: str, t_ns: int, data: bytes, *, first: bool,
+               sample: Mapping[str, Any] | None = None) -> Iterator[Derived]:
         """The Foxglove messages of one message written on ``topic`` at ``t_ns``
         (nothing for messages other than a real vehicle's telemetry); ``first``: no
-        telemetry was written before (the paths are drawn then)."""
-        if not topic.endswith("/state"):  # every telemetry key does (cpf.messages.Keys)
+        telemetry was written before (the paths are drawn then).  ``sample``: ``data``
+        as decoded JSON, when the caller has it (at least id, eta, t, pf_error, xi and
+        chi; the simulator), saving a decode."""
+        if not _is_state_key(topic):
             return
         try:
-            kind = parse_key(topic).kind
-        except MessageError:
-            return
-        if kind is not KeyKind.STATE:
-            return
-        try:
-            obj = json.loads(data)
+            obj = json.loads(data) if sample is None else sample
             vid = int(obj["id"])
             eta = obj.get("eta")
         except (ValueError, KeyError, TypeError):
             return  # a malformed sample (the logger records and counts those)
-        if not (isinstance(eta, list) and len(eta) == 3
-                and all(isinstance(v, int | float) and math.isfinite(v) for v in eta)):
+        if not (isinstance(eta, list) and len(eta) == 3):
             return  # a virtual vehicle has no pose
+        x, y, psi = eta
+        if not (isinstance(x, int | float) and isinstance(y, int | float)
+                and isinstance(psi, int | float)
+                and math.isfinite(x) and math.isfinite(y) and math.isfinite(psi)):
+            return
         if first and self.paths:
             yield SCENE_TOPIC, "foxglove.SceneUpdate", self.path_scene(t_ns)
-        x, y, psi = (float(v) for v in eta)
-        yield from self._encode(t_ns, vid, x, y, psi,
-                                tuple((k, str(obj.get(k))) for k in _META_KEYS))
+        get = obj.get
+        yield from self._encode(t_ns, vid, float(x), float(y), float(psi),
+                                (("t", str(get("t"))), ("pf_error", str(get("pf_error"))),
+                                 ("xi", str(get("xi"))), ("chi", str(get("chi")))))
 
     def sample_objects(self, t_ns: int, vid: int, x: float, y: float, psi: float,
                        meta: Sequence[tuple[str, str]]) -> list[tuple[str, str, Any]]:

@@ -224,9 +224,11 @@ class TraceWriter:
         return cid
 
     def write(
-        self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int | None = None
+        self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int | None = None,
+        *, sample: Mapping[str, Any] | None = None,
     ) -> None:
-        """Append one JSON message on ``topic`` at ``log_time_ns``."""
+        """Append one JSON message on ``topic`` at ``log_time_ns``; ``sample``: ``data``
+        decoded, if the caller has it (spares the Foxglove derivation a decode)."""
         if self._finished:
             raise TraceError("trace already finished")
         cid = self.channel(topic)
@@ -241,16 +243,16 @@ class TraceWriter:
         )
         self.messages_written += 1
         if self._foxglove is not None:
-            self._write_derived(topic, log_time_ns, data, publish_time_ns)
+            self._write_derived(topic, log_time_ns, data, publish_time_ns, sample)
         self.maybe_flush()
 
     def _write_derived(self, topic: str, log_time_ns: int, data: bytes,
-                       publish_time_ns: int | None) -> None:
+                       publish_time_ns: int | None, sample: Mapping[str, Any] | None) -> None:
         from cpf.foxglove import schema_text
 
         assert self._foxglove is not None
         for dtopic, schema, payload in self._foxglove.derive(
-                topic, log_time_ns, data, first=self.derived_written == 0):
+                topic, log_time_ns, data, first=self.derived_written == 0, sample=sample):
             cid = self._fox_channels.get(dtopic)
             if cid is None:
                 sid = self._fox_schemas.get(schema)
