@@ -1,6 +1,7 @@
 """Reference-simulator throughput: vehicle-seconds per CPU-second of the whole ``cpf simulate``.
 
 Usage: python benchmarks/bench_simulate.py [--repeats 3] [--compare OLD_TREE] [--json FILE]
+       [--duration 1000]
 
 The issue's target (issue 10): at least 2,500 vehicle-s per CPU-s for 30 vessels over
 1,000 s (``benchmarks/scenarios.py``: ``line_fleet_toml(30, duration=1000.0)``, dt =
@@ -44,7 +45,7 @@ from benchmarks.scenarios import line_fleet_toml
 
 TARGET = 2500.0
 N_VEHICLES = 30
-DURATION = float(os.environ.get("BENCH_SIM_DURATION", "1000"))
+DURATION = 1000.0
 
 #: Run in a child process with PYTHONPATH=TREE: prints the breakdown as JSON.
 _BREAKDOWN = r"""
@@ -96,8 +97,8 @@ def has_no_foxglove(tree: Path) -> bool:
     return "--no-foxglove" in (tree / "cpf" / "commands.py").read_text()
 
 
-def bench_tree(tree: Path, scen: Path, work: Path, repeats: int, tag: int
-               ) -> dict[str, Any]:
+def bench_tree(tree: Path, scen: Path, work: Path, repeats: int, tag: int,
+               duration: float) -> dict[str, Any]:
     """Every row for one source tree (medians of ``repeats``)."""
     pycache = work / f"pycache-{tag}"
     # warm-up: one short run that may write bytecode, into the private prefix only (a
@@ -124,7 +125,7 @@ def bench_tree(tree: Path, scen: Path, work: Path, repeats: int, tag: int
                               env=tree_env(tree, pycache), cwd=tempfile.gettempdir(),
                               check=True, capture_output=True, text=True)
         parts.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-    veh_s = N_VEHICLES * DURATION
+    veh_s = N_VEHICLES * duration
     for name, ss in samples.items():
         cpu = statistics.median(s[0] for s in ss)
         rows[name] = {"cpu_s": cpu, "wall_s": statistics.median(s[1] for s in ss),
@@ -144,9 +145,13 @@ def main(argv: list[str] | None = None) -> int:
                          "main), with the same interpreter")
     ap.add_argument("--json", type=Path, default=None, metavar="FILE",
                     help="also write the figures as JSON to FILE")
+    ap.add_argument("--duration", type=float, default=DURATION, metavar="S",
+                    help=f"simulated seconds (default {DURATION:g}, the target's; >= 10 s)")
     args = ap.parse_args(argv)
     if args.repeats < 1:
         ap.error(f"--repeats {args.repeats}: expected at least 1")
+    if not args.duration >= 10.0 or args.duration == float("inf"):
+        ap.error(f"--duration {args.duration}: expected a finite time >= 10 s (h = 10 s)")
     here = Path(__file__).resolve().parents[1]
     trees = [here, *(t.resolve() for t in args.compare)]
     for t in trees:
@@ -154,15 +159,16 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--compare {t}: not a cpf source tree (no cpf/commands.py)")
     print(f"bench_simulate: {time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} cores, "
           f"python {sys.version.split()[0]}, load average {os.getloadavg()[0]:.2f}; "
-          f"{N_VEHICLES} vessels, {DURATION:g} s, medians of {args.repeats}")
+          f"{N_VEHICLES} vessels, {args.duration:g} s, medians of {args.repeats}")
     result: dict[str, Any] = {"target_veh_s_per_cpu_s": TARGET, "vehicles": N_VEHICLES,
-                              "duration_s": DURATION, "repeats": args.repeats, "trees": {}}
+                              "duration_s": args.duration, "repeats": args.repeats,
+                              "trees": {}}
     with tempfile.TemporaryDirectory(prefix="cpf-bench-sim-") as tmp:
         work = Path(tmp)
         scen = work / "line30.toml"
-        scen.write_text(line_fleet_toml(N_VEHICLES, duration=DURATION))
+        scen.write_text(line_fleet_toml(N_VEHICLES, duration=args.duration))
         for k, t in enumerate(trees):
-            result["trees"][str(t)] = bench_tree(t, scen, work, args.repeats, k)
+            result["trees"][str(t)] = bench_tree(t, scen, work, args.repeats, k, args.duration)
     names = list(dict.fromkeys(k for rows in result["trees"].values() for k in rows))
     head = "".join(f" {Path(t).name[:22]:>22s}" for t in result["trees"])
     print(f"{'row (CPU s | veh-s/CPU-s)':30s}{head}")
