@@ -32,7 +32,9 @@ import json
 import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from importlib import resources
+from json.encoder import encode_basestring_ascii
 from typing import Any
 
 from cpf.errors import MessageError
@@ -95,6 +97,32 @@ def _dumps(obj: Mapping[str, Any]) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
 
 
+@lru_cache(maxsize=1024)
+def _vehicle_parts(vid: int) -> tuple[str, str, str]:
+    """The constant JSON text around one vessel's scene entity: (start of the entity up
+    to its timestamp, after the arrow's pose up to the label's pose, after the label's
+    pose up to the metadata)."""
+    color = json.dumps(_color(vid), separators=(",", ":"))
+    return ('{"deletions":[],"entities":[{"timestamp":',
+            ',"shaft_length":3.0,"shaft_diameter":0.8,"head_length":1.5,'
+            f'"head_diameter":1.8,"color":{color}}}],"cubes":[],"spheres":[],'
+            '"cylinders":[],"lines":[],"triangles":[],"texts":[{"pose":',
+            f',"billboard":true,"font_size":14.0,"scale_invariant":true,"color":{color},'
+            f'"text":{json.dumps(str(vid))}}}],"models":[]}}]}}')
+
+
+@lru_cache(maxsize=4096)
+def _is_state_key(topic: str) -> bool:
+    """Whether ``topic`` is a vehicle's telemetry key (cached: a trace has few topics)."""
+    if not topic.endswith("/state"):  # every telemetry key does (cpf.messages.Keys)
+        return False
+    try:
+        return parse_key(topic).kind is KeyKind.STATE
+    except MessageError:
+        return False
+_COVARIANCE = "[" + ",".join(["0.0"] * 9) + "]"
+
+
 @dataclass(frozen=True)
 class FoxgloveChannels:
     """Derives the Foxglove channels of one trace (see the module docstring).
@@ -127,45 +155,83 @@ class FoxgloveChannels:
         ]
         return _dumps({"deletions": [], "entities": entities})
 
-    def derive(self, topic: str, t_ns: int, data: bytes, *, first: bool) -> Iterator[Derived]:
+    def derive(self, topic: str, t_ns: int, data: bytes, *, first: bool,
+               sample: Mapping[str, Any] | None = None) -> Iterator[Derived]:
         """The Foxglove messages of one message written on ``topic`` at ``t_ns``
         (nothing for messages other than a real vehicle's telemetry); ``first``: no
-        telemetry was written before (the paths are drawn then)."""
-        try:
-            kind = parse_key(topic).kind
-        except MessageError:
-            return
-        if kind is not KeyKind.STATE:
+        telemetry was written before (the paths are drawn then).  ``sample``: ``data``
+        as decoded JSON, when the caller has it (at least id, eta, t, pf_error, xi and
+        chi; the simulator), saving a decode."""
+        if not _is_state_key(topic):
             return
         try:
-            obj = json.loads(data)
+            obj = json.loads(data) if sample is None else sample
             vid = int(obj["id"])
             eta = obj.get("eta")
         except (ValueError, KeyError, TypeError):
             return  # a malformed sample (the logger records and counts those)
-        if not (isinstance(eta, list) and len(eta) == 3
-                and all(isinstance(v, int | float) and math.isfinite(v) for v in eta)):
+        if not (isinstance(eta, list) and len(eta) == 3):
             return  # a virtual vehicle has no pose
+        x, y, psi = eta
+        if not (isinstance(x, int | float) and isinstance(y, int | float)
+                and isinstance(psi, int | float)
+                and math.isfinite(x) and math.isfinite(y) and math.isfinite(psi)):
+            return
         if first and self.paths:
             yield SCENE_TOPIC, "foxglove.SceneUpdate", self.path_scene(t_ns)
-        x, y, psi = (float(v) for v in eta)
-        meta = [{"key": k, "value": str(obj.get(k))} for k in ("t", "pf_error", "xi", "chi")]
+        get = obj.get
+        yield from self._encode(t_ns, vid, float(x), float(y), float(psi),
+                                (("t", str(get("t"))), ("pf_error", str(get("pf_error"))),
+                                 ("xi", str(get("xi"))), ("chi", str(get("chi")))))
+
+    def sample_objects(self, t_ns: int, vid: int, x: float, y: float, psi: float,
+                       meta: Sequence[tuple[str, str]]) -> list[tuple[str, str, Any]]:
+        """The messages of one vessel sample at ``t_ns`` as (topic, schema, object): the
+        definition of what :meth:`derive` writes (it encodes the same objects directly,
+        to the bytes of ``json.dumps(obj, separators=(",", ":"))``; the tests compare).
+        ``meta``: (key, value) pairs shown with the entity (t, pf_error, xi, chi)."""
         arrow = {"pose": _pose(x, y, psi), "shaft_length": 3.0, "shaft_diameter": 0.8,
                  "head_length": 1.5, "head_diameter": 1.8, "color": _color(vid)}
         label = {"pose": _pose(x, y + 2.5, 0.0), "billboard": True, "font_size": 14.0,
                  "scale_invariant": True, "color": _color(vid), "text": str(vid)}
         scene = {"deletions": [],
                  "entities": [_entity(t_ns, f"vehicle-{vid}", arrows=[arrow], texts=[label],
-                                      metadata=meta)]}
-        yield SCENE_TOPIC, "foxglove.SceneUpdate", _dumps(scene)
+                                      metadata=[{"key": k, "value": v} for k, v in meta])]}
+        lat, lon = self.latlon(x, y)
+        return [
+            (SCENE_TOPIC, "foxglove.SceneUpdate", scene),
+            (f"/foxglove/vehicle/{vid}/pose", "foxglove.PoseInFrame",
+             {"timestamp": _time(t_ns), "frame_id": FRAME, "pose": _pose(x, y, psi)}),
+            (f"/foxglove/vehicle/{vid}/location", "foxglove.LocationFix",
+             {"timestamp": _time(t_ns), "frame_id": FRAME, "latitude": lat,
+              "longitude": lon, "altitude": 0.0, "position_covariance": [0.0] * 9,
+              "position_covariance_type": 0}),
+        ]
+
+    def _encode(self, t_ns: int, vid: int, x: float, y: float, psi: float,
+                meta: Sequence[tuple[str, str]]) -> Iterator[Derived]:
+        """:meth:`sample_objects`, JSON-encoded by hand (x, y, psi finite: floats are
+        written by ``float.__repr__`` as :mod:`json` does)."""
+        head, mid, tail = _vehicle_parts(vid)
+        stamp = f'{{"sec":{t_ns // 1_000_000_000},"nsec":{t_ns % 1_000_000_000}}}'
+        pose = (f'{{"position":{{"x":{x!r},"y":{y!r},"z":0.0}},"orientation":{{"x":0.0,'
+                f'"y":0.0,"z":{math.sin(psi / 2)!r},"w":{math.cos(psi / 2)!r}}}}}')
+        label = (f'{{"position":{{"x":{x!r},"y":{(y + 2.5)!r},"z":0.0}},"orientation":'
+                 f'{{"x":0.0,"y":0.0,"z":{math.sin(0.0)!r},"w":{math.cos(0.0)!r}}}}}')
+        meta_text = ",".join(
+            f'{{"key":{encode_basestring_ascii(k)},"value":{encode_basestring_ascii(v)}}}'
+            for k, v in meta)
+        scene = (f'{head}{stamp},"frame_id":"{FRAME}","id":"vehicle-{vid}","lifetime":'
+                 f'{{"sec":0,"nsec":0}},"frame_locked":false,"metadata":[{meta_text}],'
+                 f'"arrows":[{{"pose":{pose}{mid}{label}{tail}')
+        yield SCENE_TOPIC, "foxglove.SceneUpdate", scene.encode()
         yield (f"/foxglove/vehicle/{vid}/pose", "foxglove.PoseInFrame",
-               _dumps({"timestamp": _time(t_ns), "frame_id": FRAME,
-                       "pose": _pose(x, y, psi)}))
+               f'{{"timestamp":{stamp},"frame_id":"{FRAME}","pose":{pose}}}'.encode())
         lat, lon = self.latlon(x, y)
         yield (f"/foxglove/vehicle/{vid}/location", "foxglove.LocationFix",
-               _dumps({"timestamp": _time(t_ns), "frame_id": FRAME, "latitude": lat,
-                       "longitude": lon, "altitude": 0.0,
-                       "position_covariance": [0.0] * 9, "position_covariance_type": 0}))
+               (f'{{"timestamp":{stamp},"frame_id":"{FRAME}","latitude":{lat!r},'
+                f'"longitude":{lon!r},"altitude":0.0,"position_covariance":{_COVARIANCE},'
+                '"position_covariance_type":0}').encode())
 
 
 def channels_for(scenario: Any, *, samples_per_m: float = 0.5) -> FoxgloveChannels:
