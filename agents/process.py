@@ -41,7 +41,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from cpf.agent import AgentCore, Delivery, Telemetry, TopologySwitch, Transmission
+from cpf.agent import TIME_TOL, AgentCore, Delivery, Telemetry, TopologySwitch, Transmission
 from cpf.errors import CpfError, MessageError
 from cpf.lockstep import ack_of, apply_grant
 from cpf.messages import (
@@ -271,24 +271,41 @@ class Outputs:
         self.skip_state = -1
         self.skipped = 0
 
-    def publish(self, outs: list[Telemetry | Transmission]) -> list[Transmission]:
-        """Publish outputs; at one instant the transmission goes before the telemetry
-        (it is what the other vehicles wait for)."""
-        txs: list[Transmission] = []
-        outs = sorted(outs, key=lambda o: (o.t, isinstance(o, Telemetry)))
-        for out in outs:
+    def prepare(self, outs: list[Telemetry | Transmission]) -> list[Prepared]:
+        """Outputs in the order they go out, telemetry encoded (a transmission is encoded
+        when it is sent: it carries the wall time of its put); at one instant the
+        transmission goes before the telemetry (it is what the other vehicles wait for).
+        What a rejoining vehicle's predecessor already published is left out."""
+        ready: list[Prepared] = []
+        for out in sorted(outs, key=lambda o: (o.t, isinstance(o, Telemetry))):
             if (out.seq <= self.skip_state if isinstance(out, Telemetry)
                     else out.seq <= self.skip_chi):
                 self.skipped += 1
                 continue
-            if isinstance(out, Telemetry):
-                self._state.put(encode_telemetry(out))
+            ready.append((out, encode_telemetry(out) if isinstance(out, Telemetry) else None))
+        return ready
+
+    def send(self, ready: list[Prepared]) -> list[Transmission]:
+        """Put prepared outputs; the transmissions among them."""
+        txs: list[Transmission] = []
+        for out, data in ready:
+            if data is not None:
+                self._state.put(data)
             else:
+                assert isinstance(out, Transmission)
                 wall = time.time_ns() if self._wall else None
                 self._chi.put(encode_chi(ChiMessage(out, wall)))
                 txs.append(out)
             self._counters.published += 1
         return txs
+
+    def publish(self, outs: list[Telemetry | Transmission]) -> list[Transmission]:
+        """Publish outputs now (:meth:`prepare`, then :meth:`send`)."""
+        return self.send(self.prepare(outs))
+
+
+#: An output ready to go: telemetry with its payload, or a transmission (payload None).
+Prepared = tuple[Telemetry | Transmission, bytes | None]
 
 
 class Inbox:
@@ -441,10 +458,13 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
 
     dt = core.config.dt
     unsaved = False  # a transmission went out since the last checkpoint
+    # the outputs of the next instant, computed up to one step dt before it and sent at it
+    held: list[Prepared] = []
+    held_at = 0.0
 
-    def step(until: float) -> None:
+    def send(ready: list[Prepared]) -> None:
         nonlocal unsaved
-        if outputs.publish(core.advance(until)):
+        if outputs.send(ready):
             unsaved = True
 
     try:
@@ -453,9 +473,12 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 timeout = POLL_S
             else:
                 tgt = target()
-                if tgt >= core.t:  # the start message comes a little before t0
-                    step(tgt)
-                if t_end is not None and tgt >= t_end:
+                if held and tgt >= held_at - TIME_TOL:
+                    send(held)  # the instant has come
+                    held = []
+                if not held and tgt >= core.t:  # (the start message comes before t0)
+                    send(outputs.prepare(core.advance(tgt)))
+                if t_end is not None and tgt >= t_end and not held:
                     if unsaved:
                         ckpt.save(-1, core, b"")
                     return await_end(inbox, stop, counters)
@@ -463,18 +486,25 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 if t_end is not None:
                     nxt = min(nxt, t_end)
                 # Wake once about one step dt before the next instant and integrate up to
-                # there, so that at the instant only the last step and the outputs remain
+                # there; then compute the instant's outputs at once, ahead of the wall
+                # clock, and send them when it comes: at the instant only the puts remain
                 # (the transmission leaves on time, and the fleet's CPU is not all wanted
-                # at the same wall instant).  The checkpoint of the last transmission is
-                # written then too, off the instant (a kill before it only makes the
-                # restarted vehicle publish again what receivers drop as replays).
-                ahead = nxt - dt * PRE_STEP_FRACTION
-                if ahead - core.t > 0.5 * dt:
-                    nxt = ahead
-                elif unsaved:
-                    ckpt.save(-1, core, b"")
-                    unsaved = False
-                timeout = min(POLL_S, max(0.0, (nxt - t0) / speed + wall0 - time.time()))
+                # at the same wall instant).  A delivery that arrives in that last step
+                # is applied at the instant (at most dt late).  The checkpoint of the last
+                # transmission is written then too, off the instant (a kill before it
+                # only makes the restarted vehicle publish again what receivers drop as
+                # replays).
+                if held:
+                    wake = held_at
+                elif nxt - dt * PRE_STEP_FRACTION - core.t > 0.5 * dt:
+                    wake = nxt - dt * PRE_STEP_FRACTION
+                else:
+                    held, held_at = outputs.prepare(core.advance(nxt)), nxt
+                    if unsaved:
+                        ckpt.save(-1, core, b"")
+                        unsaved = False
+                    wake = nxt
+                timeout = min(POLL_S, max(0.0, (wake - t0) / speed + wall0 - time.time()))
             raw = inbox.take(stop, timeout)
             if raw is None:
                 continue
@@ -496,8 +526,8 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 if wall0 is None:
                     raise MessageError(Reason.SEQUENCE.value,
                                        f"{type(msg).__name__} before the start message")
-                if target() >= core.t:
-                    step(target())
+                if not held and target() >= core.t:
+                    send(outputs.prepare(core.advance(target())))
                 for item in msg.items if isinstance(msg, InboxBatch) else (msg,):
                     if isinstance(item, TopologySwitch):
                         core.queue(item, at=max(item.t_effective, core.t))
