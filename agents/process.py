@@ -41,7 +41,15 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from cpf.agent import TIME_TOL, AgentCore, Delivery, Telemetry, TopologySwitch, Transmission
+from cpf.agent import (
+    LATE_FRACTION,
+    TIME_TOL,
+    AgentCore,
+    Delivery,
+    Telemetry,
+    TopologySwitch,
+    Transmission,
+)
 from cpf.errors import CpfError, MessageError
 from cpf.lockstep import ack_of, apply_grant
 from cpf.messages import (
@@ -174,24 +182,30 @@ class Checkpoint:
         self.path = directory / "checkpoint-0"
         self.slots = (self.path, directory / "checkpoint-1")
         self.vid = vid
-        self._fds: list[int] = []
+        self._fds: dict[int, int] = {}  # slot -> open file, each created when first written
         self._seq = -1  # the last written (or loaded) slot's sequence number
+        self.loaded: Path | None = None  # the slot :meth:`load` resumed from
 
     def save(self, n: int, core: AgentCore, ack: bytes) -> None:
         data = pickle.dumps({"v": self.VERSION, "vid": self.vid, "n": n, "core": core,
                              "ack": ack}, protocol=pickle.HIGHEST_PROTOCOL)
-        if not self._fds:
-            self._fds = [os.open(slot, os.O_RDWR | os.O_CREAT, 0o600) for slot in self.slots]
-        self._seq += 1
-        fd = self._fds[self._seq % 2]
-        blob = self.HEADER.pack(self.MAGIC, self._seq, len(data), zlib.crc32(data)) + data
-        os.pwrite(fd, blob, 0)
+        seq = self._seq + 1
+        slot = seq % 2
+        fd = self._fds.get(slot)
+        if fd is None:
+            fd = self._fds[slot] = os.open(self.slots[slot], os.O_RDWR | os.O_CREAT, 0o600)
+        blob = memoryview(self.HEADER.pack(self.MAGIC, seq, len(data), zlib.crc32(data))
+                          + data)
+        done = 0
+        while done < len(blob):  # pwrite may write less than asked
+            done += os.pwrite(fd, blob[done:], done)
         os.ftruncate(fd, len(blob))
+        self._seq = seq  # only a complete write counts: the other slot stays the older one
 
     def close(self) -> None:
-        for fd in self._fds:
+        for fd in self._fds.values():
             os.close(fd)
-        self._fds = []
+        self._fds = {}
 
     def _read(self, slot: Path) -> tuple[int, bytes] | None:
         """(sequence number, payload) of a valid slot; None if absent or damaged."""
@@ -212,12 +226,16 @@ class Checkpoint:
 
     def load(self) -> Resume | None:
         """The last checkpoint, or None when there is none (a first start)."""
-        found = [r for r in map(self._read, self.slots) if r is not None]
+        found = [(r[0], i, r[1]) for i, r in enumerate(map(self._read, self.slots))
+                 if r is not None]
         if not found:
-            if any(slot.exists() for slot in self.slots):
+            # slot 1 is written only after a complete write of slot 0: without it, no save
+            # ever completed (a kill during the first one) and this is a first start
+            if self.slots[1].exists() and self.slots[1].stat().st_size > 0:
                 raise CpfError(f"{self.path.parent}: no valid checkpoint slot (both damaged)")
             return None
-        seq, raw = max(found)
+        seq, i, raw = max(found)
+        self.loaded = self.slots[i]
         try:
             obj = pickle.loads(raw)  # written by this vehicle, in its private directory
         except (pickle.UnpicklingError, EOFError, AttributeError, ValueError) as exc:
@@ -458,9 +476,12 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
 
     dt = core.config.dt
     unsaved = False  # a transmission went out since the last checkpoint
-    # the outputs of the next instant, computed up to one step dt before it and sent at it
+    # the outputs of the next instant, computed up to one step dt before it and sent at it;
+    # only where a step is short against h: a delivery that arrives in that step is
+    # applied at the instant, up to dt late, which must stay below what counts as late
     held: list[Prepared] = []
     held_at = 0.0
+    hold_ahead = dt <= LATE_FRACTION * core.config.h
 
     def send(ready: list[Prepared]) -> None:
         nonlocal unsaved
@@ -499,10 +520,11 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 elif nxt - dt * PRE_STEP_FRACTION - core.t > 0.5 * dt:
                     wake = nxt - dt * PRE_STEP_FRACTION
                 else:
-                    held, held_at = outputs.prepare(core.advance(nxt)), nxt
-                    if unsaved:
+                    if unsaved:  # what was sent, before computing what is not yet
                         ckpt.save(-1, core, b"")
                         unsaved = False
+                    if hold_ahead:
+                        held, held_at = outputs.prepare(core.advance(nxt)), nxt
                     wake = nxt
                 timeout = min(POLL_S, max(0.0, (wake - t0) / speed + wall0 - time.time()))
             raw = inbox.take(stop, timeout)
@@ -611,7 +633,7 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
     if resume is not None:
         after = f"grant {resume.n}" if resume.n >= 0 else "its last transmission"
         say(f"vehicle {vehicle}: restarted; resuming after {after} "
-            f"(t = {core.t:.3f} s) from {ckpt.path}")
+            f"(t = {core.t:.3f} s) from {ckpt.loaded}")
     stop = threading.Event()
     install_stop_handlers(stop)
     counters = Counters()
@@ -652,7 +674,8 @@ def parse_args(argv: list[str]) -> tuple[Path, int]:
     (argparse and gettext cost a vehicle 10 ms at start, 1 CPU-s for 100 vehicles);
     anything else (``--help``, an error, another order) goes through argparse."""
     if (len(argv) == 4 and argv[0] == "--run-dir" and argv[2] == "--vehicle"
-            and argv[3].isdigit() and argv[1] and not argv[1].startswith("-")):
+            and argv[3].isascii() and argv[3].isdigit() and argv[1]
+            and not argv[1].startswith("-")):
         return Path(argv[1]), int(argv[3])
     import argparse
 

@@ -1112,9 +1112,9 @@ class RunState(enum.Enum):
     VEHICLE_FROZEN = "vehicle-frozen"  # no heartbeat for longer than the freeze bound
     VEHICLE_RESUMED = "vehicle-resumed"  # heartbeats again; ``since``: when it froze
     VEHICLE_REJOINED = "vehicle-rejoined"  # restarted and back; ``since``: when it left
-    #: realtime: the fleet does not keep up with its speed: a transmission (of
-    #: ``vehicle``) or a delivery (the shim's, no vehicle) of instant ``since`` went
-    #: more than h after it, at ``t``
+    #: realtime: the fleet does not keep up with its speed: a transmission of
+    #: ``vehicle`` of instant ``since`` arrived more than h after it, or (no vehicle) a
+    #: pass of the shim's loop at ``since`` took more than h
     BEHIND = "behind"
     FAULT = "fault"  # the run failed; ``faults`` says why
     ENDED = "ended"

@@ -144,11 +144,13 @@ class StopRequested(Exception):
 # =========================================================================== events
 @dataclass(frozen=True)
 class Sample:
-    """A vehicle's publication (``raw`` is empty when it was over its size limit)."""
+    """A vehicle's publication (``raw`` is empty when it was over its size limit);
+    ``at``: the wall clock when it arrived (s since the epoch; 0: when it is handled)."""
 
     key: str
     raw: bytes
     size: int
+    at: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -269,8 +271,10 @@ class Shim:
         #: realtime lateness beyond BEHIND_PERIODS h, by who was late: (count, worst s)
         self._behind: dict[str, tuple[int, float]] = {}
         self.behind_bound = BEHIND_PERIODS * fleet.scenario.time.h
-        self._rejoined_at: dict[int, float] = {}  # realtime: when each vehicle rejoined
-        self._last_dispatch = fleet.scenario.time.t0  # realtime: the loop's last pass (s)
+        #: realtime: vehicles back from a recorded outage (rejoined, resumed), whose
+        #: transmissions are late because of it until one is within the bound again
+        self._catching_up: set[int] = set()
+        self._pass_begun: float | None = None  # realtime: wall clock of the pass's start
         #: the logger's end-of-trace message, once it came
         self.logger_done: LoggerDone | None = None
         self._ended: bytes | None = None
@@ -375,6 +379,7 @@ class Shim:
         self._beat[hb.vid] = time.monotonic()
         since = self._frozen.pop(hb.vid, None)
         if since is not None:
+            self._catching_up.add(hb.vid)  # what it sends of the frozen interval is late
             self.faults.append(f"vehicle {hb.vid} frozen from t = {since:.3f} s to "
                                f"t = {self.t:.3f} s")
             self.log(f"shim: vehicle {hb.vid} resumed at t = {self.t:.3f} s (frozen since "
@@ -393,16 +398,16 @@ class Shim:
         self._behind.clear()
 
     def fell_behind(self, who: str, vid: int | None, what: str, t: float, lag: float) -> None:
-        """Realtime: ``who``'s message of instant t went ``lag`` s (simulated, more than
-        the bound) after it.  The first time for ``who``: a fault line, a log line and a
-        ``behind`` status; then counted (see :meth:`close_faults`)."""
+        """Realtime: ``who`` was ``lag`` s (simulated, more than the bound) late with
+        ``what`` at instant t.  The first time for ``who``: a fault line, a log line and
+        a ``behind`` status; then counted (see :meth:`close_faults`)."""
         n, worst = self._behind.get(who, (0, 0.0))
         self._behind[who] = (n + 1, max(worst, lag))
         if n:
             return
-        msg = (f"the fleet does not keep up with speed {self.run.speed:g}: {who}'s {what} "
-               f"of t = {t:.3f} s went {lag:.3f} s late (simulated), more than h = "
-               f"{self.behind_bound:g} s")
+        msg = (f"the fleet does not keep up with speed {self.run.speed:g}: {who} was "
+               f"{lag:.3f} s late (simulated) with {what} of t = {t:.3f} s, more than "
+               f"h = {self.behind_bound:g} s")
         self.faults.append(msg)
         self.log(f"shim: {msg}")
         self.ports.put(self.keys.net_status, encode_status(
@@ -478,10 +483,16 @@ class Shim:
                 self.core.set_position(out.vehicle_id, (out.eta[0], out.eta[1]))
             return None
         if out is not None and self.run.mode is Mode.REALTIME:
-            if (now - out.t > self.behind_bound
-                    and out.t >= self._rejoined_at.get(out.src, -math.inf)):
-                self.fell_behind(f"vehicle {out.src}", out.src, "transmission", out.t,
-                                 now - out.t)
+            # how late it arrived (a busy shim is not the sender's lag: see run_realtime)
+            arrived = now if not ev.at else self._t0 + max(
+                0.0, ev.at - self._wall0) * self.run.speed
+            lag = arrived - out.t
+            if out.src in self._catching_up:  # late because of its recorded outage
+                if lag <= self.behind_bound:
+                    self._catching_up.discard(out.src)
+            elif lag > self.behind_bound and out.src not in self._frozen:
+                self.fell_behind(f"vehicle {out.src}", out.src, "its transmission", out.t,
+                                 lag)
             # routed now; the deliveries go out once the inbound queue is drained (one
             # message per receiver for all the chi that came together: dispatch), then
             # the net events (flush_events: what only the trace needs)
@@ -565,7 +576,7 @@ class Shim:
         self.ports.put(inbox, encode_inbox(start))
         # what it publishes of the instants it missed is late by the outage (recorded as
         # such), not because the fleet cannot keep up
-        self._rejoined_at[vid] = self.now_sim()
+        self._catching_up.add(vid)
         now = self.core.active_topology(self.t)
         for ann in self.core.versions:
             if ann.version >= now.version:
@@ -711,10 +722,8 @@ class Shim:
         self._events_out.extend(nev for _dst, _dl, nev in self.core.settle(now))
         cache: dict[tuple[int, int, float, float], bytes] = {}
         batches: dict[int, list[bytes]] = {}
-        first = math.inf  # the earliest delivery instant sent now
         for dst, ev in self.core.due(now):
             if isinstance(ev, Delivery):
-                first = min(first, ev.t_deliver)
                 k = (ev.src, ev.seq, ev.t_deliver, ev.chi)
                 data = cache.get(k)
                 if data is None:
@@ -727,12 +736,6 @@ class Shim:
             for i in range(0, len(items), INBOX_BATCH_MAX):
                 chunk = items[i:i + INBOX_BATCH_MAX]
                 self.ports.put(key, chunk[0] if len(chunk) == 1 else encode_batch(chunk))
-        # how long the shim let a due delivery wait: since its instant, or since the
-        # loop's previous pass if it came later (what arrived late is the sender's lag)
-        lag = now - max(first, self._last_dispatch)
-        self._last_dispatch = now
-        if lag > self.behind_bound and not self.ending:
-            self.fell_behind("the shim", None, "delivery", first, lag)
 
     def run_realtime(self) -> None:
         core = self.core
@@ -747,15 +750,27 @@ class Shim:
         while True:
             now = self.now_sim()
             self.t = now
+            c0 = self.clock()
             self.handle_control(now)
+            if self._pass_begun is not None:
+                # a gain design for a topology request takes seconds and is not lag of
+                # the loop (deliveries it holds up are counted late by their receivers)
+                self._pass_begun += self.clock() - c0
             self.dispatch(now)
             self.flush_events()
+            if self._pass_begun is not None:
+                # the shim's own lag: how long a pass over what came together took
+                lag = (self.clock() - self._pass_begun) * speed
+                self._pass_begun = None
+                if lag > self.behind_bound:
+                    self.fell_behind("the shim", None, "a pass over its queue", now, lag)
             self.rejects.tick()
             if t_end is not None and now >= t_end:
                 return
             nxt = core.next_due()
             wait = POLL_S if nxt is None else min(POLL_S, max(0.0, (nxt - now) / speed))
             if self.pump(wait) is not None:
+                self._pass_begun = self.clock()
                 for _ in range(DRAIN_MAX):  # what arrived meanwhile, then dispatch it all
                     if self.pump(0.0) is None:
                         break
@@ -916,7 +931,7 @@ def declare_inputs(session: Any, keys: Keys, inbound: Inbound) -> list[Any]:
         raw = payload.to_bytes() if size <= limit else b""
         if limit == LIMITS.heartbeat:
             inbound.beats[key] = time.monotonic()
-        inbound.put(Sample(key, raw, size))
+        inbound.put(Sample(key, raw, size, time.time()))
 
     def on_alive(sample: Any) -> None:
         inbound.put(AliveChange(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))

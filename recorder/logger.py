@@ -244,8 +244,12 @@ class LogSink:
                 self.received += 1
                 self._reject(key, exc.reason, exc.detail, payload, wall_ns)
                 return exc.reason
-            bad = [why for ev in events if (why := self.feed(key, ev, wall_ns)) is not None]
+            bad = [why for ev in events if (why := self._feed_one(key, ev, wall_ns))]
             return bad[0] if bad else None
+        return self._feed_one(key, payload, wall_ns)
+
+    def _feed_one(self, key: str, payload: bytes, wall_ns: int) -> str | None:
+        """One message, never split (a batch inside a batch is refused as a bad event)."""
         self.received += 1
         try:
             acc = validate(self.keys, key, payload, self.ingress)

@@ -223,13 +223,30 @@ def test_damaged_or_foreign_checkpoints_are_refused(tmp_path: Path) -> None:
 
     ck = Checkpoint(tmp_path, 1)
     ck.save(0, _core(), b"")
+    assert not (tmp_path / "checkpoint-1").exists()  # created when first written
+    ck.save(1, _core(), b"")
     ck.close()
     with pytest.raises(CpfError, match="not a checkpoint of vehicle 2"):
         Checkpoint(tmp_path, 2).load()
     bad = Checkpoint.HEADER.pack(b"CPFK", 0, 10, 12345) + b"x" * 10  # its CRC is wrong
     (tmp_path / "checkpoint-0").write_bytes(bad)
+    (tmp_path / "checkpoint-1").write_bytes(bad)
     with pytest.raises(CpfError, match="both damaged"):
         Checkpoint(tmp_path, 1).load()
+
+
+def test_a_kill_during_the_first_checkpoint_is_a_first_start(tmp_path: Path) -> None:
+    """The first save torn (slot 1 never written): no checkpoint, not a damaged one, so
+    the restarted vehicle starts afresh instead of failing at every restart."""
+    from cpf.agents.process import Checkpoint
+
+    ck = Checkpoint(tmp_path, 1)
+    ck.save(0, _core(), b"")
+    ck.close()
+    raw = (tmp_path / "checkpoint-0").read_bytes()
+    for torn in (b"", raw[:10], raw[: len(raw) // 2]):
+        (tmp_path / "checkpoint-0").write_bytes(torn)
+        assert Checkpoint(tmp_path, 1).load() is None
 
 
 @pytest.mark.parametrize("argv", [

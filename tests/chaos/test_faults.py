@@ -18,6 +18,11 @@ from conftest import ROOT, CpfCli, leftovers, line_fleet
 from cpf.rundir import RunInfo
 from cpf.trace import iter_messages, read_metadata
 
+#: Simulated s of the lockstep chaos runs: long enough that a fault injected after the
+#: first progress line lands mid-run (2,000 s of 3 vehicles once took several seconds;
+#: after the simulator's speed-up it could end before the first progress line).
+LOCKSTEP_S = 8000.0
+
 
 def _pid(rd: Path, role: str, ident: int = 0) -> int:
     procs = json.loads((rd / "processes.json").read_text())
@@ -165,7 +170,7 @@ def test_killed_vehicle_in_lockstep_is_restarted_and_the_trace_is_unchanged(
     """kill -9 of vehicle 2 mid-run in lockstep: supervisord restarts it, it resumes from
     its checkpoint, the shim grants it again; every topic of the trace equals the
     simulator's, and the result and the trace record the restart."""
-    scn = line_fleet(cpf.cwd / "line3.toml", 3, duration=2000.0, fleet="line3")
+    scn = line_fleet(cpf.cwd / "line3.toml", 3, duration=LOCKSTEP_S, fleet="line3")
     rd, out = cpf.cwd / "run", cpf.cwd / "ls.mcap"
     run = cpf.start("run", str(scn), "--out", str(out), "--run-dir", str(rd))
     run.wait_line(r"t = \d+(\.\d+)? s \(\d+ %\)", 120)  # a progress line: mid-run
@@ -250,7 +255,7 @@ def test_frozen_logger_is_never_taken_as_finished(cpf: CpfCli) -> None:
     goes as if it had left): the shim does not take that as the logger's end; when the
     logger comes back the shim announces the end again, the logger reports what it
     missed, and the run fails with the counts, without hanging."""
-    scn = line_fleet(cpf.cwd / "line3.toml", 3, duration=2000.0, fleet="line3")
+    scn = line_fleet(cpf.cwd / "line3.toml", 3, duration=LOCKSTEP_S, fleet="line3")
     rd, out = cpf.cwd / "run", cpf.cwd / "lf.mcap"
     run = cpf.start("run", str(scn), "--out", str(out), "--run-dir", str(rd))
     run.wait_line(r"t = \d+(\.\d+)? s \(\d+ %\)", 120)

@@ -155,25 +155,36 @@ def test_a_fleet_that_does_not_keep_up_is_a_fault_with_a_status() -> None:
     send(shim, 2, seq=3)  # t = 3 s, 1.5 s late again: counted, not reported twice
     (st,) = statuses(shim, ports)
     assert st.state is RunState.BEHIND and st.vehicle == 2 and st.since == 1.0
-    assert shim.faults == ["the fleet does not keep up with speed 1: vehicle 2's transmission "
-                           "of t = 1.000 s went 1.600 s late (simulated), more than h = 1 s"]
-    # the shim itself: vehicle 1's deliveries of t = 0 s (routed at 0.9 s) sent at 4.5 s
-    shim.send_due()
-    assert [s.vehicle for s in statuses(shim, ports)] == [2, None]
+    assert shim.faults == ["the fleet does not keep up with speed 1: vehicle 2 was 1.600 s "
+                           "late (simulated) with its transmission of t = 1.000 s, more "
+                           "than h = 1 s"]
     shim.close_faults()
-    assert shim.faults[-2:] == [
-        "vehicle 2: 2 message(s) more than h = 1 s late, the worst by 1.600 s",
-        "the shim: 1 message(s) more than h = 1 s late, the worst by 4.500 s"]
+    assert shim.faults[-1] == "vehicle 2: 2 message(s) more than h = 1 s late, the worst by 1.600 s"
 
 
-def test_what_a_rejoined_vehicle_publishes_of_its_outage_is_not_falling_behind() -> None:
+def test_lateness_is_when_a_transmission_arrived_not_when_the_shim_handled_it() -> None:
+    shim, ports = realtime_shim(3)
+    clock = shim.clock
+    assert isinstance(clock, Clock)
+    raw = encode_chi(ChiMessage(Transmission(src=1, seq=1, t=1.0, chi=0.5), wall_ns=1))
+    clock.now = 5.0  # a busy shim handles it 4 s late; it arrived 0.1 s after its instant
+    shim.on_sample(Sample(shim.keys.chi(1), raw, len(raw), at=1.1))
+    assert shim.faults == [] and statuses(shim, ports) == []
+
+
+def test_what_a_vehicle_sends_of_its_outage_is_not_falling_behind() -> None:
     shim, ports = realtime_shim(3)
     clock = shim.clock
     assert isinstance(clock, Clock)
     clock.now = 5.2
-    shim.send_due()  # the loop runs
     shim.rejoin_realtime(2)  # back at t = 5.2 s after an outage
+    shim._frozen[3] = 1.0  # frozen since t = 1 s, not back yet
     ports.puts.clear()
-    send(shim, 2, seq=2)  # t = 2 s, its catch-up: late by the outage, recorded as such
+    send(shim, 2, seq=2)  # t = 2 s: its catch-up, late by the outage (recorded as such)
+    send(shim, 3, seq=2)  # t = 2 s from a frozen vehicle: its freeze is the fault
     shim.send_due()
     assert shim.faults == [] and statuses(shim, ports) == []
+    send(shim, 2, seq=5)  # t = 5 s, 0.2 s late: caught up
+    clock.now = 7.5
+    send(shim, 2, seq=6)  # t = 6 s, 1.5 s late after catching up: the fleet is behind
+    assert [s.vehicle for s in statuses(shim, ports)] == [2]
