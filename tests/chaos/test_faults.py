@@ -252,9 +252,11 @@ def test_killed_vehicle_in_realtime_is_restarted_and_rejoins(cpf: CpfCli) -> Non
 @pytest.mark.timeout(300)
 def test_frozen_logger_is_never_taken_as_finished(cpf: CpfCli) -> None:
     """SIGSTOP of the logger for 12 s in lockstep (its Zenoh lease expires: its token
-    goes as if it had left): the shim does not take that as the logger's end; when the
-    logger comes back the shim announces the end again, the logger reports what it
-    missed, and the run fails with the counts, without hanging."""
+    goes as if it had left): the shim does not take that as the logger's end.  If the
+    run reaches its end meanwhile, the shim announces the end again when the logger comes
+    back, the logger reports what it missed, and the run fails with the counts; if the
+    lease expires before the end, the run fails at once as the logger having left.
+    Never a hang, never a success."""
     scn = line_fleet(cpf.cwd / "line3.toml", 3, duration=LOCKSTEP_S, fleet="line3")
     rd, out = cpf.cwd / "run", cpf.cwd / "lf.mcap"
     run = cpf.start("run", str(scn), "--out", str(out), "--run-dir", str(rd))
@@ -271,4 +273,9 @@ def test_frozen_logger_is_never_taken_as_finished(cpf: CpfCli) -> None:
         meta = read_metadata(out)["cpf.logger"]
         assert meta["end"] == "incomplete" and json.loads(meta["missing_at_end"])
     shim_log = (rd / "logs" / "shim.log").read_text()
-    assert "the logger finished" in shim_log or "the logger did not say" in shim_log
+    # the run ended while the logger was frozen (the shim waits for its word, and the
+    # logger reports what it missed), or its lease expired first: either way the shim
+    # never took the token's end for the logger's, and the run failed loudly
+    assert any(why in shim_log for why in (
+        "the logger finished", "the logger did not say",
+        "the logger left before the end of the run")), shim_log
