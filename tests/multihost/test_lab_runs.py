@@ -213,12 +213,16 @@ def client(user):
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"user": user, "password": pw}}}})))
 spied, mine, legit, shim = [], threading.Event(), [], threading.Event()
+got3 = threading.Event()
 text = lambda x: x.payload.to_bytes().decode()
+def on_3(x):
+    legit.append(text(x))
+    got3.set()
 with client("vehicle-3") as v3:
     # the router link is up once the shim's token shows
     v3.liveliness().declare_subscriber(f"{k}/alive/shim/0", lambda x: shim.set(), history=True)
     assert shim.wait(60)
-    v3.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: legit.append(text(x)))
+    v3.declare_subscriber(f"{k}/vehicle/3/inbox", on_3)
     v3tok = v3.liveliness().declare_token(f"{k}/alive/vehicle/3")
     with client("vehicle-1") as v1:
         v1.declare_subscriber(f"{k}/vehicle/3/inbox", lambda x: spied.append(text(x)))
@@ -232,6 +236,8 @@ with client("vehicle-3") as v3:
             if mine.wait(0.5):
                 break
         assert mine.is_set()
+        # vehicle 3 listens on another link of this router: no order with vehicle 1's
+        got3.wait(30)
         v1.put(f"{k}/vehicle/1/state", b"got it")
         # vehicle 3 is subscribed too: the other's inbox did reach this host's router
         print(json.dumps({"spied": spied, "legit": sorted(set(legit))}), flush=True)
