@@ -217,3 +217,18 @@ def short_scenario(tmp_path: Path) -> ShortScenario:
         return p
 
     return make
+
+
+def only_fell_behind(mcap: Path) -> bool:
+    """Whether the one fault of a realtime run is that the fleet did not keep up with its
+    speed (``behind`` statuses, and every fault line of the final status says so).  On
+    a machine loaded on purpose a whole fleet sometimes misses a period by a few hundred
+    milliseconds: that is reported, and a test about something else (accounting,
+    convergence) accepts it, never any other fault."""
+    from cpf.trace import iter_messages
+
+    st = [m.data for m in iter_messages(mcap) if m.topic.endswith("/net/status")]
+    if not st or st[-1].get("state") != "ended" or not st[-1].get("faults"):
+        return False
+    return (any(x.get("state") == "behind" for x in st)
+            and all("does not keep up" in f for f in st[-1]["faults"]))

@@ -8,7 +8,7 @@ import json
 from collections import Counter, defaultdict
 
 import pytest
-from conftest import CpfCli, line_fleet
+from conftest import CpfCli, line_fleet, only_fell_behind
 
 from cpf.rundir import RunInfo
 from cpf.trace import iter_messages, read_metadata
@@ -32,7 +32,8 @@ def test_soak_every_transmission_is_accounted_for(cpf: CpfCli) -> None:
     rd, out = cpf.cwd / "run", cpf.cwd / "soak.mcap"
     res = cpf.run("run", str(scn), "--out", str(out), "--run-dir", str(rd), "--mode",
                   "realtime", "--speed", SPEED, timeout=280)
-    assert res.returncode == 0, res.stderr + res.stdout
+    # a loaded machine may miss a period now and then: reported, and only that
+    assert res.returncode == 0 or only_fell_behind(out), res.stderr + res.stdout
     info = RunInfo.load(rd)
     F = info.fleet
 

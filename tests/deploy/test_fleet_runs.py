@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import ROOT, CpfCli, ShortScenario, leftovers
+from conftest import ROOT, CpfCli, ShortScenario, leftovers, only_fell_behind
 
 from cpf.commands import Summary, simulate
 from cpf.fleet import build_fleet
@@ -53,7 +53,9 @@ def _fleet_run(cpf: CpfCli, scenario: Path, *extra: str) -> tuple[Path, RunInfo,
     rd = cpf.cwd / "run"
     res = cpf.run("run", str(scenario), "--out", str(out), "--run-dir", str(rd), *extra,
                   timeout=300)
-    assert res.returncode == 0, res.stderr + res.stdout
+    # realtime on a machine loaded on purpose may miss a period: reported, and only that
+    assert res.returncode == 0 or ("realtime" in extra and only_fell_behind(out)), (
+        res.stderr + res.stdout)
     assert leftovers(cpf.cwd) == []
     return out, RunInfo.load(rd), res.stderr
 
