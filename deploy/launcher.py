@@ -474,6 +474,10 @@ class Launcher:
             raise Interrupted()
         for prog in progs:
             pi = self.rpc.info(prog.name)
+            if pi["statename"] == "EXITED" and pi.get("exitstatus") == 0:
+                # it came alive and finished its part before its token reached us (a
+                # short run on a busy machine): its token's events are on their way
+                continue
             if pi["statename"] not in ("RUNNING", "STARTING"):
                 msg = exit_messages(self.info.path).get(prog.name, pi["statename"].lower())
                 tail = log_tail(prog.log_file(self.info), 1)
