@@ -232,3 +232,26 @@ def only_fell_behind(mcap: Path) -> bool:
         return False
     return (any(x.get("state") == "behind" for x in st)
             and all("does not keep up" in f for f in st[-1]["faults"]))
+
+
+class Ports:
+    """A realtime shim's ports that record every put (tests of the shim without Zenoh)."""
+
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, bytes]] = []
+
+    def put(self, key: str, data: bytes) -> None:
+        self.puts.append((key, data))
+
+    def grant(self, vid: int, n: int, data: bytes) -> None:
+        raise AssertionError("no grants in realtime")
+
+
+class Clock:
+    """A wall clock the test sets (``now``, s)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now

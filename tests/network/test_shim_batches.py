@@ -8,6 +8,8 @@ import threading
 import time
 from typing import Any
 
+from conftest import Clock, Ports
+
 from benchmarks.scenarios import line_fleet_toml
 from cpf.agent import Delivery, Transmission
 from cpf.fleet import build_fleet
@@ -26,25 +28,6 @@ from cpf.messages import (
 from cpf.network.shim import Inbound, Sample, Shim
 from cpf.rundir import Mode, RunInfo
 from cpf.scenario import parse_scenario
-
-
-class Ports:
-    def __init__(self) -> None:
-        self.puts: list[tuple[str, bytes]] = []
-
-    def put(self, key: str, data: bytes) -> None:
-        self.puts.append((key, data))
-
-    def grant(self, vid: int, n: int, data: bytes) -> None:
-        raise AssertionError("no grants in realtime")
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
 
 
 def realtime_shim(n: int) -> tuple[Shim, Ports]:

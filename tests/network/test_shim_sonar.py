@@ -8,6 +8,8 @@ import threading
 import time
 from pathlib import Path
 
+from conftest import Clock, Ports
+
 from cpf.agent import Transmission
 from cpf.fleet import build_fleet
 from cpf.messages import ChiMessage, decode_inbox, decode_net_event, encode_chi
@@ -16,25 +18,6 @@ from cpf.rundir import Mode, RunInfo
 from cpf.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-class Ports:
-    def __init__(self) -> None:
-        self.puts: list[tuple[str, bytes]] = []
-
-    def put(self, key: str, data: bytes) -> None:
-        self.puts.append((key, data))
-
-    def grant(self, vid: int, n: int, data: bytes) -> None:
-        raise AssertionError("no grants in realtime")
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
 
 
 def test_realtime_shim_emits_sonar_frames_when_their_reception_ends() -> None:
