@@ -1425,9 +1425,11 @@ class SequenceTracker:
         self.rejected: dict[str, int] = {}
         self.received: dict[str, int] = {}
 
-    def check(self, sender: str, seq: int, *, bounded: bool = True) -> None:
+    def check(self, sender: str, seq: int, *, bounded: bool = True, allow: int = 0) -> None:
         """Accept ``seq`` from ``sender`` or raise MessageError(reason='sequence');
-        ``bounded=False`` skips the window (heartbeats, numbered by wall time)."""
+        ``bounded=False`` skips the window (heartbeats, numbered by wall time); ``allow``
+        widens it for this message (what the sender's schedule allows since the previous
+        one, see :meth:`cpf.network.ingress.Bounds.seq_allowance`)."""
         prev = self.last.get(sender)
         if prev is not None and seq <= prev:
             self.rejected[sender] = self.rejected.get(sender, 0) + 1
@@ -1435,10 +1437,11 @@ class SequenceTracker:
                 Reason.SEQUENCE.value, f"{sender}: sequence {seq} not above previous {prev}"
             )
         base = -1 if prev is None else prev
-        if bounded and self.window is not None and seq > base + self.window:
+        if bounded and self.window is not None and seq > base + self.window + allow:
             self.rejected[sender] = self.rejected.get(sender, 0) + 1
             raise MessageError(Reason.SEQUENCE.value,
-                               f"{sender}: sequence {seq} more than {self.window} above {base}")
+                               f"{sender}: sequence {seq} more than {self.window + allow} "
+                               f"above {base}")
         if prev is not None and seq > prev + 1:
             self.gaps[sender] = self.gaps.get(sender, 0) + 1
             self.missing[sender] = self.missing.get(sender, 0) + (seq - prev - 1)

@@ -13,10 +13,15 @@ Every vehicle process is treated as possibly hostile or broken.  A message on
      for its ``seq`` (TDMA offset and clock errors included), not after the shim's
      clock by more than h, and not after the end of the run;
    * ``|chi| <= chi_limit(t)`` (see :meth:`Bounds.chi_limit`);
-   * a telemetry sample's ``t`` lies in [t0 - h, now + h] and its position within
+   * a telemetry sample's ``t`` lies in [t0 - h, now + h], not after the end of the
+     run, and its position within
      :data:`POSITION_LIMIT_M` of the origin;
-   * ``seq`` strictly increases per key and jumps at most :data:`SEQ_WINDOW` ahead
-     (heartbeats, numbered by wall time, only increase).
+   * ``seq`` strictly increases per key and jumps at most :data:`SEQ_WINDOW` ahead of
+     the last accepted one, plus what the sender could honestly have published in the
+     simulated time between the two messages (:meth:`Bounds.max_rate`): a receiver
+     that missed a stretch of messages (a frozen logger) takes the stream up again,
+     while a forged ``seq`` far ahead of its ``t`` is refused (heartbeats, numbered by
+     wall time, only increase).
 
 Only then is the sequence number adopted: a rejected message changes no state.  An
 exact replay of a message accepted before (a vehicle restarted from its checkpoint
@@ -96,6 +101,28 @@ class Bounds:
         schedules only (see :meth:`event_triggered`)."""
         cfg = self.configs[vid]
         return cfg.clock_instant(cfg.first_send_index() + seq)
+
+    def max_rate(self, vid: int, kind: KeyKind) -> float:
+        """An upper bound on how many messages vehicle ``vid`` publishes on a key of
+        ``kind`` (CHI or STATE) per simulated second, 1/s: twice the schedule's rate (one
+        chi per period h, or per integration step dt under the event law; a telemetry
+        sample per telemetry period and one at each transmission), so clock drift and
+        rounding never make an honest stream exceed it."""
+        cfg = self.configs[vid]
+        chi_rate = 1.0 / cfg.dt if self.event_triggered(vid) else 1.0 / cfg.h
+        if kind is KeyKind.CHI:
+            return 2.0 * chi_rate
+        return 2.0 * (1.0 / cfg.telemetry_period + chi_rate)
+
+    def seq_allowance(self, vid: int, kind: KeyKind, t: float, t_prev: float | None) -> int:
+        """How far above :data:`SEQ_WINDOW` a message of ``vid`` at time ``t`` (s) may
+        jump over the previous accepted one on its key, sent at ``t_prev`` (None: none
+        accepted yet, counted from t0): what :meth:`max_rate` allows in between."""
+        since = self.t0 if t_prev is None else t_prev
+        span = t - since
+        if not span > 0.0:  # also NaN-safe
+            return 0
+        return math.ceil(min(span, 1e12) * self.max_rate(vid, kind))
 
     def event_triggered(self, vid: int) -> bool:
         """Whether ``vid`` transmits by the event law (at grid instants t0 + m dt of its
@@ -177,8 +204,9 @@ class Ingress:
         self.rejects = rejects
         self.tracker = SequenceTracker(window=SEQ_WINDOW)
         self.replays = ReplayFilter()
-        #: last accepted sequence number per key
+        #: last accepted sequence number, and its message's time (s), per key
         self.last: dict[str, int] = {}
+        self.last_t: dict[str, float] = {}
         self.accepted = 0
 
     def accept(self, key: str, raw: bytes, now: float) -> Accepted | None:
@@ -195,20 +223,23 @@ class Ingress:
             if info.kind is KeyKind.CHI:
                 tx = decode_chi(raw, key_id=vid).tx
                 self._check_chi(tx, now)
-                seq = tx.seq
+                seq, t = tx.seq, tx.t
                 out = tx
             elif info.kind is KeyKind.STATE:
                 tm = decode_telemetry(raw, key_id=vid)
                 self._check_telemetry(tm, now)
-                seq = tm.seq
+                seq, t = tm.seq, tm.t
                 out = tm
             else:
                 hb = decode_heartbeat(raw, key_id=vid)
-                seq = hb.seq
+                seq, t = hb.seq, hb.t
                 out = hb
             if seq <= self.last.get(key, -1) and self.replays.is_replay(key, seq, raw):
                 return None  # a restarted vehicle publishing again what it had published
-            self.tracker.check(key, seq, bounded=not isinstance(out, Heartbeat))
+            bounded = not isinstance(out, Heartbeat)
+            allow = (self.bounds.seq_allowance(vid, info.kind, t, self.last_t.get(key))
+                     if bounded else 0)
+            self.tracker.check(key, seq, bounded=bounded, allow=allow)
         except MessageError as exc:
             self.rejects.reject(now, key[:256], exc.reason, exc.detail, len(raw))
             return None
@@ -216,6 +247,7 @@ class Ingress:
             self.rejects.reject(now, key[:256], Reason.RANGE.value, str(exc)[:200], len(raw))
             return None
         self.last[key] = seq
+        self.last_t[key] = t
         self.replays.remember(key, seq, raw)
         self.accepted += 1
         return out
@@ -261,6 +293,9 @@ class Ingress:
         if not b.t0 - b.h - TIME_TOL <= tm.t <= now + b.h + TIME_TOL:
             raise MessageError(Reason.TIME.value,
                                f"t = {tm.t:.6g} s outside [{b.t0 - b.h:.6g}, {now + b.h:.6g}]")
+        if tm.t > b.t_end + TIME_TOL:
+            raise MessageError(Reason.TIME.value,
+                               f"t = {tm.t:.6g} s is after the end of the run {b.t_end:.6g} s")
         if tm.eta is not None and (abs(tm.eta[0]) > POSITION_LIMIT_M
                                    or abs(tm.eta[1]) > POSITION_LIMIT_M):
             raise MessageError(Reason.RANGE.value,

@@ -219,6 +219,8 @@ class LogSink:
         self.ingress = ingress
         self.tracker = SequenceTracker(window=SEQ_WINDOW)
         self.replays = ReplayFilter()
+        #: the time (s) of the last accepted chi or telemetry, per vehicle key
+        self._vehicle_t: dict[str, float] = {}
         #: heartbeats received (not written: liveness, not data)
         self.heartbeats = 0
         self.received = 0
@@ -257,8 +259,12 @@ class LogSink:
                 if (acc.kind in _VEHICLE_KINDS and acc.seq <= self.tracker.last.get(key, -1)
                         and self.replays.is_replay(key, acc.seq, payload)):
                     return None  # a restarted vehicle published it again: kept once
-                self.tracker.check(key, acc.seq, bounded=acc.kind is not KeyKind.HEARTBEAT)
+                bounded = acc.kind is not KeyKind.HEARTBEAT
+                self.tracker.check(key, acc.seq, bounded=bounded,
+                                   allow=self._seq_allowance(key, acc) if bounded else 0)
                 self.replays.remember(key, acc.seq, payload)
+                if acc.kind in _VEHICLE_KINDS and acc.t is not None:
+                    self._vehicle_t[key] = acc.t
         except MessageError as exc:
             self._reject(key, exc.reason, exc.detail, payload, wall_ns)
             return exc.reason
@@ -271,6 +277,18 @@ class LogSink:
             self.expected = acc.expected
             self.t_end = acc.t
         return None
+
+    def _seq_allowance(self, key: str, acc: Accepted) -> int:
+        """How far beyond the sequence window a vehicle's chi or telemetry may jump:
+        what its schedule allows in the simulated time since its previous accepted
+        message (a logger that was frozen takes the stream up again, the gap counted;
+        a forged seq far ahead of its t is still refused).  Needs the run's bounds."""
+        if self.ingress is None or acc.t is None or acc.kind not in (KeyKind.CHI, KeyKind.STATE):
+            return 0
+        vid = self.keys.parse(key).vehicle
+        if vid is None or vid not in self.ingress.bounds.configs:
+            return 0
+        return self.ingress.bounds.seq_allowance(vid, acc.kind, acc.t, self._vehicle_t.get(key))
 
     def _log_time_ns(self) -> int:
         return seconds_to_ns(self.last_t if self.last_t is not None else 0.0)

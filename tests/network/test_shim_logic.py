@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from cpf.agent import Transmission
+from cpf.agent import Telemetry, Transmission
 from cpf.fleet import Fleet, build_fleet
 from cpf.links import LinkContext, LinkDecision
-from cpf.messages import RejectRecord
+from cpf.messages import KeyKind, RejectRecord
 from cpf.network.control import remaining_graph_report, topology_request
 from cpf.network.ingress import Ingress
 from cpf.scenario import load_scenario
@@ -160,11 +161,43 @@ def test_ingress_refuses_hostile_chi_without_changing_state(paper: Paper) -> Non
     # at most one record per (key, reason) per second; every rejection counted
     ing.rejects.flush()
     assert sum(r.count for r in records) == 6
-    # a jump beyond the window is refused even when t matches the forged seq's instant
+    # a jump beyond the window whose t is that transmission's instant is what an honest
+    # vehicle sends after a stretch the receiver missed: taken up again, the gap counted
     far = 2000
     t_far = ing.bounds.send_instant(1, far)
-    assert ing.accept(key, _chi(1, far, t_far, 0.0), now=t_far) is None
-    assert ing.rejects.by_reason["sequence"] == 1 and ing.last[key] == 1
+    assert ing.accept(key, _chi(1, far, t_far, 0.0), now=t_far) is not None
+    assert ing.last[key] == far and ing.tracker.missing[key] == far - 2
+    assert "sequence" not in ing.rejects.by_reason
+
+
+def _tm(vid: int, seq: int, t: float) -> bytes:
+    from cpf.messages import encode_telemetry
+
+    return encode_telemetry(Telemetry(vehicle_id=vid, seq=seq, t=t, update=False, xi=0.0,
+                                      chi=0.0, phi=0.0, phi_dot=0.0, chi_hat=(),
+                                      topology_version=0))
+
+
+def test_ingress_ties_a_telemetry_seq_jump_to_its_time(paper: Paper) -> None:
+    """A telemetry seq may jump beyond SEQ_WINDOW only as far as the sender's schedule
+    allows between the two samples' times (Bounds.max_rate: twice one sample per
+    telemetry period plus one per transmission); a forged seq far ahead of its t is
+    refused and not adopted."""
+    from cpf.network.ingress import SEQ_WINDOW
+
+    ing, _records, _clock = _ingress(paper)
+    key = "cpf/paper/vehicle/2/state"
+    assert ing.accept(key, _tm(2, 1, 0.0), now=0.0) is not None
+    # 10 s later: at most the window plus ceil(10 s x max_rate) above seq 1
+    rate = ing.bounds.max_rate(2, KeyKind.STATE)
+    limit = 1 + SEQ_WINDOW + math.ceil(10.0 * rate)
+    assert ing.accept(key, _tm(2, limit + 1, 10.0), now=10.0) is None
+    assert ing.rejects.by_reason == {"sequence": 1} and ing.last[key] == 1
+    assert ing.accept(key, _tm(2, limit, 10.0), now=10.0) is not None
+    assert ing.last[key] == limit and ing.tracker.missing[key] == limit - 2
+    # the next sample at the same time may not jump beyond the window again
+    assert ing.accept(key, _tm(2, limit + SEQ_WINDOW + 1, 10.0), now=10.0) is None
+    assert ing.rejects.by_reason == {"sequence": 2}
 
 
 def test_reject_log_summarises_floods(paper: Paper) -> None:

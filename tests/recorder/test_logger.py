@@ -535,3 +535,36 @@ def test_net_event_batches_are_written_event_by_event(tmp_path: Path) -> None:
     assert raw == [ev(k) for k in range(5)]  # byte for byte, as encoded alone
     assert sink.received == 7 and sink.written == 5  # each event counts, the bad batch once
     assert sink.rejected == {"sequence": 1, "json": 1}
+
+
+def test_a_logger_that_missed_a_stretch_takes_the_stream_up_again(
+    paper_scenario_path: Path, tmp_path: Path
+) -> None:
+    """A logger frozen for a while misses more of a vehicle's telemetry than the sequence
+    window (SEQ_WINDOW = 1000): the first sample after the gap is accepted because its
+    seq is within what the vehicle's schedule allows since the previous sample's t, and
+    the gap is accounted.  A forged seq beyond that, or a t after the end of the run, is
+    still refused.  (Seen in a loaded chaos run: vehicle 3's seq 1721 then 3610.)"""
+    from cpf.fleet import build_fleet
+    from cpf.network.ingress import Bounds, Ingress, RejectLog
+    from cpf.scenario import load_scenario
+
+    # the paper's vehicles (telemetry period 1 s, h = 10 s: about 1.1 samples a second)
+    # over a run of 10,000 s
+    fleet = build_fleet(load_scenario(paper_scenario_path))
+    ingress = Ingress(K, Bounds.of(fleet.configs, t_end=10_000.0), RejectLog(lambda _r: None))
+    path = tmp_path / "t.mcap"
+    sink = LogSink(F, TraceWriter(path), ingress=ingress)
+    k3 = key_state(F, 3)
+    assert sink.feed(k3, tm(3, 1, 0.0), WALL) is None
+    assert sink.feed(k3, tm(3, 2, 1.0), WALL) is None
+    # 1,500 samples missed: 1.1 s later in simulated time would allow only ~1,000 + 3
+    assert sink.feed(k3, tm(3, 1503, 2.1), WALL) == "sequence"
+    # the honest sample after the gap, 1,364 s later, is taken and the gap counted
+    assert sink.feed(k3, tm(3, 1503, 1365.0), WALL) is None
+    assert sink.feed(k3, tm(3, 1504, 1366.0), WALL) is None
+    assert sink.feed(k3, tm(3, 1505, 1e6), WALL) == "time"  # after the end of the run
+    sink.close(EndReason.SIGNAL)
+    assert sink.rejected == {"sequence": 1, "time": 1}
+    seq = json.loads(read_metadata(path)["cpf.sequence"][k3])
+    assert seq == {"received": 4, "last_seq": 1504, "gaps": 1, "missing": 1500, "rejected": 1}
