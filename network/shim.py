@@ -750,20 +750,7 @@ class Shim:
         while True:
             now = self.now_sim()
             self.t = now
-            c0 = self.clock()
-            self.handle_control(now)
-            if self._pass_begun is not None:
-                # a gain design for a topology request takes seconds and is not lag of
-                # the loop (deliveries it holds up are counted late by their receivers)
-                self._pass_begun += self.clock() - c0
-            self.dispatch(now)
-            self.flush_events()
-            if self._pass_begun is not None:
-                # the shim's own lag: how long a pass over what came together took
-                lag = (self.clock() - self._pass_begun) * speed
-                self._pass_begun = None
-                if lag > self.behind_bound:
-                    self.fell_behind("the shim", None, "a pass over its queue", now, lag)
+            self.realtime_pass(now)
             self.rejects.tick()
             if t_end is not None and now >= t_end:
                 return
@@ -774,6 +761,26 @@ class Shim:
                 for _ in range(DRAIN_MAX):  # what arrived meanwhile, then dispatch it all
                     if self.pump(0.0) is None:
                         break
+
+    def realtime_pass(self, now: float) -> None:
+        """Realtime, at simulated time ``now`` (s): topology requests, then what is due
+        (one message per receiver), then the net events; a pass over what arrived
+        together (begun when the first of it was taken from the queue) that took longer
+        than the bound, in simulated time, is the shim falling behind."""
+        c0 = self.clock()
+        self.handle_control(now)
+        if self._pass_begun is not None:
+            # a gain design for a topology request takes seconds and is not lag of the
+            # loop (deliveries it holds up are counted late by their receivers)
+            self._pass_begun += self.clock() - c0
+        self.dispatch(now)
+        self.flush_events()
+        if self._pass_begun is not None:
+            # the shim's own lag: how long a pass over what came together took
+            lag = (self.clock() - self._pass_begun) * self.run.speed
+            self._pass_begun = None
+            if lag > self.behind_bound:
+                self.fell_behind("the shim", None, "a pass over its queue", now, lag)
 
     # ------------------------------------------------------------------ end
     def final_seqs(self, vid: int) -> dict[str, int]:

@@ -171,3 +171,44 @@ def test_what_a_vehicle_sends_of_its_outage_is_not_falling_behind() -> None:
     clock.now = 7.5
     send(shim, 2, seq=6)  # t = 6 s, 1.5 s late after catching up: the fleet is behind
     assert [s.vehicle for s in statuses(shim, ports)] == [2]
+
+
+def test_a_pass_of_the_shims_loop_longer_than_h_is_the_shim_falling_behind() -> None:
+    """The shim's own lag: a pass over what arrived together (begun when the first of it
+    was taken from the queue) that takes more than h (simulated) is a fault with a
+    ``behind`` status naming the shim; a shorter pass is not."""
+    from cpf.messages import RunState
+
+    shim, ports = realtime_shim(3)  # h = 1 s, speed 1
+    clock = shim.clock
+    assert isinstance(clock, Clock)
+    clock.now = 10.0
+    shim._pass_begun = 9.2  # a pass of 0.8 s: within h
+    shim.realtime_pass(shim.now_sim())
+    assert shim.faults == [] and statuses(shim, ports) == [] and shim._pass_begun is None
+    shim._pass_begun = 8.5  # 1.5 s
+    shim.realtime_pass(shim.now_sim())
+    (st,) = statuses(shim, ports)
+    assert st.state is RunState.BEHIND and st.vehicle is None
+    assert shim.faults == ["the fleet does not keep up with speed 1: the shim was 1.500 s "
+                           "late (simulated) with a pass over its queue of t = 10.000 s, more "
+                           "than h = 1 s"]
+    shim.close_faults()
+    assert shim.faults[-1].startswith("the shim: 1 message(s) more than h = 1 s late")
+
+
+def test_a_gain_design_in_a_pass_is_not_the_shim_falling_behind() -> None:
+    """A topology request's gain design takes seconds of the pass; that time is not lag of
+    the loop (the deliveries it holds up are counted late by their receivers)."""
+    shim, ports = realtime_shim(3)
+    clock = shim.clock
+    assert isinstance(clock, Clock)
+    clock.now = 10.0
+
+    def slow_design(_now: float) -> None:
+        clock.now += 5.0  # five wall seconds of SOCP
+
+    shim.handle_control = slow_design  # type: ignore[method-assign]
+    shim._pass_begun = 9.9
+    shim.realtime_pass(shim.now_sim())
+    assert shim.faults == [] and statuses(shim, ports) == []
