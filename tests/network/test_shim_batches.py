@@ -208,7 +208,7 @@ def test_a_gain_design_in_a_pass_is_not_the_shim_falling_behind() -> None:
     def slow_design(_now: float) -> None:
         clock.now += 5.0  # five wall seconds of SOCP
 
-    shim.handle_control = slow_design  # type: ignore[method-assign]
+    shim.handle_control = slow_design  # type: ignore[method-assign,assignment]
     shim._pass_begun = 9.9
     shim.realtime_pass(shim.now_sim())
     assert shim.faults == [] and statuses(shim, ports) == []
