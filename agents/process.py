@@ -73,6 +73,7 @@ from cpf.messages import (
     user_name,
 )
 from cpf.rundir import (
+    ROUTER_WAIT_S,
     Mode,
     RunInfo,
     VehicleSetup,
@@ -90,6 +91,8 @@ POLL_S = 0.1
 PRE_STEP_FRACTION = 1.0 - 1e-6
 #: Exit status of a vehicle whose shim disappeared mid-run.
 EXIT_SHIM_LOST = 3
+#: Exit status when the run's router cannot be reached.
+EXIT_NO_ROUTER = 1
 #: Exit status of a vehicle that finished but never heard the shim's End.
 EXIT_NO_END = 5
 #: Exit status of a vehicle restarted more than MAX_RESTARTS times (a crash loop):
@@ -628,19 +631,30 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
         say(f"vehicle {vehicle}: error: restarted more than {MAX_RESTARTS} times in this "
             "run; giving up")
         return EXIT_GAVE_UP
-    setup = load_setup(run, vehicle)
-    core = AgentCore(setup.config) if resume is None else resume.core
-    if resume is not None:
-        after = f"grant {resume.n}" if resume.n >= 0 else "its last transmission"
-        say(f"vehicle {vehicle}: restarted; resuming after {after} "
-            f"(t = {core.t:.3f} s) from {ckpt.loaded}")
-    stop = threading.Event()
-    install_stop_handlers(stop)
-    counters = Counters()
     user = user_name(Role.VEHICLE, vehicle)
-    cfg = client_config(run.router_port, user=user, password=read_secret(run, user))
-    scn_end = setup.t_end
-    with zenoh.open(cfg) as session:
+    # Started with the gain design (before the shim), the vehicle waits for the router;
+    # its setup file exists once the router listens.  A restart connects at once or fails.
+    cfg = client_config(run.router_port, user=user, password=read_secret(run, user),
+                        wait_s=None if run.router_was_up else ROUTER_WAIT_S)
+    # SIGTERM while waiting for the router ends the process at once (default action): a
+    # Python handler would run only once zenoh.open returned
+    try:
+        opened = zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        say(f"vehicle {vehicle}: error: cannot connect to {run.router_endpoint} as {user}: "
+            f"{exc}")
+        return EXIT_NO_ROUTER
+    with opened as session:
+        stop = threading.Event()
+        install_stop_handlers(stop)
+        setup = load_setup(run, vehicle)
+        core = AgentCore(setup.config) if resume is None else resume.core
+        if resume is not None:
+            after = f"grant {resume.n}" if resume.n >= 0 else "its last transmission"
+            say(f"vehicle {vehicle}: restarted; resuming after {after} "
+                f"(t = {core.t:.3f} s) from {ckpt.loaded}")
+        counters = Counters()
+        scn_end = setup.t_end
         say(f"vehicle {vehicle}: connected to {run.router_endpoint} as {user} ({run.mode.value})")
         try:
             with Heartbeats(session, Keys(run.fleet), core):

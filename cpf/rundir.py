@@ -55,6 +55,9 @@ class RunDirError(CpfError):
 
 #: Environment variable naming the directory that holds the run directories.
 RUNS_DIR_ENV = "CPF_RUNS_DIR"
+#: Wall seconds a program started before the run's router listens waits for it (the
+#: launcher gives up sooner and stops the run; see RunInfo.router_up_file).
+ROUTER_WAIT_S = 120.0
 
 
 def runs_root(explicit: str | Path | None, env: Mapping[str, str]) -> Path:
@@ -141,6 +144,20 @@ class RunInfo:
     @property
     def logs_dir(self) -> Path:
         return self.path / "logs"
+
+    @property
+    def router_up_file(self) -> Path:
+        """``RUN/router-up``: written by the launcher once the run's router listens (the
+        shim came alive; on a host without the shim, its router).  A program started
+        before it exists waits for the router (it was started together with the design,
+        see cpf.deploy.launcher); one started after it, a restart, connects at once or
+        fails: a router that went away does not come back."""
+        return self.path / "router-up"
+
+    @property
+    def router_was_up(self) -> bool:
+        """Whether the run's router has listened already (see :attr:`router_up_file`)."""
+        return self.router_up_file.exists()
 
     @property
     def state_root(self) -> Path:

@@ -553,32 +553,61 @@ class Launcher:
             )
         self.say(f" alive ({time.monotonic() - t0:.1f} s)")
 
-    def start_fleet(self) -> None:
-        """Start shim, logger and vehicles in order, each once the previous is alive."""
-        if self.host is not None and not self.host.part.coordinator:
-            self._start_member()
-            return
-        shim, *rest = self.programs
-        others = [*rest, *self.remote]
+    def _await_design(self, designer: threading.Thread | None) -> None:
+        """Wait for the gain design (a thread since supervisord's start); LaunchError if
+        it failed, Interrupted on SIGINT/SIGTERM."""
+        while designer is not None and designer.is_alive():
+            designer.join(POLL_S)
+            if self.stop.is_set():
+                raise Interrupted()
+        if self._design_error is not None:
+            raise LaunchError(self._design_error)
+        if self.stop.is_set():
+            raise Interrupted()
+
+    def _router_up(self) -> None:
+        """Mark the run's router as listening: a program that starts from now on (a
+        restart) connects at once or fails, it does not wait (RunInfo.router_up_file)."""
+        write_shared(self.info.router_up_file, f"{time.time():.6f}\n")
+
+    def start_fleet(self, designer: threading.Thread | None = None) -> None:
+        """Start the fleet's programs and wait until all are alive.
+
+        On one host, the logger and the vehicles start at once, while the gain design
+        (``designer``) is still running: they import their code meanwhile and wait for
+        the router (Zenoh retries the connection).  The shim starts once the design is
+        written (it reads it, and so do the others once the router listens).  Across
+        hosts, the shim first, then the rest (the other hosts start their own)."""
         if self.host is not None:
+            self._await_design(designer)
+            if not self.host.part.coordinator:
+                self._start_member()
+                return
+            shim, *rest = self.programs
             self._start_coordinator(shim, rest)
             return
-        logger, *vehicles = others
+        shim, logger, *vehicles = self.programs
         t0 = time.monotonic()
-        self.say("starting shim ...", end="")
-        self._start(shim)
-        self._connect(shim, t0 + self.start_timeout)
-        self._wait_alive([shim], t0)
-        t = time.monotonic()
-        # the logger and the vehicles start together (the shim waits for all of them
-        # before the run begins); supervisord spawns them in one request
+        # supervisord spawns them in one request; they wait for the router
         self.say(f"starting the logger and {len(vehicles)} vehicles ("
                  f"{', '.join(v.name for v in vehicles)}) ...", end="")
         self._start_many([logger, *vehicles])
         self.write_processes()
-        self._wait_alive([logger, *vehicles], t)
-        self.say(f"all {len(self.programs)} processes alive in {time.monotonic() - t0:.1f} s: "
-                 f"fleet {self.info.fleet}, run dir {self._rel(self.info.run_dir)}")
+        self.say(" started; they wait for the shim's router")
+        self._await_design(designer)
+        t1 = time.monotonic()
+        self.say("starting shim ...", end="")
+        self._start(shim)
+        self.write_processes()
+        self._connect(shim, t1 + self.start_timeout)
+        self._wait_alive([shim], t1)
+        self._router_up()
+        self.say(f"waiting for the logger and {len(vehicles)} vehicles ...", end="")
+        self._wait_alive([logger, *vehicles], time.monotonic())
+        now = time.monotonic()
+        self.say(f"all {len(self.programs)} processes alive in {now - t1:.1f} s from the "
+                 f"shim's start ({now - t0:.1f} s from the first program's): fleet "
+                 f"{self.info.fleet}, run dir {self._rel(self.info.run_dir)}")
 
     def _start_coordinator(self, shim: Program, rest: Sequence[Program]) -> None:
         """The shim's host of a run across hosts: the shim, then what else runs here, then
@@ -588,6 +617,7 @@ class Launcher:
         self._start(shim)
         self._connect(shim, t0 + self.start_timeout)
         self._wait_alive([shim], t0)
+        self._router_up()
         t = time.monotonic()
         if rest:
             self.say(f"starting {', '.join(p.name for p in rest)} ...", end="")
@@ -617,6 +647,7 @@ class Launcher:
             if self.stop.wait(CONNECT_RETRY_S):
                 raise Interrupted()
         self.say(f" listening ({time.monotonic() - t0:.1f} s)")
+        self._router_up()
         if rest:
             self.say(f"starting {', '.join(p.name for p in rest)} ...", end="")
             self._start_many(rest)
@@ -787,15 +818,13 @@ class Launcher:
         try:
             # The gain design (cvxpy import + SOCP, ~1 s) overlaps supervisord's start-up;
             # the shim and every other process then read it from the run directory.
+            # The logger and the vehicles start during the design too (start_fleet).
             designer = threading.Thread(target=self._design, name="design", daemon=True)
             designer.start()
             self.start_supervisord()
-            designer.join()
-            if self._design_error is not None:
-                raise LaunchError(self._design_error)
             if self.stop.is_set():
                 raise Interrupted()
-            self.start_fleet()
+            self.start_fleet(designer)
             if self.detach:
                 keep = True
                 print(f"run dir: {self.info.run_dir}\nfleet: {self.info.fleet}\n"

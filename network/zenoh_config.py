@@ -444,16 +444,27 @@ def router_config(
     )
 
 
+#: A waiting client's connection retries (Zenoh's own): first after 20 ms, then 1.5 times
+#: longer each time, at most 100 ms apart.
+_CONNECT_RETRY = {"period_init_ms": 20, "period_max_ms": 100, "period_increase_factor": 1.5}
+
+
 def client_config_dict(
-    router_port: int, *, user: str | None, password: str | None
+    router_port: int, *, user: str | None, password: str | None, wait_s: float | None = None
 ) -> dict[str, Any]:
     """JSON of a fleet client session (see :func:`client_config`)."""
     _check_port(router_port, allow_zero=False)
     if (user is None) != (password is None):
         raise ZenohConfigError("user and password must be given together")
+    connect: dict[str, Any] = {"endpoints": [f"tcp/{LOOPBACK}:{router_port}"]}
+    if wait_s is not None:
+        if not 0.0 < wait_s <= 3600.0:
+            raise ZenohConfigError(f"wait_s {wait_s!r} must lie in (0, 3600] s")
+        connect.update(timeout_ms=int(wait_s * 1000), exit_on_failure=True,
+                       retry=dict(_CONNECT_RETRY))
     cfg: dict[str, Any] = {
         "mode": "client",
-        "connect": {"endpoints": [f"tcp/{LOOPBACK}:{router_port}"]},
+        "connect": connect,
         "listen": {"endpoints": []},
         "scouting": _scouting_off(),
         "transport": {"shared_memory": {"enabled": False}},
@@ -465,9 +476,14 @@ def client_config_dict(
     return cfg
 
 
-def client_config(router_port: int, *, user: str | None, password: str | None) -> zenoh.Config:
-    """Config of a client that talks only to the router on ``127.0.0.1:router_port``."""
-    return _to_config(client_config_dict(router_port, user=user, password=password))
+def client_config(router_port: int, *, user: str | None, password: str | None,
+                  wait_s: float | None = None) -> zenoh.Config:
+    """Config of a client that talks only to the router on ``127.0.0.1:router_port``.
+
+    ``wait_s``: ``zenoh.open`` waits up to that long (s) for the router to listen, Zenoh
+    retrying the connection itself; None: it fails at once when nobody listens."""
+    return _to_config(client_config_dict(router_port, user=user, password=password,
+                                         wait_s=wait_s))
 
 
 def _to_config(cfg: Mapping[str, Any]) -> zenoh.Config:

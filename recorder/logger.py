@@ -80,6 +80,7 @@ from cpf.messages import (
 )
 from cpf.network.ingress import SEQ_WINDOW, Bounds, Ingress, RejectLog
 from cpf.rundir import (
+    ROUTER_WAIT_S,
     RunInfo,
     exit_process,
     load_run_fleet,
@@ -435,15 +436,36 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
     """Record the run in ``run_dir`` to its MCAP file until it ends; exit code 0 on success."""
     import zenoh
 
-    from cpf.commands import run_metadata
+    # the heavy imports (scenario, fleet, trace, numpy) while the router may not be up yet
+    import cpf.commands  # noqa: F401
     from cpf.network.zenoh_config import client_config
 
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
     run = RunInfo.load(run_dir)
-    fleet = _load_fleet(run)
     user = user_name(Role.LOGGER)
-    cfg = client_config(run.router_port, user=user, password=read_secret(run, user))
+    # Started with the gain design (before the shim), the logger waits for the router;
+    # the design is in the run directory once the router listens.  SIGTERM meanwhile
+    # ends it at once (its handler below is installed only once connected).
+    cfg = client_config(run.router_port, user=user, password=read_secret(run, user),
+                        wait_s=None if run.router_was_up else ROUTER_WAIT_S)
+    try:
+        opened = zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        say(f"logger: error: cannot connect to {run.router_endpoint} as {user}: {exc}")
+        return 1
+    try:
+        return _record(run, opened, say)
+    finally:
+        opened.close()
 
+
+def _record(run: RunInfo, session: Any, say: Callable[[str], None]) -> int:
+    """Record the run on the open ``session`` (closed by the caller)."""
+    import zenoh
+
+    from cpf.commands import run_metadata
+
+    fleet = _load_fleet(run)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -476,16 +498,10 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
     sink = LogSink(run.fleet, TraceWriter(run.out, flush_interval=FLUSH_S, foxglove=fox),
                    report=say, ingress=ingress)
     end = EndReason.ERROR
-    session: Any = None
     sub: Any = None
     token: Any = None
     rc = 1
     try:
-        try:
-            session = zenoh.open(cfg)
-        except zenoh.ZError as exc:
-            say(f"logger: error: cannot connect to {run.router_endpoint} as {user}: {exc}")
-            return 1
         sub = session.declare_subscriber(keys.everything, on_sample)
         token = session.liveliness().declare_token(keys.alive(Role.LOGGER, 0))
         say(f"logger: recording cpf/{run.fleet}/** to {run.out}")
@@ -522,7 +538,7 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
                 sink.close(end, run_metadata=meta, scenario_toml=fleet.scenario.source_text)
             say(f"logger: {end.value}; received {sink.received}, written {sink.written}, "
                 f"rejected {sink.rejected_total} {sink.rejected or ''}; trace {run.out}")
-            if session is not None and end in (EndReason.ENDED, EndReason.INCOMPLETE):
+            if end in (EndReason.ENDED, EndReason.INCOMPLETE):
                 # the trace is finished: tell the shim (it waits for this, not for our
                 # token to disappear, which a frozen logger's token does too)
                 session.put(keys.logger_status, encode_logger_done(LoggerDone(
@@ -534,8 +550,6 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
                 token.undeclare()
             if sub is not None:
                 sub.undeclare()
-            if session is not None:
-                session.close()
     return rc
 
 
