@@ -84,6 +84,10 @@ from cpf.rundir import (
     run_profiled,
 )
 
+#: Realtime: how far (a fraction of h) a vehicle's state may lag the simulated clock
+#: between its output instants, so deliveries that arrive within that lag of their
+#: instant are applied at it (see run_realtime); below LATE_FRACTION, what counts late.
+LAG_FRACTION = 0.5 * LATE_FRACTION
 #: How often a blocked main loop wakes to check for SIGTERM, s (wall).
 POLL_S = 0.1
 #: A realtime vehicle integrates ahead to this fraction of a step dt before its next
@@ -491,6 +495,19 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         if outputs.send(ready):
             unsaved = True
 
+    # Between its output instants the state may lag the wall clock by `lag`: a delivery
+    # that arrives shortly after its instant (the shim's and the machine's latency) is
+    # then applied at the instant itself, as in lockstep, not when it arrived.  Outputs
+    # stay on time: the state reaches each output instant when it comes.
+    lag = LAG_FRACTION * core.config.h
+
+    def due(tgt: float) -> float:
+        """How far the state must be when the simulated clock reads ``tgt`` (s)."""
+        if t_end is not None and tgt >= t_end - TIME_TOL:
+            return tgt  # the end: all the way
+        out_next = core.next_output_time()
+        return max(tgt - lag, out_next) if out_next <= tgt + TIME_TOL else tgt - lag
+
     try:
         while True:
             if wall0 is None:
@@ -500,8 +517,8 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 if held and tgt >= held_at - TIME_TOL:
                     send(held)  # the instant has come
                     held = []
-                if not held and tgt >= core.t:  # (the start message comes before t0)
-                    send(outputs.prepare(core.advance(tgt)))
+                if not held and (upto := due(tgt)) >= core.t:  # (the start comes before t0)
+                    send(outputs.prepare(core.advance(upto)))
                 if t_end is not None and tgt >= t_end and not held:
                     if unsaved:
                         ckpt.save(-1, core, b"")
@@ -551,8 +568,8 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 if wall0 is None:
                     raise MessageError(Reason.SEQUENCE.value,
                                        f"{type(msg).__name__} before the start message")
-                if not held and target() >= core.t:
-                    send(outputs.prepare(core.advance(target())))
+                if not held and (upto := due(target())) >= core.t:
+                    send(outputs.prepare(core.advance(upto)))
                 for item in msg.items if isinstance(msg, InboxBatch) else (msg,):
                     if isinstance(item, TopologySwitch):
                         core.queue(item, at=max(item.t_effective, core.t))

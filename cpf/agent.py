@@ -491,13 +491,18 @@ class AgentCore:
         """Position (m) at the instant of the last transmission (None if virtual)."""
         return self._pos_at_send
 
+    def next_output_time(self) -> float:
+        """Next instant at which this agent publishes (a transmission or a telemetry
+        sample), s."""
+        c = self.config
+        return min(self.next_send_time(), c.t0 + self._q_sample * c.telemetry_period)
+
     def next_wake_time(self) -> float:
         """Next instant at which this agent produces output or applies an event, s.
 
         (Grid points excluded: a realtime driver need not wake for them.)
         """
-        c = self.config
-        nxt = min(self.next_send_time(), c.t0 + self._q_sample * c.telemetry_period)
+        nxt = self.next_output_time()
         if self._queue:
             nxt = min(nxt, self._queue[0].t)
         return nxt
