@@ -54,6 +54,7 @@ from cpf.errors import CpfError, MessageError
 from cpf.lockstep import ack_of, apply_grant
 from cpf.messages import (
     HEARTBEAT_PERIOD_S,
+    INBOX_READY,
     LIMITS,
     ChiMessage,
     End,
@@ -469,6 +470,12 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
     outputs = Outputs(session, keys, vid, counters, wall_stamp=True)
     inbox = Inbox()
     sub = session.declare_subscriber(keys.inbox(vid), on_inbox_sample(inbox))
+    # The shim probes the inbox before it starts the run (or hands a restarted vehicle
+    # the clock) and sends nothing to it until this answers: declared after the
+    # subscriber, so once the shim's router knows this, it knows the subscription
+    # (declarations travel in order).  The query's payload is not read.
+    probe = session.declare_queryable(
+        keys.inbox(vid), lambda query: query.reply(query.key_expr, INBOX_READY))
     shim = watch_shim(session, keys, inbox)
     token = session.liveliness().declare_token(keys.alive(Role.VEHICLE, vid))
     t0 = core.t
@@ -584,6 +591,7 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
     finally:
         token.undeclare()
         shim.undeclare()
+        probe.undeclare()
         sub.undeclare()
 
 

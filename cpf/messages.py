@@ -592,6 +592,10 @@ class Heartbeat:
 #: Wall seconds between two heartbeats of a vehicle (the shim's freeze bound is at
 #: least 2 s: four missed heartbeats).
 HEARTBEAT_PERIOD_S = 0.5
+#: A realtime vehicle's answer to the shim's probe of its inbox (a query on the inbox
+#: key, answered by a queryable declared after the inbox subscriber): the shim's router
+#: knows the route to the subscription (docs/protocol.md, "Realtime start").
+INBOX_READY = b'{"v":1,"kind":"ready"}'
 
 
 def encode_heartbeat(hb: Heartbeat) -> bytes:

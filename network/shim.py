@@ -53,6 +53,7 @@ from cpf.errors import CpfError, MessageError
 from cpf.fleet import Fleet, build_fleet
 from cpf.messages import (
     INBOX_BATCH_MAX,
+    INBOX_READY,
     LIMITS,
     NET_EVENT_BATCH_MAX,
     Ack,
@@ -100,6 +101,8 @@ from cpf.sim import NetworkCore, Record, RecordKind, drive_lockstep
 ACK_DEADLINE_S = 30.0
 #: Wall seconds to wait for every process to come alive.
 READY_TIMEOUT_S = 60.0
+#: Wall seconds between two probes of a realtime vehicle's inbox that has not answered.
+PROBE_RETRY_S = 0.05
 #: Wall seconds a lockstep run waits for a vehicle that died to be restarted.
 REJOIN_S = 30.0
 #: Wall seconds to wait for the vehicles, then the logger, to leave after the end.
@@ -172,6 +175,14 @@ class ReplyDone:
 
 
 @dataclass(frozen=True)
+class Ready:
+    """Realtime: vehicle ``vid`` answered the probe of its inbox (its subscription is
+    routable from the shim)."""
+
+    vid: int
+
+
+@dataclass(frozen=True)
 class Request:
     """An operator query on ``control/topology`` or ``control/status``."""
 
@@ -192,7 +203,7 @@ class AliveChange:
     alive: bool
 
 
-Event = Sample | Reply | ReplyDone | Request | AliveChange | LoggerStatus
+Event = Sample | Reply | ReplyDone | Ready | Request | AliveChange | LoggerStatus
 
 
 class Inbound:
@@ -230,6 +241,10 @@ class Ports(Protocol):
     """Where the shim's outputs go (Zenoh publishers; a list in tests)."""
 
     def put(self, key: str, data: bytes) -> None: ...
+
+    def probe(self, vid: int) -> None:
+        """Realtime: query vehicle ``vid``'s inbox; an answer becomes :class:`Ready`."""
+        ...
 
     def grant(self, vid: int, n: int, data: bytes) -> None: ...
 
@@ -275,6 +290,10 @@ class Shim:
         #: transmissions are late because of it until one is within the bound again
         self._catching_up: set[int] = set()
         self._pass_begun: float | None = None  # realtime: wall clock of the pass's start
+        #: realtime: inboxes probed and not answered yet (monotonic s of the last probe),
+        #: and the restarted vehicles to hand the clock to once theirs answers
+        self._unready: dict[int, float] = {}
+        self._rejoining: set[int] = set()
         #: the logger's end-of-trace message, once it came
         self.logger_done: LoggerDone | None = None
         self._ended: bytes | None = None
@@ -372,6 +391,7 @@ class Shim:
         if ev is not None:
             self.handle(ev)
         self.watch_heartbeats()
+        self.reprobe()
         return ev
 
     # ------------------------------------------------------------------ freezes
@@ -446,6 +466,10 @@ class Shim:
                 self._acks[(ev.vid, ev.n)] = ev
         elif isinstance(ev, ReplyDone):
             self._done.add((ev.vid, ev.n))
+        elif isinstance(ev, Ready):
+            if self._unready.pop(ev.vid, None) is not None and ev.vid in self._rejoining:
+                self._rejoining.discard(ev.vid)
+                self.rejoin_realtime(ev.vid)
         elif isinstance(ev, LoggerStatus):
             try:
                 self.logger_done = decode_logger_done(ev.raw)
@@ -527,6 +551,8 @@ class Shim:
         if info.role is not Role.VEHICLE or info.ident is None or self.ending:
             return
         vid = info.ident
+        self._unready.pop(vid, None)
+        self._rejoining.discard(vid)
         if vid in self._lost or vid not in self.ids or self._near_end():
             return
         self._lost.add(vid)
@@ -564,7 +590,40 @@ class Shim:
         self.ports.put(self.keys.net_status, encode_status(
             self.status(RunState.VEHICLE_REJOINED, vehicle=vid, since=left_at)))
         if self.run.mode is Mode.REALTIME:
-            self.rejoin_realtime(vid)
+            # its clock and topology once its inbox is known to be reachable
+            self._rejoining.add(vid)
+            self.probe(vid)
+
+    def probe(self, vid: int) -> None:
+        """Realtime: probe vehicle ``vid``'s inbox (again every PROBE_RETRY_S until it
+        answers, see :meth:`reprobe`).  A put to a subscription the shim's router does
+        not know yet is lost: across hosts a vehicle's liveliness token can reach the
+        shim before the route to its inbox does."""
+        self._unready[vid] = time.monotonic()
+        self.ports.probe(vid)
+
+    def reprobe(self) -> None:
+        """Probe again the inboxes that have not answered for PROBE_RETRY_S."""
+        if not self._unready:
+            return
+        now = time.monotonic()
+        for vid in [v for v, t in self._unready.items() if now - t >= PROBE_RETRY_S]:
+            self.probe(vid)
+
+    def await_ready(self) -> None:
+        """Realtime, before the start: probe every vehicle's inbox until all answered;
+        ShimError naming those that did not within READY_TIMEOUT_S."""
+        for vid in self.ids:
+            self.probe(vid)
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while self._unready:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise ShimError(
+                    "no answer to the probe of the inbox of vehicle(s) "
+                    f"{', '.join(str(v) for v in sorted(self._unready))} within "
+                    f"{READY_TIMEOUT_S:g} s: the shim cannot reach them")
+            self.pump(min(left, PROBE_RETRY_S))
 
     def rejoin_realtime(self, vid: int) -> None:
         """Hand a restarted realtime vehicle the run's clock, what the shim already has
@@ -742,6 +801,7 @@ class Shim:
         t_end = None if self.run.forever else self.fleet.t_end
         speed = self.run.speed
         self.announce_new()
+        self.await_ready()  # every inbox reachable: nothing sent to one can be lost
         # t0 a little ahead: every vehicle has the start message before its first instant
         self._wall0 = self.clock() + START_LEAD_S
         start = encode_inbox(Start(wall0=self._wall0, t0=self._t0, speed=speed))
@@ -899,6 +959,18 @@ class ZenohPorts:
 
     def put(self, key: str, data: bytes) -> None:
         self._pubs[key].put(data)
+
+    def probe(self, vid: int) -> None:
+        inbound = self.inbound
+
+        def on_reply(reply: Any) -> None:
+            ok = reply.ok
+            if ok is not None and ok.payload.to_bytes() == INBOX_READY:
+                inbound.put(Ready(vid))
+
+        self.session.get(self.keys.inbox(vid),
+                         self._zenoh.handlers.Callback(on_reply, indirect=False),
+                         timeout=ACK_DEADLINE_S)
 
     def grant(self, vid: int, n: int, data: bytes) -> None:
         inbound = self.inbound

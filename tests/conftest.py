@@ -239,12 +239,16 @@ class Ports:
 
     def __init__(self) -> None:
         self.puts: list[tuple[str, bytes]] = []
+        self.probes: list[int] = []
 
     def put(self, key: str, data: bytes) -> None:
         self.puts.append((key, data))
 
     def grant(self, vid: int, n: int, data: bytes) -> None:
         raise AssertionError("no grants in realtime")
+
+    def probe(self, vid: int) -> None:
+        self.probes.append(vid)
 
 
 class Clock:

@@ -60,6 +60,16 @@ def lab(tmp_path: Path) -> Iterator[tuple[Path, HostsFile]]:
     assert not [h for h in hosts.names if _exists("ns", hosts.lab.namespace(h))]
 
 
+def _host_logs(rd: Path, lines: int = 15) -> str:
+    """The last lines of every program log of every host of the run in ``rd`` (attached
+    to a failure: a fleet run across hosts fails far from where its cause is logged)."""
+    out = []
+    for log in sorted(rd.glob("*/logs/*.log")):
+        tail = log.read_text(errors="replace").splitlines()[-lines:]
+        out.append(f"\n--- {log.relative_to(rd)}\n" + "\n".join(tail))
+    return "".join(out)
+
+
 def _by_topic(path: Path, fleet: str) -> dict[str, list[dict[str, Any]]]:
     out: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for m in iter_messages(path):
@@ -300,7 +310,7 @@ def test_realtime_at_speed_10_across_three_hosts_converges_like_the_reference(
     res = cpf.run("run", str(ROOT / "scenarios" / "paper.toml"), "--hosts", str(path),
                   "--out", str(out), "--run-dir", str(rd), "--mode", "realtime", "--speed",
                   "10", timeout=240)
-    assert res.returncode == 0, res.stderr + res.stdout
+    assert res.returncode == 0, res.stderr + res.stdout + _host_logs(rd)
     fleet = json.loads((rd / "h1" / "run.json").read_text())["fleet"]
     last: dict[int, dict[str, Any]] = {}
     for m in iter_messages(out):

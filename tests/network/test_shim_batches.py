@@ -8,6 +8,7 @@ import threading
 import time
 from typing import Any
 
+import pytest
 from conftest import Clock, Ports
 
 from benchmarks.scenarios import line_fleet_toml
@@ -25,7 +26,7 @@ from cpf.messages import (
     is_net_event_batch,
     split_net_events,
 )
-from cpf.network.shim import Inbound, Sample, Shim
+from cpf.network.shim import Inbound, Ready, Sample, Shim, ShimError
 from cpf.rundir import Mode, RunInfo
 from cpf.scenario import parse_scenario
 
@@ -212,3 +213,61 @@ def test_a_gain_design_in_a_pass_is_not_the_shim_falling_behind() -> None:
     shim._pass_begun = 9.9
     shim.realtime_pass(shim.now_sim())
     assert shim.faults == [] and statuses(shim, ports) == []
+
+
+class AnsweringPorts(Ports):
+    """Ports whose probes the vehicles answer except those of ``silent``."""
+
+    def __init__(self, inbound: Inbound, silent: frozenset[int] = frozenset()) -> None:
+        super().__init__()
+        self.inbound = inbound
+        self.silent = silent
+
+    def probe(self, vid: int) -> None:
+        super().probe(vid)
+        if vid not in self.silent:
+            self.inbound.put(Ready(vid))
+
+
+def probing_shim(silent: frozenset[int] = frozenset()) -> tuple[Shim, AnsweringPorts]:
+    shim, _ = realtime_shim(3)
+    ports = AnsweringPorts(shim.inbound, silent)
+    shim.ports = ports
+    return shim, ports
+
+
+def test_the_realtime_start_waits_until_every_inbox_answers_its_probe() -> None:
+    """A put to an inbox whose route the shim's router does not know yet is lost (across
+    hosts, a vehicle's token can arrive before the route to its subscription): the shim
+    probes every inbox and starts only once all answered."""
+    shim, ports = probing_shim()
+    shim.await_ready()
+    assert sorted(ports.probes) == [1, 2, 3] and shim._unready == {}
+
+
+def test_an_inbox_that_never_answers_fails_the_start_naming_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import cpf.network.shim as shim_mod
+
+    monkeypatch.setattr(shim_mod, "READY_TIMEOUT_S", 0.3)
+    shim, ports = probing_shim(silent=frozenset({2}))
+    with pytest.raises(ShimError, match=r"inbox of vehicle\(s\) 2 within 0.3 s"):
+        shim.await_ready()
+    assert ports.probes.count(2) >= 2  # probed again every PROBE_RETRY_S
+    assert ports.probes.count(1) == 1 and ports.probes.count(3) == 1
+
+
+def test_a_restarted_vehicle_gets_the_clock_once_its_inbox_answers() -> None:
+    from cpf.messages import Role, Start
+
+    shim, ports = realtime_shim(3)
+    alive = shim.keys.alive(Role.VEHICLE, 2)
+    shim.on_departure(alive)
+    shim.on_arrival(alive)
+    inbox = shim.keys.inbox(2)
+    assert ports.probes == [2] and not [d for k, d in ports.puts if k == inbox]
+    shim.handle(Ready(2))
+    sent = [decode_inbox(d) for k, d in ports.puts if k == inbox]
+    assert isinstance(sent[0], Start) and len(sent) >= 2  # the clock, then the topology
+    shim.handle(Ready(2))  # a late second answer changes nothing
+    assert len([d for k, d in ports.puts if k == inbox]) == len(sent)
