@@ -48,8 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    return _dispatch(build_parser().parse_args(argv))
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     try:
         rc: int = args.func(args)
     except KeyboardInterrupt:
@@ -58,5 +60,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     return rc
 
 
+def entry() -> None:
+    """The ``cpf`` command.  The commands that close all they open before they return
+    (``run``, ``up``, ``simulate``: ``exit_at_once``) then end the process without the
+    interpreter's teardown of scipy, cvxpy and the Zenoh runtime (0.3 to 0.7 s here)."""
+    args = build_parser().parse_args()
+    rc = _dispatch(args)
+    if getattr(args, "exit_at_once", False):
+        from cpf.rundir import exit_process
+
+        exit_process(rc)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -305,7 +305,7 @@ def add_simulate_parser(sub: Any) -> None:
         help="report the max path error after this time, s (default 200)",
     )
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
-    p.set_defaults(func=cmd_simulate)
+    p.set_defaults(func=cmd_simulate, exit_at_once=True)
 
 
 # --------------------------------------------------------------------------- cpf gains

@@ -180,7 +180,7 @@ def add_parsers(sub: Any) -> None:
                    help="run across the hosts of a lab (network namespaces, as root; see "
                         "docs/hosts.md), e.g. deploy/lab/three-hosts.toml")
     p.add_argument("--no-foxglove", action="store_true", help=NO_FOXGLOVE_HELP)
-    p.set_defaults(func=cmd_run)
+    p.set_defaults(func=cmd_run, exit_at_once=True)
 
     p = sub.add_parser(
         "up",
@@ -200,7 +200,7 @@ def add_parsers(sub: Any) -> None:
                    help="run directory to create (default RUNS/<fleet>-<time>-<hex>)")
     p.add_argument("--runs-dir", metavar="RUNS", help=RUNS_DIR_HELP)
     p.add_argument("--no-foxglove", action="store_true", help=NO_FOXGLOVE_HELP)
-    p.set_defaults(func=cmd_up)
+    p.set_defaults(func=cmd_up, exit_at_once=True)
 
     p = sub.add_parser("fleets", help="the fleets that are up: name, mode, since, processes up",
                        description="List every fleet whose supervisord answers, newest first: "

@@ -137,6 +137,8 @@ START_TIMEOUT_S = 60.0
 RPC_TIMEOUT_S = 30.0
 #: Wall seconds between two looks at the programs' states while a run is going.
 POLL_S = 0.25
+#: ... and for POLL_S after a liveliness token came or went (a program ending).
+FAST_POLL_S = 0.02
 #: Wall seconds the other programs may run on after the shim has ended (the shim waits
 #: for them with its own bounds; beyond this they are stopped and the run fails).
 LINGER_S = 45.0
@@ -411,6 +413,7 @@ class Launcher:
         self._design_error: str | None = None
         self._live_sub: Any = None
         self.liveness = Liveness(self.keys)
+        self._fast_until = 0.0  # monotonic s: look at the programs often until then
         self.pids: dict[str, int] = {}
         self.killed: list[str] = []
         #: a host's router was stopped (cleanly) because its processes had all ended
@@ -740,10 +743,23 @@ class Launcher:
                                    for i in bad) + ": stopping the fleet")
             else:
                 progress.report()
-                self.stop.wait(POLL_S)
+                self._await_change(POLL_S)
                 continue
             final = self.stop_programs()
             return (final if final is not None else self.rpc.all_info()), interrupted
+
+    def _await_change(self, timeout: float) -> None:
+        """Wait up to ``timeout`` s before the next look at the programs, less when a
+        liveliness token comes or goes: a program's token goes as it ends, and
+        supervisord sees its exit a few milliseconds later, so the next looks follow at
+        FAST_POLL_S for a while."""
+        now = time.monotonic()
+        if now < self._fast_until:
+            self.stop.wait(FAST_POLL_S)
+            return
+        before = self.liveness.alive
+        if self.liveness.wait(lambda v: v.alive != before, timeout, stop=self.stop):
+            self._fast_until = time.monotonic() + POLL_S
 
     def _note_restarts(self, infos: Sequence[Mapping[str, Any]]) -> None:
         """Count the restarts of each program (a new pid while the run goes on)."""
