@@ -134,6 +134,14 @@ class FoxgloveChannels:
 
     paths: Mapping[int, Sequence[tuple[float, float]]] = field(default_factory=dict)
     origin: tuple[float, float] = DEFAULT_ORIGIN
+    #: path scenes already encoded, by timestamp (ns): see :meth:`prepare`
+    _scenes: dict[int, bytes] = field(default_factory=dict, compare=False, repr=False)
+
+    def prepare(self, t_ns: int) -> None:
+        """Encode the path scene of a first telemetry sample at ``t_ns`` now (up to 2,000
+        points a path: tens of milliseconds), so the logger does not spend that time
+        when the run starts, while the whole fleet sends its first messages."""
+        self.path_scene(t_ns)
 
     def latlon(self, x: float, y: float) -> tuple[float, float]:
         """(latitude, longitude) in degrees of the point (x east, y north) in m."""
@@ -144,6 +152,9 @@ class FoxgloveChannels:
 
     def path_scene(self, t_ns: int) -> bytes:
         """The ``SceneUpdate`` drawing the desired paths (entities ``path-i``)."""
+        cached = self._scenes.get(t_ns)
+        if cached is not None:
+            return cached
         entities = [
             _entity(t_ns, f"path-{vid}", lines=[{
                 "type": 0, "pose": _pose(0.0, 0.0, 0.0), "thickness": 0.5,
@@ -153,7 +164,10 @@ class FoxgloveChannels:
             }])
             for vid, pts in sorted(self.paths.items())
         ]
-        return _dumps({"deletions": [], "entities": entities})
+        data = _dumps({"deletions": [], "entities": entities})
+        if len(self._scenes) < 4:  # the first sample's instant; a few at most
+            self._scenes[t_ns] = data
+        return data
 
     def derive(self, topic: str, t_ns: int, data: bytes, *, first: bool,
                sample: Mapping[str, Any] | None = None) -> Iterator[Derived]:

@@ -495,6 +495,7 @@ def _record(run: RunInfo, session: Any, say: Callable[[str], None]) -> int:
         from cpf.foxglove import channels_for
 
         fox = channels_for(fleet.scenario)
+        fox.prepare(seconds_to_ns(fleet.scenario.time.t0))  # before the run, not at its start
     sink = LogSink(run.fleet, TraceWriter(run.out, flush_interval=FLUSH_S, foxglove=fox),
                    report=say, ingress=ingress)
     end = EndReason.ERROR
