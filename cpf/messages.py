@@ -990,31 +990,54 @@ def is_net_event_batch(raw: bytes) -> bool:
 def split_net_events(raw: bytes | str) -> list[bytes]:
     """The events of a batch, each as :func:`encode_net_event` encodes it alone (to be
     decoded and checked one by one); MessageError if the batch itself is bad."""
+    return [data for data, _obj in split_net_event_items(raw)]
+
+
+def split_net_event_items(raw: bytes | str) -> list[tuple[bytes, Mapping[str, Any]]]:
+    """The events of a batch, each as encoded alone and as parsed (one strict parse of
+    the whole batch: its bounds on depth, numbers and integers hold for every event);
+    :func:`net_event_of` then checks one without parsing it again.  MessageError if the
+    batch itself is bad."""
     obj = parse(raw, max_bytes=LIMITS.event_batch)
     _kind(obj, "events")
     items = _objects(obj, "events")
     if not 1 <= len(items) <= NET_EVENT_BATCH_MAX:
         raise MessageError(Reason.RANGE.value, f"a batch of {len(items)} net events (1 to "
                                                f"{NET_EVENT_BATCH_MAX})")
-    return [dumps(item) for item in items]
+    return [(dumps(item), item) for item in items]
+
+
+def _build_net_event(obj: Mapping[str, Any]) -> NetEvent:
+    out_raw = _get(obj, "outcome")
+    try:
+        outcome = Outcome(out_raw)
+    except (ValueError, TypeError):
+        raise MessageError(Reason.TYPE.value, f"bad outcome {str(out_raw)[:40]!r}") from None
+    return NetEvent(seq=_int(obj, "seq"), src=_int(obj, "src", 1), dst=_int(obj, "dst", 1),
+                    tx_seq=_int(obj, "tx_seq"), t_send=_num(obj, "t_send"), outcome=outcome,
+                    t_deliver=_opt_num(obj, "t_deliver"), delay=_opt_num(obj, "delay"),
+                    reason=_opt_str(obj, "reason", 64),
+                    range_m=_opt_bounded(obj, "range_m", 0.0, MAX_RANGE_M),
+                    snr_db=_opt_bounded(obj, "snr_db", -MAX_ABS_SNR_DB, MAX_ABS_SNR_DB),
+                    p_loss=_opt_bounded(obj, "p_loss", 0.0, 1.0))
 
 
 def decode_net_event(raw: bytes | str) -> NetEvent:
-    def build(obj: dict[str, Any]) -> NetEvent:
-        out_raw = _get(obj, "outcome")
-        try:
-            outcome = Outcome(out_raw)
-        except (ValueError, TypeError):
-            raise MessageError(Reason.TYPE.value, f"bad outcome {str(out_raw)[:40]!r}") from None
-        return NetEvent(seq=_int(obj, "seq"), src=_int(obj, "src", 1), dst=_int(obj, "dst", 1),
-                        tx_seq=_int(obj, "tx_seq"), t_send=_num(obj, "t_send"), outcome=outcome,
-                        t_deliver=_opt_num(obj, "t_deliver"), delay=_opt_num(obj, "delay"),
-                        reason=_opt_str(obj, "reason", 64),
-                        range_m=_opt_bounded(obj, "range_m", 0.0, MAX_RANGE_M),
-                        snr_db=_opt_bounded(obj, "snr_db", -MAX_ABS_SNR_DB, MAX_ABS_SNR_DB),
-                        p_loss=_opt_bounded(obj, "p_loss", 0.0, 1.0))
+    return _decode(raw, LIMITS.event, _build_net_event)
 
-    return _decode(raw, LIMITS.event, build)
+
+def net_event_of(data: bytes, obj: Mapping[str, Any]) -> NetEvent:
+    """:func:`decode_net_event` of ``data``, an event of a batch, given ``obj``, its
+    parsed form (:func:`split_net_event_items`): the same verdict without a second
+    parse (size, schema and fields are checked here; depth and numbers were checked
+    with the batch, and an event nests one level less than its batch)."""
+    if len(data) > LIMITS.event:
+        raise MessageError(Reason.SIZE.value, f"{len(data)} bytes, more than {LIMITS.event}")
+    v = obj.get("v")
+    if isinstance(v, bool) or not isinstance(v, int) or v != SCHEMA_VERSION:
+        raise MessageError(Reason.SCHEMA.value,
+                           f"schema version {str(v)[:20]!r} != {SCHEMA_VERSION}")
+    return _build_net_event(obj)
 
 
 # =========================================================================== topology

@@ -75,7 +75,8 @@ from cpf.messages import (
     encode_logger_done,
     encode_reject,
     is_net_event_batch,
-    split_net_events,
+    net_event_of,
+    split_net_event_items,
     user_name,
 )
 from cpf.network.ingress import SEQ_WINDOW, Bounds, Ingress, RejectLog
@@ -142,7 +143,8 @@ class Accepted:
     expected: dict[str, int] | None = None
 
 
-def validate(keys: Keys, key: str, payload: bytes, ingress: Ingress | None = None) -> Accepted:
+def validate(keys: Keys, key: str, payload: bytes, ingress: Ingress | None = None,
+             parsed: Mapping[str, Any] | None = None) -> Accepted:
     """Validate one message received on ``key`` with the decoder of its kind
     (:mod:`cpf.messages`); MessageError (with a reason) if bad.
 
@@ -173,7 +175,8 @@ def validate(keys: Keys, key: str, payload: bytes, ingress: Ingress | None = Non
         hb = decode_heartbeat(payload, key_id=vid)
         seq, t = hb.seq, hb.t
     elif kind is KeyKind.NET_EVENT:
-        ev = decode_net_event(payload)
+        # an event of a batch comes parsed already (the same checks, one parse)
+        ev = decode_net_event(payload) if parsed is None else net_event_of(payload, parsed)
         seq, t = ev.seq, ev.t_send
     elif kind is KeyKind.TOPOLOGY:
         ann = decode_topology(payload)
@@ -242,20 +245,22 @@ class LogSink:
         events, one by one."""
         if key == self.keys.net_event and is_net_event_batch(payload):
             try:
-                events = split_net_events(payload)
+                events = split_net_event_items(payload)
             except MessageError as exc:
                 self.received += 1
                 self._reject(key, exc.reason, exc.detail, payload, wall_ns)
                 return exc.reason
-            bad = [why for ev in events if (why := self._feed_one(key, ev, wall_ns))]
+            bad = [why for ev, obj in events if (why := self._feed_one(key, ev, wall_ns, obj))]
             return bad[0] if bad else None
         return self._feed_one(key, payload, wall_ns)
 
-    def _feed_one(self, key: str, payload: bytes, wall_ns: int) -> str | None:
-        """One message, never split (a batch inside a batch is refused as a bad event)."""
+    def _feed_one(self, key: str, payload: bytes, wall_ns: int,
+                  parsed: Mapping[str, Any] | None = None) -> str | None:
+        """One message, never split (a batch inside a batch is refused as a bad event);
+        ``parsed``: an event of a batch, as parsed with it."""
         self.received += 1
         try:
-            acc = validate(self.keys, key, payload, self.ingress)
+            acc = validate(self.keys, key, payload, self.ingress, parsed)
             if acc.seq is not None:
                 if (acc.kind in _VEHICLE_KINDS and acc.seq <= self.tracker.last.get(key, -1)
                         and self.replays.is_replay(key, acc.seq, payload)):

@@ -334,6 +334,35 @@ def test_net_event_batch_splits_into_each_event_as_encoded_alone() -> None:
     assert [decode_net_event(b) for b in split_net_events(batch)] == evs
 
 
+_GOOD_EVENT = {"v": 1, "seq": 7, "src": 2, "dst": 1, "tx_seq": 3, "t_send": 30.0,
+               "outcome": "delivered", "t_deliver": 30.5, "delay": 0.5}
+
+
+@pytest.mark.parametrize("change", [
+    {}, {"v": 2}, {"v": True}, {"v": 1.0}, {"seq": -1}, {"src": 0}, {"outcome": "lost"},
+    {"outcome": None}, {"t_send": "30"}, {"delay": [0.5]}, {"reason": "x" * 65},
+    {"range_m": -1.0}, {"p_loss": 1.5}, {"snr_db": 1e12}, {"dst": 10**18},
+    {"pad": "y" * 5000},
+])
+def test_an_event_of_a_batch_gets_the_verdict_it_gets_alone(change: dict[str, Any]) -> None:
+    """The logger checks each event of a batch from the batch's one parse
+    (net_event_of): the same event, or the same refusal, as decode_net_event alone."""
+    from cpf.messages import encode_net_events, net_event_of, split_net_event_items
+
+    item = {k: v for k, v in {**_GOOD_EVENT, **change}.items()}
+    alone = json.dumps(item, separators=(",", ":")).encode()
+    ((data, obj),) = split_net_event_items(encode_net_events([alone]))
+    assert data == alone
+
+    def verdict(f: Callable[[], Any]) -> Any:
+        try:
+            return f()
+        except MessageError as exc:
+            return exc.reason
+
+    assert verdict(lambda: net_event_of(data, obj)) == verdict(lambda: decode_net_event(alone))
+
+
 @pytest.mark.parametrize(("raw", "reason"), [
     (b'{"v":1,"kind":"events","events":[]}', "range"),
     (b'{"v":1,"kind":"events","events":[1]}', "type"),
