@@ -544,7 +544,8 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 # replays).
                 if held:
                     wake = held_at
-                elif nxt - dt * PRE_STEP_FRACTION - core.t > 0.5 * dt:
+                elif tgt < nxt - dt * PRE_STEP_FRACTION - TIME_TOL:
+                    # (by the clock: the state itself may lag it, see `due`)
                     wake = nxt - dt * PRE_STEP_FRACTION
                 else:
                     if unsaved:  # what was sent, before computing what is not yet
