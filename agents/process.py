@@ -89,6 +89,8 @@ from cpf.rundir import (
 #: between its output instants, so deliveries that arrive within that lag of their
 #: instant are applied at it (see run_realtime); below LATE_FRACTION, what counts late.
 LAG_FRACTION = 0.5 * LATE_FRACTION
+#: Wall seconds a vehicle may take to end after SIGTERM before it ends at once.
+STOP_GRACE_S = 1.5
 #: How often a blocked main loop wakes to check for SIGTERM, s (wall).
 POLL_S = 0.1
 #: A realtime vehicle integrates ahead to this fraction of a step dt before its next
@@ -530,7 +532,9 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                     if unsaved:
                         ckpt.save(-1, core, b"")
                     return await_end(inbox, stop, counters)
-                nxt = core.next_wake_time()
+                # the next output instant: queued deliveries and switches need no wake
+                # of their own, they are applied when the state passes them (see `due`)
+                nxt = core.next_output_time()
                 if t_end is not None:
                     nxt = min(nxt, t_end)
                 # Wake once about one step dt before the next instant and integrate up to
@@ -597,11 +601,24 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGTERM/SIGINT set ``stop``; the process then ends within STOP_GRACE_S even if
+    closing its session hangs (it says so on stderr), inside the launcher's 2 s stop
+    window rather than being killed."""
     def handler(signum: int, frame: FrameType | None) -> None:
+        if not stop.is_set():
+            timer = threading.Timer(STOP_GRACE_S, _stop_overdue)
+            timer.daemon = True
+            timer.start()
         stop.set()
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+
+
+def _stop_overdue() -> None:
+    print(f"agent: stopping took more than {STOP_GRACE_S:g} s (closing the Zenoh session); "
+          "exiting now", file=sys.stderr, flush=True)
+    exit_process(0)
 
 
 class Heartbeats:

@@ -57,7 +57,7 @@ class RunDirError(CpfError):
 RUNS_DIR_ENV = "CPF_RUNS_DIR"
 #: Wall seconds a program started before the run's router listens waits for it (the
 #: launcher gives up sooner and stops the run; see RunInfo.router_up_file).
-ROUTER_WAIT_S = 120.0
+ROUTER_WAIT_S = 600.0
 
 
 def runs_root(explicit: str | Path | None, env: Mapping[str, str]) -> Path:
@@ -425,6 +425,9 @@ def exit_process(code: int) -> NoReturn:
     outputs flushed: ``os._exit`` skips the interpreter's teardown of numpy, scipy and
     the Zenoh runtime, which on a loaded machine made a stopped process overrun
     supervisord's 2 s stop window."""
-    sys.stdout.flush()
-    sys.stderr.flush()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (`cpf run ... | head`): nothing to do
+            pass
     os._exit(code)

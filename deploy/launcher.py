@@ -137,7 +137,7 @@ START_TIMEOUT_S = 60.0
 RPC_TIMEOUT_S = 30.0
 #: Wall seconds between two looks at the programs' states while a run is going.
 POLL_S = 0.25
-#: ... and for POLL_S after a liveliness token came or went (a program ending).
+#: ... and for POLL_S after a liveliness token went (a program ending).
 FAST_POLL_S = 0.02
 #: Wall seconds the other programs may run on after the shim has ended (the shim waits
 #: for them with its own bounds; beyond this they are stopped and the run fails).
@@ -750,7 +750,7 @@ class Launcher:
 
     def _await_change(self, timeout: float) -> None:
         """Wait up to ``timeout`` s before the next look at the programs, less when a
-        liveliness token comes or goes: a program's token goes as it ends, and
+        liveliness token goes: a program's token goes as it ends, and
         supervisord sees its exit a few milliseconds later, so the next looks follow at
         FAST_POLL_S for a while."""
         now = time.monotonic()
@@ -758,7 +758,10 @@ class Launcher:
             self.stop.wait(FAST_POLL_S)
             return
         before = self.liveness.alive
-        if self.liveness.wait(lambda v: v.alive != before, timeout, stop=self.stop):
+        # a token that goes (a program ending); at most one fast stretch a second, so a
+        # vehicle flapping its own token cannot keep the launcher polling supervisord
+        if (self.liveness.wait(lambda v: not before <= v.alive, timeout, stop=self.stop)
+                and now - self._fast_until >= 1.0):
             self._fast_until = time.monotonic() + POLL_S
 
     def _note_restarts(self, infos: Sequence[Mapping[str, Any]]) -> None:

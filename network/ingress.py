@@ -122,7 +122,8 @@ class Bounds:
         span = t - since
         if not span > 0.0:  # also NaN-safe
             return 0
-        return math.ceil(min(span, 1e12) * self.max_rate(vid, kind))
+        allow = min(span, 1e12) * self.max_rate(vid, kind)
+        return math.ceil(allow) if allow < 1e15 else 10**15
 
     def event_triggered(self, vid: int) -> bool:
         """Whether ``vid`` transmits by the event law (at grid instants t0 + m dt of its

@@ -294,6 +294,7 @@ class Shim:
         #: and the restarted vehicles to hand the clock to once theirs answers
         self._unready: dict[int, float] = {}
         self._rejoining: set[int] = set()
+        self._started = False  # realtime: the start message went out
         #: the logger's end-of-trace message, once it came
         self.logger_done: LoggerDone | None = None
         self._ended: bytes | None = None
@@ -548,11 +549,16 @@ class Shim:
                 not self.ending or self._ended is None):
             raise ShimError("the logger left before the end of the run: the trace is "
                             "incomplete")
+        if info.role is Role.VEHICLE and info.ident is not None:
+            self._rejoining.discard(info.ident)
+            if self.run.mode is Mode.REALTIME and not self._started and info.ident in self.ids:
+                # gone before the start: its inbox is probed again until it is back
+                self._unready.setdefault(info.ident, 0.0)
+            else:
+                self._unready.pop(info.ident, None)
         if info.role is not Role.VEHICLE or info.ident is None or self.ending:
             return
         vid = info.ident
-        self._unready.pop(vid, None)
-        self._rejoining.discard(vid)
         if vid in self._lost or vid not in self.ids or self._near_end():
             return
         self._lost.add(vid)
@@ -590,9 +596,9 @@ class Shim:
         self.ports.put(self.keys.net_status, encode_status(
             self.status(RunState.VEHICLE_REJOINED, vehicle=vid, since=left_at)))
         if self.run.mode is Mode.REALTIME:
-            # its clock and topology once its inbox is known to be reachable
-            self._rejoining.add(vid)
-            self.probe(vid)
+            if self._started:  # its clock and topology once its inbox is reachable
+                self._rejoining.add(vid)
+            self.probe(vid)  # (before the start: the common start follows the probes)
 
     def probe(self, vid: int) -> None:
         """Realtime: probe vehicle ``vid``'s inbox (again every PROBE_RETRY_S until it
@@ -807,6 +813,7 @@ class Shim:
         start = encode_inbox(Start(wall0=self._wall0, t0=self._t0, speed=speed))
         for i in self.ids:
             self.ports.put(self.keys.inbox(i), start)
+        self._started = True
         while True:
             now = self.now_sim()
             self.t = now

@@ -45,14 +45,16 @@ def _isolated(cfg: dict[str, Any]) -> Any:
     return zenoh.Config.from_json5(json.dumps(cfg))
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Any, list[Delivery],
-                                                                  list[dict[str, Any]]]:
+@pytest.fixture(scope="module", params=[0.05, 1.25], ids=["dt=0.05", "dt=1.25"])
+def reference(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+              ) -> tuple[Any, list[Delivery], list[dict[str, Any]]]:
     """The paper's example over 20 s: its fleet, what simulate delivered to VID, and
-    VID's telemetry."""
+    VID's telemetry.  With dt = 1.25 s (more than 0.1 h) the vehicle computes no output
+    ahead of its instant."""
     text = (ROOT / "scenarios" / "paper.toml").read_text().replace(
-        "duration = 300.0", "duration = 20.0")
-    assert "duration = 20.0" in text
+        "duration = 300.0", "duration = 20.0").replace(
+        "dt = 0.05 ", f"dt = {request.param} ")
+    assert "duration = 20.0" in text and f"dt = {request.param} " in text
     fleet = build_fleet(parse_scenario(text))
     ref = tmp_path_factory.mktemp("ref") / "sim.mcap"
     simulate(fleet, ref, progress=None, summary=Summary())
@@ -88,7 +90,15 @@ def _run_vehicle(fleet: Any, deliveries: list[Delivery], session: Any, port: int
     """Run VID's realtime loop against ``session`` playing the shim; its telemetry."""
     import zenoh
 
+    import cpf.agents.process as process
     from cpf.agents.process import Checkpoint, Counters, run_realtime
+
+    spins = [0]  # waits with no time left: the loop found nothing to do yet did not sleep
+    take = process.Inbox.take
+
+    def counting_take(self: Any, stop: threading.Event, timeout: float) -> Any:
+        spins[0] += timeout <= 0.0
+        return take(self, stop, timeout)
 
     keys = Keys(fleet.scenario.fleet)
     got: list[dict[str, Any]] = []
@@ -109,6 +119,7 @@ def _run_vehicle(fleet: Any, deliveries: list[Delivery], session: Any, port: int
                                                         lambda s: ready.set(), history=True)
         vehicle = threading.Thread(target=lambda: rc.append(run_realtime(
             core, vs, run, stop, Counters(), t_end, Checkpoint(tmp_path, VID))))
+        process.Inbox.take = counting_take  # type: ignore[method-assign]
         vehicle.start()
         try:
             assert ready.wait(10), "the vehicle never declared its token"
@@ -139,8 +150,12 @@ def _run_vehicle(fleet: Any, deliveries: list[Delivery], session: Any, port: int
         finally:
             stop.set()
             vehicle.join(15)
+            process.Inbox.take = take  # type: ignore[method-assign]
             alive.undeclare()
             sub.undeclare()
+    # the loop sleeps until it has something to do (it once spun through the lag after
+    # every delivery, or before every instant: thousands of waits with no time left)
+    assert spins[0] < 50, spins[0]
     return sorted(got, key=lambda d: d["seq"])
 
 
@@ -165,6 +180,9 @@ def test_without_the_lag_the_same_late_deliveries_change_the_trajectory(
 
     monkeypatch.setattr(process, "LAG_FRACTION", 0.0)
     fleet, deliveries, want = reference
+    if fleet.scenario.time.dt > SPEED * LATE_WALL_S:
+        pytest.skip("a delivery 25 ms late is within one step dt: without the lag it is "
+                    "applied at the same grid point too")
     got = _run_vehicle(fleet, deliveries, *router, tmp_path)
     assert len(got) == len(want)
     # the first delivery (t = 0) is applied at least one step dt late: from then on the

@@ -261,6 +261,7 @@ def test_a_restarted_vehicle_gets_the_clock_once_its_inbox_answers() -> None:
     from cpf.messages import Role, Start
 
     shim, ports = realtime_shim(3)
+    shim._started = True  # the run's start went out
     alive = shim.keys.alive(Role.VEHICLE, 2)
     shim.on_departure(alive)
     shim.on_arrival(alive)
@@ -271,3 +272,24 @@ def test_a_restarted_vehicle_gets_the_clock_once_its_inbox_answers() -> None:
     assert isinstance(sent[0], Start) and len(sent) >= 2  # the clock, then the topology
     shim.handle(Ready(2))  # a late second answer changes nothing
     assert len([d for k, d in ports.puts if k == inbox]) == len(sent)
+
+
+def test_a_vehicle_that_leaves_and_comes_back_before_the_start_waits_for_the_common_start(
+        ) -> None:
+    """Before the start there is no clock to hand over: a vehicle whose token goes and
+    comes back is probed again, the start waits for its answer, and it gets the one
+    start message every vehicle gets (a start of its own would carry no wall0 yet)."""
+    from cpf.messages import Role
+
+    shim, ports = probing_shim(silent=frozenset({2}))
+    for vid in (1, 3):
+        shim.probe(vid)
+        shim.pump(0.0)  # it answered
+    alive = shim.keys.alive(Role.VEHICLE, 2)
+    shim.on_departure(alive)
+    assert 2 in shim._unready  # still awaited
+    ports.silent = frozenset()
+    shim.on_arrival(alive)  # back: probed, and it answers
+    shim.pump(0.0)
+    assert shim._unready == {} and not shim._rejoining
+    assert not [d for k, d in ports.puts if k == shim.keys.inbox(2)]  # no start of its own
