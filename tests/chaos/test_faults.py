@@ -59,7 +59,9 @@ def test_frozen_vehicle_in_realtime_is_detected_recorded_and_fails_the_run(
     rd, out = cpf.cwd / "run", cpf.cwd / "rt.mcap"
     run = cpf.start("run", str(ROOT / "scenarios" / "paper.toml"), "--out", str(out),
                     "--run-dir", str(rd), "--mode", "realtime", "--speed", "10")
-    run.wait_line(r"running \(realtime\)", 120)
+    # a progress line: the clock runs (a vehicle frozen before the start only delays it:
+    # the shim waits for its inbox to answer)
+    run.wait_line(r"t = \d+(\.\d+)? s \(\d+ %\)", 120)
     _frozen_for(_pid(rd, "vehicle", 2), 6.0)
     rc, stdout = run.wait(200)
     assert rc == 1, stdout
