@@ -153,6 +153,10 @@ ASK_S = 2.0
 STATUS_TIMEOUT_S = 2.0
 
 
+class _AllFinished(Exception):
+    """Every program still awaited already exited 0: it came alive and did its part."""
+
+
 class Interrupted(Exception):
     """SIGINT/SIGTERM arrived while the launcher was waiting."""
 
@@ -471,15 +475,22 @@ class Launcher:
                 raise Interrupted()
 
     # ------------------------------------------------------------------ programs
-    def _check(self, progs: Sequence[Program]) -> None:
-        """Raise if the user interrupted or one of ``progs`` is no longer running."""
+    def _check(self, progs: Sequence[Program], *, finished: bool = False) -> None:
+        """Raise if the user interrupted or one of ``progs`` is no longer running;
+        ``finished``: raise :class:`_AllFinished` when every one of ``progs`` whose token
+        has not been seen exited 0."""
         if self.stop.is_set():
             raise Interrupted()
+        done = 0
+        seen = self.liveness.seen
+        unseen = [p for p in progs if p.alive_key(self.info.fleet) not in seen]
         for prog in progs:
             pi = self.rpc.info(prog.name)
             if pi["statename"] == "EXITED" and pi.get("exitstatus") == 0:
-                # it came alive and finished its part before its token reached us (a
-                # short run on a busy machine): its token's events are on their way
+                # it came alive and finished its part before we saw its token (a short
+                # run on a busy machine: the programs started before our session, and a
+                # token that came and went before it is in no history)
+                done += prog in unseen
                 continue
             if pi["statename"] not in ("RUNNING", "STARTING"):
                 msg = exit_messages(self.info.path).get(prog.name, pi["statename"].lower())
@@ -488,6 +499,8 @@ class Launcher:
                     f"{prog.name} stopped before it came alive ({msg}); see "
                     f"{self._rel(prog.log_file(self.info))}" + (f": {tail[0]}" if tail else "")
                 )
+        if finished and unseen and done == len(unseen):
+            raise _AllFinished()
 
     def _start(self, prog: Program) -> None:
         try:
@@ -542,8 +555,14 @@ class Launcher:
     def _wait_alive(self, progs: Sequence[Program], t0: float) -> None:
         keys = {p.alive_key(self.info.fleet) for p in progs}
         local = [p for p in progs if p not in self.remote]  # supervisord knows these
-        if not self.liveness.wait_seen(keys, self.start_timeout, lambda: self._check(local),
-                                       check_every=POLL_S, stop=self.stop):
+        try:
+            alive = self.liveness.wait_seen(
+                keys, self.start_timeout,
+                lambda: self._check(local, finished=len(local) == len(progs)),
+                check_every=POLL_S, stop=self.stop)
+        except _AllFinished:
+            alive = True
+        if not alive:
             if self.stop.is_set():
                 raise Interrupted()
             seen = self.liveness.seen

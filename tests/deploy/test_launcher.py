@@ -450,3 +450,43 @@ def test_warm_bytecode_compiles_stale_files_only(tmp_path: Path) -> None:
     assert warm_bytecode(tmp_path) == 0  # current: nothing to do
     (pkg / "a.py").write_text("X = 10  # changed, so its size differs\n")
     assert warm_bytecode(tmp_path) == 1
+
+
+def test_programs_that_finished_before_their_token_was_seen_count_as_alive() -> None:
+    """The logger and the vehicles start before the launcher's Zenoh session exists: in a
+    short run on a busy machine a token can come and go before the launcher subscribes
+    (no history holds it). A program that exited 0 meanwhile did its part; when every
+    program still awaited did so, the wait ends (it once timed out after 60 s, loaded
+    suite run). One that exited otherwise is still an error."""
+    import threading
+    from types import SimpleNamespace
+    from typing import Any, cast
+
+    from cpf.deploy.launcher import Launcher, LaunchError, _AllFinished
+
+    class Prog:
+        def __init__(self, name: str) -> None:
+            self.name = name
+
+        def alive_key(self, fleet: str) -> str:
+            return f"cpf/{fleet}/alive/{self.name}"
+
+        def log_file(self, info: Any) -> Path:
+            return Path("/nonexistent") / f"{self.name}.log"
+
+    states = {"logger": ("EXITED", 0), "vehicle-1": ("EXITED", 0), "vehicle-2": ("EXITED", 0)}
+    me = SimpleNamespace(
+        stop=threading.Event(), info=SimpleNamespace(fleet="f", path=Path("/nonexistent")),
+        liveness=SimpleNamespace(seen=frozenset({"cpf/f/alive/vehicle-2"})),
+        rpc=SimpleNamespace(info=lambda n: {"statename": states[n][0],
+                                            "exitstatus": states[n][1]}),
+        _rel=str)
+    progs = cast(Any, [Prog(n) for n in states])
+    with pytest.raises(_AllFinished):
+        Launcher._check(cast(Any, me), progs, finished=True)
+    Launcher._check(cast(Any, me), progs)  # without `finished`: no error, keep waiting
+    states["vehicle-1"] = ("RUNNING", 0)  # one still to come: keep waiting
+    Launcher._check(cast(Any, me), progs, finished=True)
+    states["vehicle-1"] = ("EXITED", 2)
+    with pytest.raises(LaunchError, match="vehicle-1 stopped before it came alive"):
+        Launcher._check(cast(Any, me), progs, finished=True)
