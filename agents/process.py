@@ -26,6 +26,7 @@ never fatal.
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 import queue
@@ -50,11 +51,11 @@ from cpf.agent import (
     TopologySwitch,
     Transmission,
 )
+from cpf.agents.direct import DirectIn
 from cpf.errors import CpfError, MessageError
 from cpf.lockstep import ack_of, apply_grant
 from cpf.messages import (
     HEARTBEAT_PERIOD_S,
-    INBOX_READY,
     LIMITS,
     ChiMessage,
     End,
@@ -70,6 +71,7 @@ from cpf.messages import (
     encode_ack,
     encode_chi,
     encode_heartbeat,
+    encode_ready,
     encode_telemetry,
     user_name,
 )
@@ -145,7 +147,12 @@ def load_setup(run: RunInfo, vehicle: int) -> VehicleSetup:
     if vehicle not in fleet.configs:
         raise CpfError(f"vehicle {vehicle} is not in scenario {run.scenario_path}")
     cfg = fleet.configs[vehicle]
-    return VehicleSetup(config=cfg, t_end=cfg.t0 + fleet.scenario.time.duration)
+    direct = None
+    if run.mode is Mode.REALTIME and run.direct:  # as the launcher's setup would say
+        direct = fleet.direct_bounds(
+            [vehicle], t_end=math.inf if run.forever else None).get(vehicle)
+    return VehicleSetup(config=cfg, t_end=cfg.t0 + fleet.scenario.time.duration,
+                        direct=direct)
 
 
 def load_core(run: RunInfo, vehicle: int) -> AgentCore:
@@ -390,7 +397,7 @@ def await_end(inbox: Inbox, stop: threading.Event, counters: Counters) -> int:
                   "the run", file=sys.stderr, flush=True)
             return EXIT_NO_END
         item = inbox.take(stop, min(POLL_S, left))
-        if item is None:
+        if item is None or isinstance(item, tuple):  # (a direct chi: the run is over)
             continue
         if not isinstance(item, bytes):  # a late query (lockstep): nothing to grant
             item.reply_err(dumps({"v": 1, "error": "the run has ended"}))
@@ -457,10 +464,23 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         qable.undeclare()
 
 
+def on_direct_sample(inbox: Inbox, key: str) -> Callable[[Any], None]:
+    """The callback of a direct edge's subscriber (``key``: the sender's chi key): (key,
+    payload), or (key, its size) when over the limit."""
+    def on_chi(sample: Any) -> None:
+        size = len(sample.payload)
+        inbox.q.put((key, sample.payload.to_bytes() if size <= LIMITS.chi else size))
+
+    return on_chi
+
+
 def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Event,
                  counters: Counters, t_end: float | None, ckpt: Checkpoint,
-                 resumed: bool = False) -> int:
+                 resumed: bool = False, direct: DirectIn | None = None) -> int:
     """Integrate against the wall clock from the shim's ``start`` until t_end.
+
+    ``direct``: the checks of this vehicle's direct edges; it then subscribes to the chi
+    of their senders itself (docs/protocol.md, "Direct edges").
 
     A checkpoint is written after every transmission.  A vehicle restarted from one
     (``resumed``) waits for the shim's ``start`` of its rejoin, which also says what the
@@ -472,12 +492,17 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
     outputs = Outputs(session, keys, vid, counters, wall_stamp=True)
     inbox = Inbox()
     sub = session.declare_subscriber(keys.inbox(vid), on_inbox_sample(inbox))
+    heard = () if direct is None else direct.sources
+    subs = [session.declare_subscriber(keys.chi(j), on_direct_sample(inbox, keys.chi(j)))
+            for j in heard]
     # The shim probes the inbox before it starts the run (or hands a restarted vehicle
     # the clock) and sends nothing to it until this answers: declared after the
-    # subscriber, so once the shim's router knows this, it knows the subscription
-    # (declarations travel in order).  The query's payload is not read.
+    # subscribers, so once the shim's router knows this, it knows the subscriptions
+    # (declarations travel in order).  The answer lists the direct edges subscribed to.
+    # The query's payload is not read.
+    ready = encode_ready(heard)
     probe = session.declare_queryable(
-        keys.inbox(vid), lambda query: query.reply(query.key_expr, INBOX_READY))
+        keys.inbox(vid), lambda query: query.reply(query.key_expr, ready))
     shim = watch_shim(session, keys, inbox)
     token = session.liveliness().declare_token(keys.alive(Role.VEHICLE, vid))
     t0 = core.t
@@ -491,6 +516,7 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         return now_sim if t_end is None else min(now_sim, t_end)
 
     dt = core.config.dt
+    counted_misjudged = 0  # direct chi a late switch showed were applied wrongly
     unsaved = False  # a transmission went out since the last checkpoint
     # the outputs of the next instant, computed up to one step dt before it and sent at it;
     # only where a step is short against h: a delivery that arrives in that step is
@@ -562,6 +588,24 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
             raw = inbox.take(stop, timeout)
             if raw is None:
                 continue
+            if isinstance(raw, tuple):  # a chi on a direct edge
+                assert direct is not None
+                key, data = raw
+                if wall0 is None:  # no clock yet (a restart before its start): as the inbox
+                    counters.reject(Reason.SEQUENCE.value, "direct chi before the start "
+                                                           "message")
+                    continue
+                now = target()
+                if isinstance(data, int):
+                    direct.oversize(key, data, now)
+                    continue
+                dl = direct.accept(key, data, now)
+                if dl is not None:
+                    if not held and (upto := due(now)) >= core.t:
+                        send(outputs.prepare(core.advance(upto)))
+                    core.queue(dl, at=max(dl.t_deliver, core.t))
+                    counters.deliveries += 1
+                continue
             try:
                 if isinstance(raw, int):
                     raise MessageError(Reason.SIZE.value, f"{raw} bytes, more than "
@@ -585,6 +629,12 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 for item in msg.items if isinstance(msg, InboxBatch) else (msg,):
                     if isinstance(item, TopologySwitch):
                         core.queue(item, at=max(item.t_effective, core.t))
+                        if direct is not None:  # chi judged before it came (a late switch)
+                            for dl in direct.switch(item):
+                                core.queue(dl, at=core.t)
+                                counters.deliveries += 1
+                            core.late_deliveries += direct.misjudged - counted_misjudged
+                            counted_misjudged = direct.misjudged
                     elif isinstance(item, Delivery):
                         core.queue(item, at=max(item.t_deliver, core.t))
                         counters.deliveries += 1
@@ -597,7 +647,13 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         token.undeclare()
         shim.undeclare()
         probe.undeclare()
+        for s in subs:
+            s.undeclare()
         sub.undeclare()
+        if direct is not None:
+            direct.rejects.flush()
+            for reason, n in direct.rejects.by_reason.items():
+                counters.rejected[f"direct-{reason}"] = n
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
@@ -704,9 +760,16 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
                 if run.mode is Mode.LOCKSTEP:
                     rc = run_lockstep(core, session, run, stop, counters, ckpt, resume)
                 else:
+                    direct = None if setup.direct is None or not run.direct else DirectIn(
+                        Keys(run.fleet), vehicle, setup.direct, setup.config.neighbors, say)
                     rc = run_realtime(core, session, run, stop, counters,
                                       None if run.forever else scn_end, ckpt,
-                                      resumed=resume is not None)
+                                      resumed=resume is not None, direct=direct)
+                    if direct is not None:
+                        say(f"vehicle {vehicle}: direct edges from {list(direct.sources)}: "
+                            f"{direct.accepted} accepted, {direct.rejects.total} refused, "
+                            f"{direct.not_neighbour} from non-neighbours (not applied), "
+                            f"{direct.misjudged} judged under an old topology")
         except StopRequested:
             say(f"vehicle {vehicle}: stop requested at t = {core.t:.3f} s")
             rc = 0

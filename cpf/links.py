@@ -545,6 +545,19 @@ class NetworkModel:
         if self._medium is not None:
             self._medium.forget(before)
 
+    def always_delivers(self, src: int, dst: int) -> bool:
+        """Whether edge src -> dst delivers every transmission at once and unchanged,
+        whatever its time, sequence number or the positions: an ideal link outside every
+        outage window, with no acoustic channel (what :meth:`decide` then returns does not
+        depend on anything but ``tx``).  Such an edge can be routed by Zenoh itself in
+        realtime (see docs/protocol.md, "Direct edges").  Creates no edge state."""
+        if self._ideal:
+            return True
+        if self._acoustic is not None:
+            return False
+        return (self.spec.link(src, dst).is_ideal
+                and not any(w.affects(src, dst) for w in self.spec.windows))
+
     def _edge(self, src: int, dst: int) -> _Edge:
         link = self.spec.link(src, dst)
         windows = tuple(
@@ -563,7 +576,7 @@ class NetworkModel:
                 channel = self._modems.get(src)
                 if channel is None:
                     channel = self._modems[src] = _Channel(cap)
-        trivial = link.is_ideal and not windows and self._acoustic is None
+        trivial = link.is_ideal and not windows and self._acoustic is None  # always_delivers
         e = _Edge(link, _edge_key(self.seed, src, dst), windows, channel, trivial)
         self._edges[(src, dst)] = e
         return e

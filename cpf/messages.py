@@ -592,10 +592,37 @@ class Heartbeat:
 #: Wall seconds between two heartbeats of a vehicle (the shim's freeze bound is at
 #: least 2 s: four missed heartbeats).
 HEARTBEAT_PERIOD_S = 0.5
-#: A realtime vehicle's answer to the shim's probe of its inbox (a query on the inbox
-#: key, answered by a queryable declared after the inbox subscriber): the shim's router
-#: knows the route to the subscription (docs/protocol.md, "Realtime start").
+#: A realtime vehicle's answer to the shim's probe of its inbox with no direct edge
+#: (:func:`encode_ready`).
 INBOX_READY = b'{"v":1,"kind":"ready"}'
+#: Largest number of direct senders a ready message may list.
+READY_DIRECT_MAX = 4096
+
+
+def encode_ready(direct: Sequence[int] = ()) -> bytes:
+    """A realtime vehicle's answer to the shim's probe of its inbox (a query on the inbox
+    key, answered by a queryable declared after the inbox subscriber and after the
+    subscribers of its direct edges): the shim's router knows the route to these
+    subscriptions (docs/protocol.md, "Realtime start").  ``direct``: the senders whose
+    chi the vehicle subscribed to (its direct edges), ascending."""
+    if not direct:
+        return INBOX_READY
+    return dumps({"v": SCHEMA_VERSION, "kind": "ready", "direct": sorted(direct)})
+
+
+def decode_ready(raw: bytes | str) -> tuple[int, ...]:
+    """The direct senders listed by a ready message (MessageError if it is not one)."""
+    def build(obj: dict[str, Any]) -> tuple[int, ...]:
+        _kind(obj, "ready")
+        if "direct" not in obj:
+            return ()
+        ids = _list(obj, "direct")
+        if len(ids) > READY_DIRECT_MAX or not all(
+                isinstance(j, int) and not isinstance(j, bool) and j >= 1 for j in ids):
+            raise MessageError(Reason.TYPE.value, "field 'direct' is not a list of ids")
+        return tuple(sorted(set(ids)))
+
+    return _decode(raw, LIMITS.inbox, build)
 
 
 def encode_heartbeat(hb: Heartbeat) -> bytes:

@@ -103,6 +103,9 @@ class RunInfo:
         run_dir: absolute path of this directory.
         foxglove: the logger adds the channels derived for Foxglove (:mod:`cpf.foxglove`)
             to the trace (``cpf run --no-foxglove``: false).
+        direct: realtime, Zenoh itself carries the chi of the direct edges to their
+            receivers (docs/protocol.md, "Direct edges"); false (``cpf run --via-shim``):
+            the shim forwards every delivery.
     """
 
     run_id: str
@@ -116,6 +119,7 @@ class RunInfo:
     run_dir: str
     v: int = 1
     foxglove: bool = True
+    direct: bool = True
 
     def __post_init__(self) -> None:
         if not _FLEET_RE.match(self.fleet):
@@ -209,6 +213,7 @@ class RunInfo:
                 out=str(raw["out"]),
                 run_dir=str(raw["run_dir"]),
                 foxglove=_flag(raw.get("foxglove", True), "foxglove"),
+                direct=_flag(raw.get("direct", True), "direct"),
             )
         except KeyError as exc:
             raise RunDirError(f"{p}: missing field {exc.args[0]!r}") from None
@@ -342,10 +347,13 @@ SETUP_VERSION = 1
 @dataclass(frozen=True)
 class VehicleSetup:
     """What one vehicle process needs to start: its agent configuration and the end of
-    the run on the simulated clock (s)."""
+    the run on the simulated clock (s); in realtime, the bounds it checks what its direct
+    edges bring against (the shim's, restricted to those senders; None: no direct edge).
+    """
 
     config: Any  # cpf.agent.AgentConfig (not imported here: this module stays light)
     t_end: float
+    direct: Any = None  # cpf.network.ingress.Bounds | None
 
 
 class _SetupUnpickler(pickle.Unpickler):
@@ -363,15 +371,19 @@ def setup_path(info: RunInfo, vid: int) -> Path:
     return info.path / SETUP_DIR / f"vehicle-{int(vid)}.pkl"
 
 
-def write_vehicle_setups(info: RunInfo, configs: Mapping[int, Any], duration: float) -> None:
+def write_vehicle_setups(info: RunInfo, configs: Mapping[int, Any], duration: float, *,
+                         direct: Mapping[int, Any] | None = None) -> None:
     """Write every vehicle's setup (mode 0644: the configuration is no secret); the run
-    ends ``duration`` s after each configuration's t0."""
+    ends ``duration`` s after each configuration's t0.  ``direct``: vehicle -> the bounds
+    of its direct edges (:meth:`cpf.fleet.Fleet.direct_bounds`)."""
     d = info.path / SETUP_DIR
     d.mkdir(exist_ok=True)
     os.chmod(d, 0o755)
     for vid, cfg in configs.items():
         data = pickle.dumps({"v": SETUP_VERSION, "vid": int(vid),
-                             "setup": VehicleSetup(config=cfg, t_end=cfg.t0 + float(duration))},
+                             "setup": VehicleSetup(
+                                 config=cfg, t_end=cfg.t0 + float(duration),
+                                 direct=None if direct is None else direct.get(vid))},
                             protocol=pickle.HIGHEST_PROTOCOL)
         write_shared(setup_path(info, vid), data)
 

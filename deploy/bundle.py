@@ -30,6 +30,7 @@ for a single-host run.
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 import sys
@@ -190,8 +191,11 @@ def render_bundles(
     placement = hosts.placement(scn.vehicle_ids)
     program_hosts = hosts.program_hosts(scn.vehicle_ids)
     fleet_name = f"{scn.fleet}-{secrets.token_hex(3)}"
+    run_mode = Mode(scn.time.mode.value) if mode is None else mode
     fleet = build_fleet(scn)
     design = fleet.design_json()
+    # realtime direct edges: each receiver may subscribe to these senders' chi
+    direct = fleet.direct_sources() if run_mode is Mode.REALTIME else None
     members = [h.name for h in hosts.hosts if h.name != hosts.shim]
     users = [user_name(Role.LOGGER), user_name(Role.OPERATOR)]
     users += [user_name(Role.VEHICLE, i) for i in scn.vehicle_ids]
@@ -199,7 +203,6 @@ def render_bundles(
     creds = generate_credentials(users)
     shim_zid = draw_zid()
     shim_endpoint = hosts.router_endpoint(hosts.shim)
-    run_mode = Mode(scn.time.mode.value) if mode is None else mode
     root.mkdir(parents=True, exist_ok=True)
     dirs: dict[str, Path] = {}
     for h in hosts.hosts:
@@ -220,7 +223,9 @@ def render_bundles(
         write_shared(d / "scenario.toml", scn.source_text)
         write_run_design(info, design)
         vids = placement[h.name]
-        write_vehicle_setups(info, {v: fleet.configs[v] for v in vids}, scn.time.duration)
+        write_vehicle_setups(info, {v: fleet.configs[v] for v in vids}, scn.time.duration,
+                             direct=None if direct is None else fleet.direct_bounds(
+                                 vids, t_end=math.inf if forever else None))
         local_users = [u for u in (_user_of(n) for n in local) if u is not None]
         if h.name == hosts.shim:
             local_users.append(user_name(Role.OPERATOR))
@@ -232,13 +237,14 @@ def render_bundles(
         acl = list(fleet_acl(fleet_name, vids,
                              logger_user=user_name(Role.LOGGER) if logger_here else None,
                              operator_user=user_name(Role.OPERATOR) if h.name == hosts.shim
-                             else None))
+                             else None, direct=direct))
         dictionary = {u: creds[u] for u in local_users}
         if h.name == hosts.shim:
             for m in members:
                 behind = fleet_acl(fleet_name, placement[m],
                                    logger_user=user_name(Role.LOGGER)
-                                   if m == hosts.logger else None, operator_user=None)
+                                   if m == hosts.logger else None, operator_user=None,
+                                   direct=direct)
                 acl += link_rules(behind, link_user(m))
                 dictionary[link_user(m)] = creds[link_user(m)]
             cfg = host_router_config_dict(

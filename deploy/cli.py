@@ -87,13 +87,15 @@ def _launch(args: argparse.Namespace, cmd: str, *, forever: bool) -> int:
 
         if args.no_foxglove:
             return _fail(cmd, "--no-foxglove is not supported with --hosts (yet)")
+        if args.via_shim:
+            return _fail(cmd, "--via-shim is not supported with --hosts (yet)")
 
         assert out is not None
         return run_on_lab(args, mode=mode, speed=speed, out=out)
     try:
         runs_dir = None if args.runs_dir is None else runs_root(args.runs_dir, os.environ)
         run = prepare(args.scenario, out, mode, speed, forever, args.run_dir, runs_dir=runs_dir,
-                      foxglove=not args.no_foxglove)
+                      foxglove=not args.no_foxglove, direct=not args.via_shim)
     except ScenarioError as exc:
         return _fail(cmd, f"{args.scenario}: {exc}")
     except (LaunchError, CpfError, OSError) as exc:
@@ -147,6 +149,9 @@ def add_fleet_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs-dir", metavar="DIR", help=RUNS_DIR_HELP)
 
 
+VIA_SHIM_HELP = ("realtime: the shim forwards every delivery, also on the direct edges "
+                 "(ideal links, which Zenoh otherwise carries from sender to receiver "
+                 "itself; see docs/protocol.md); for comparisons")
 NO_FOXGLOVE_HELP = ("the logger leaves out the channels derived for Foxglove "
                     "(/foxglove/scene, /foxglove/vehicle/ID/pose and /location); the fleet's "
                     "topics are unchanged")
@@ -180,6 +185,7 @@ def add_parsers(sub: Any) -> None:
                    help="run across the hosts of a lab (network namespaces, as root; see "
                         "docs/hosts.md), e.g. deploy/lab/three-hosts.toml")
     p.add_argument("--no-foxglove", action="store_true", help=NO_FOXGLOVE_HELP)
+    p.add_argument("--via-shim", action="store_true", help=VIA_SHIM_HELP)
     p.set_defaults(func=cmd_run, exit_at_once=True)
 
     p = sub.add_parser(
@@ -200,6 +206,7 @@ def add_parsers(sub: Any) -> None:
                    help="run directory to create (default RUNS/<fleet>-<time>-<hex>)")
     p.add_argument("--runs-dir", metavar="RUNS", help=RUNS_DIR_HELP)
     p.add_argument("--no-foxglove", action="store_true", help=NO_FOXGLOVE_HELP)
+    p.add_argument("--via-shim", action="store_true", help=VIA_SHIM_HELP)
     p.set_defaults(func=cmd_up, exit_at_once=True)
 
     p = sub.add_parser("fleets", help="the fleets that are up: name, mode, since, processes up",

@@ -46,6 +46,7 @@ The scenario is loaded once per command (:func:`prepare` hands it to :func:`laun
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import secrets
 import signal
@@ -183,6 +184,7 @@ def prepare(
     python: str = sys.executable,
     runs_dir: Path | None = None,
     foxglove: bool = True,
+    direct: bool = True,
 ) -> PreparedRun:
     """Create the run directory of a new run of ``scenario_path``.
 
@@ -199,6 +201,7 @@ def prepare(
         runs_dir: where new run directories go; None: :func:`cpf.rundir.runs_root`
             (``$CPF_RUNS_DIR``, else the per-user XDG state directory).
         foxglove: the logger adds the channels derived for Foxglove (``--no-foxglove``).
+        direct: realtime direct edges (false: ``--via-shim``, the shim forwards all).
     """
     from cpf.network.zenoh_config import free_tcp_port
 
@@ -232,6 +235,7 @@ def prepare(
         out=str(out_path),
         run_dir=str(rd),
         foxglove=foxglove,
+        direct=direct,
     )
     programs = fleet_programs(info, scn.vehicle_ids)
     # Least privilege (deploy/accounts.py): as root, every program runs as its own system
@@ -446,7 +450,11 @@ class Launcher:
             fleet = build_fleet(self.scenario)
             write_run_design(self.info, fleet.design_json())
             # each vehicle starts from its own setup file: no scenario, SOCP or numpy
-            write_vehicle_setups(self.info, fleet.configs, self.scenario.time.duration)
+            info = self.info
+            direct = (fleet.direct_bounds(t_end=math.inf if info.forever else None)
+                      if info.mode is Mode.REALTIME and info.direct else None)
+            write_vehicle_setups(info, fleet.configs, self.scenario.time.duration,
+                                 direct=direct)
         except (CpfError, OSError) as exc:
             self._design_error = f"gain design failed: {exc}"
 

@@ -42,7 +42,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
@@ -53,7 +53,6 @@ from cpf.errors import CpfError, MessageError
 from cpf.fleet import Fleet, build_fleet
 from cpf.messages import (
     INBOX_BATCH_MAX,
-    INBOX_READY,
     LIMITS,
     NET_EVENT_BATCH_MAX,
     Ack,
@@ -72,6 +71,7 @@ from cpf.messages import (
     TopologyAnnouncement,
     decode_ack,
     decode_logger_done,
+    decode_ready,
     encode_batch,
     encode_grant,
     encode_inbox,
@@ -177,9 +177,11 @@ class ReplyDone:
 @dataclass(frozen=True)
 class Ready:
     """Realtime: vehicle ``vid`` answered the probe of its inbox (its subscription is
-    routable from the shim)."""
+    routable from the shim); ``direct``: the senders whose chi it subscribed to itself
+    (its direct edges)."""
 
     vid: int
+    direct: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -294,6 +296,14 @@ class Shim:
         #: and the restarted vehicles to hand the clock to once theirs answers
         self._unready: dict[int, float] = {}
         self._rejoining: set[int] = set()
+        #: realtime direct edges (docs/protocol.md, "Direct edges"): receiver -> the
+        #: senders whose chi Zenoh may carry to it (the ACL allows these subscriptions),
+        #: and -> those it said it subscribed to (its probe's answer): the shim sends no
+        #: delivery on these edges, it still routes and accounts each one
+        self._direct_allowed: dict[int, tuple[int, ...]] = (
+            fleet.direct_sources() if run.mode is Mode.REALTIME and run.direct else {})
+        self._direct: dict[int, frozenset[int]] = {}
+        self.direct_deliveries = 0
         self._started = False  # realtime: the start message went out
         #: the logger's end-of-trace message, once it came
         self.logger_done: LoggerDone | None = None
@@ -468,6 +478,7 @@ class Shim:
         elif isinstance(ev, ReplyDone):
             self._done.add((ev.vid, ev.n))
         elif isinstance(ev, Ready):
+            self.on_direct(ev.vid, ev.direct)
             if self._unready.pop(ev.vid, None) is not None and ev.vid in self._rejoining:
                 self._rejoining.discard(ev.vid)
                 self.rejoin_realtime(ev.vid)
@@ -599,6 +610,17 @@ class Shim:
             if self._started:  # its clock and topology once its inbox is reachable
                 self._rejoining.add(vid)
             self.probe(vid)  # (before the start: the common start follows the probes)
+
+    def on_direct(self, vid: int, subscribed: tuple[int, ...]) -> None:
+        """Vehicle ``vid`` subscribed to the chi of ``subscribed`` (its probe's answer):
+        the edges the ACL allows and it subscribed to are direct; any other delivery to
+        it goes through its inbox (a vehicle that did not subscribe loses nothing)."""
+        allowed = set(self._direct_allowed.get(vid, ()))
+        got = set(subscribed)
+        if got != allowed:
+            self.log(f"shim: vehicle {vid} subscribed to the chi of {sorted(got)} itself, "
+                     f"direct edges allow {sorted(allowed)}: the shim forwards the others")
+        self._direct[vid] = frozenset(allowed & got)
 
     def probe(self, vid: int) -> None:
         """Realtime: probe vehicle ``vid``'s inbox (again every PROBE_RETRY_S until it
@@ -787,8 +809,12 @@ class Shim:
         self._events_out.extend(nev for _dst, _dl, nev in self.core.settle(now))
         cache: dict[tuple[int, int, float, float], bytes] = {}
         batches: dict[int, list[bytes]] = {}
+        direct = self._direct
         for dst, ev in self.core.due(now):
             if isinstance(ev, Delivery):
+                if ev.src in direct.get(dst, ()):
+                    self.direct_deliveries += 1  # Zenoh carried the chi to dst itself
+                    continue
                 k = (ev.src, ev.seq, ev.t_deliver, ev.chi)
                 data = cache.get(k)
                 if data is None:
@@ -808,6 +834,10 @@ class Shim:
         speed = self.run.speed
         self.announce_new()
         self.await_ready()  # every inbox reachable: nothing sent to one can be lost
+        if self._direct_allowed:
+            n = sum(len(v) for v in self._direct.values())
+            self.log(f"shim: {n} direct edges (Zenoh carries their chi to the receiver; the "
+                     "shim routes and accounts them)")
         # t0 a little ahead: every vehicle has the start message before its first instant
         self._wall0 = self.clock() + START_LEAD_S
         start = encode_inbox(Start(wall0=self._wall0, t0=self._t0, speed=speed))
@@ -972,8 +1002,13 @@ class ZenohPorts:
 
         def on_reply(reply: Any) -> None:
             ok = reply.ok
-            if ok is not None and ok.payload.to_bytes() == INBOX_READY:
-                inbound.put(Ready(vid))
+            if ok is None or len(ok.payload) > LIMITS.inbox:
+                return
+            try:
+                direct = decode_ready(ok.payload.to_bytes())
+            except MessageError:  # not an answer to the probe: as no answer
+                return
+            inbound.put(Ready(vid, direct))
 
         self.session.get(self.keys.inbox(vid),
                          self._zenoh.handlers.Callback(on_reply, indirect=False),
@@ -1043,7 +1078,8 @@ def declare_inputs(session: Any, keys: Keys, inbound: Inbound) -> list[Any]:
 HOST_ROUTER_FILE = "router.json5"
 
 
-def router_config_for_run(run: RunInfo, vehicle_ids: tuple[int, ...]) -> Any:
+def router_config_for_run(run: RunInfo, vehicle_ids: tuple[int, ...],
+                          direct: Mapping[int, Sequence[int]] | None = None) -> Any:
     """The router of a run: loopback port, the run's credentials, the fleet ACL; in a
     host bundle, the bundle's ``router.json5`` (also listening for the other hosts'
     routers, its ACL covering their links too)."""
@@ -1058,7 +1094,7 @@ def router_config_for_run(run: RunInfo, vehicle_ids: tuple[int, ...]) -> Any:
         except (OSError, zenoh.ZError) as exc:
             raise ShimError(f"{host_cfg}: cannot load the router's configuration: {exc}") \
                 from None
-    acl = fleet_acl(run.fleet, vehicle_ids)
+    acl = fleet_acl(run.fleet, vehicle_ids, direct=direct)
     return router_config(run.router_port, credentials_file=run.credentials_file, acl=acl)
 
 
@@ -1083,7 +1119,9 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
-    cfg = router_config_for_run(run, fleet.graph.ids)
+    cfg = router_config_for_run(
+        run, fleet.graph.ids,
+        direct=fleet.direct_sources() if run.mode is Mode.REALTIME and run.direct else None)
     keys = Keys(run.fleet)
     inbound = Inbound()
     with zenoh.open(cfg) as session:
@@ -1101,7 +1139,8 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
             else:
                 shim.run_realtime()
             say(f"shim: {shim.grants} grants, {shim.core.delivered} delivered, "
-                f"{shim.core.dropped} dropped in {time.perf_counter() - t_wall:.2f} s wall; "
+                f"{shim.core.dropped} dropped ({shim.direct_deliveries} delivered on direct "
+                f"edges) in {time.perf_counter() - t_wall:.2f} s wall; "
                 f"rejected {shim.rejects.total} {shim.rejects.by_reason or ''}")
             shim.finish()
             shim.close_faults()

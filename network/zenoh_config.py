@@ -252,8 +252,13 @@ def fleet_keys(fleet: str) -> Keys:
 # --------------------------------------------------------------------------- ACL
 
 
-def vehicle_rules(fleet: str, vehicle_id: int) -> tuple[AclRule, ...]:
+def vehicle_rules(fleet: str, vehicle_id: int,
+                  direct_from: Sequence[int] = ()) -> tuple[AclRule, ...]:
     """The rules of vehicle i (user ``vehicle-{i}``): its own keys and nothing else.
+
+    ``direct_from``: the senders j whose ``vehicle/{j}/chi`` it may also subscribe to and
+    receive (realtime direct edges, :meth:`cpf.fleet.Fleet.direct_sources`); nothing else
+    of theirs.
 
     Publish only ``vehicle/{i}/chi``, ``vehicle/{i}/state`` and
     ``vehicle/{i}/heartbeat``; subscribe only
@@ -271,11 +276,12 @@ def vehicle_rules(fleet: str, vehicle_id: int) -> tuple[AclRule, ...]:
     shim_alive = k.alive_of(Role.SHIM)
     ing, eg = (AclFlow.INGRESS,), (AclFlow.EGRESS,)
     m = AclMessage
+    heard = tuple(k.chi(_check_id(j)) for j in direct_from if j != vehicle_id)
     return (
         AclRule(u, (m.PUT,), (k.chi(vehicle_id), k.state(vehicle_id),
                               k.heartbeat(vehicle_id)), ing),
-        AclRule(u, (m.DECLARE_SUBSCRIBER,), inbox, ing),
-        AclRule(u, (m.PUT,), inbox, eg),
+        AclRule(u, (m.DECLARE_SUBSCRIBER,), inbox + heard, ing),
+        AclRule(u, (m.PUT,), inbox + heard, eg),
         AclRule(u, (m.DECLARE_QUERYABLE, m.REPLY), own_inbox, ing),
         AclRule(u, (m.QUERY,), own_inbox, eg),
         AclRule(u, (m.LIVELINESS_TOKEN,), (k.alive(Role.VEHICLE, vehicle_id),), ing),
@@ -331,8 +337,12 @@ def fleet_acl(
     logger_user: str | None = LOGGER_USER,
     operator_user: str | None = OPERATOR_USER,
     extra_rules: Sequence[AclRule] = (),
+    direct: Mapping[int, Sequence[int]] | None = None,
 ) -> tuple[AclRule, ...]:
     """All ACL rules of a fleet: vehicles, logger, operator, then ``extra_rules``.
+
+    ``direct``: receiver -> the senders whose chi it may subscribe to (realtime direct
+    edges, :meth:`cpf.fleet.Fleet.direct_sources`); None or absent: none.
 
     ``logger_user``/``operator_user`` = None leaves that role out (its user then
     matches no subject and is denied everything).  The shim needs no rule: its
@@ -342,7 +352,7 @@ def fleet_acl(
         raise ZenohConfigError(f"duplicate vehicle ids in {list(vehicle_ids)}")
     rules: list[AclRule] = []
     for i in vehicle_ids:
-        rules.extend(vehicle_rules(fleet, i))
+        rules.extend(vehicle_rules(fleet, i, () if direct is None else direct.get(i, ())))
     if logger_user is not None:
         rules.extend(logger_rules(fleet, username=logger_user))
     if operator_user is not None:
