@@ -269,7 +269,8 @@ def run_fleet(scenario: Path, run_dir: Path, out: Path, *, mode: str = "lockstep
               speed: float = 1.0, label: str = "", sample: bool = True,
               interval: float = SAMPLE_S,
               on_line: Callable[[str], None] | None = None,
-              allow_failure: bool = False, hosts: Path | None = None) -> FleetRun:
+              allow_failure: bool = False, hosts: Path | None = None,
+              extra: Sequence[str] = ()) -> FleetRun:
     """One ``cpf run`` of ``scenario`` in ``run_dir``, measured (see the module docstring).
 
     ``on_line`` is called (in a reader thread) with each line ``cpf run`` prints, as
@@ -279,7 +280,7 @@ def run_fleet(scenario: Path, run_dir: Path, out: Path, *, mode: str = "lockstep
     this lab file (``cpf run --hosts``).
     """
     cmd = [sys.executable, "-m", "cpf.cli", "run", str(scenario), "--out", str(out),
-           "--run-dir", str(run_dir), "--mode", mode, "--speed", repr(speed)]
+           "--run-dir", str(run_dir), "--mode", mode, "--speed", repr(speed), *extra]
     shim_dir = run_dir
     if hosts is not None:
         from cpf.deploy.hosts import load_hosts

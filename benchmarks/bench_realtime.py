@@ -57,6 +57,7 @@ import argparse
 import json
 import os
 import queue
+import re
 import shutil
 import sys
 import tempfile
@@ -237,11 +238,24 @@ def parse_nice(items: list[str]) -> dict[str, int]:
     return out
 
 
+def direct_count(run_dir: Path) -> int:
+    """Deliveries the shim accounted on direct edges (its summary line)."""
+    text = (run_dir / "logs" / "shim.log").read_text()
+    m = re.search(r"\((\d+) delivered on direct edges\)", text)
+    if m is None:
+        raise BenchError(f"{run_dir}/logs/shim.log: no summary line")
+    return int(m.group(1))
+
+
 def bench_fleet_realtime(work: Path, n: int, duration: float, speed: float,
                          topology: str = "complete", nice: dict[str, int] | None = None,
-                         tdma_slot: float | None = None) -> None:
+                         tdma_slot: float | None = None, via_shim: bool = False
+                         ) -> dict[str, Any]:
+    """One realtime fleet run; its figures (ms) as a dict for ``--json``."""
+    how = ("--via-shim: the shim forwards every delivery" if via_shim else
+           "direct edges: Zenoh carries chi_j to the receivers, the shim accounts")
     print(f"== A. realtime fleet: line_fleet_toml({n}), {topology} topology, h = 1 s, "
-          f"{duration:g} s at speed {speed:g}, {os.cpu_count()} cores")
+          f"{duration:g} s at speed {speed:g}, {os.cpu_count()} cores; {how}")
     scn = work / f"rt{n}.toml"
     text = line_fleet_toml(n, duration=duration, h=1.0, topology=topology, mode="realtime",
                            fleet=f"rt{n}")
@@ -249,7 +263,7 @@ def bench_fleet_realtime(work: Path, n: int, duration: float, speed: float,
         text += f"[network.tdma]\nslot = {tdma_slot!r}\nguard = 0.0\n"
         print(f"   with a TDMA frame: vehicle k sends at t_k + (k - 1) {tdma_slot:g} s")
     scn.write_text(text)
-    run_dir = work / "rt-run"
+    run_dir = work / ("rt-run-via-shim" if via_shim else "rt-run")
     obs = Observer(run_dir, (KeyKind.CHI, KeyKind.INBOX))
     reniced: list[str] = []
 
@@ -259,8 +273,9 @@ def bench_fleet_realtime(work: Path, n: int, duration: float, speed: float,
             reniced.append(renice(run_dir, nice))
 
     try:
-        f = run_fleet(scn, run_dir, work / "rt.mcap", mode="realtime", speed=speed,
-                      label=f"realtime {n}", sample=False, on_line=on_line)
+        f = run_fleet(scn, run_dir, work / f"{run_dir.name}.mcap", mode="realtime",
+                      speed=speed, label=f"realtime {n}", sample=False, on_line=on_line,
+                      extra=("--via-shim",) if via_shim else ())
     finally:
         obs.close()
     if reniced:
@@ -274,23 +289,40 @@ def bench_fleet_realtime(work: Path, n: int, duration: float, speed: float,
     sources = [("logger (MCAP publish_time)", from_mcap(f.out))]
     if obs.error is None:
         sources.append(("observer client", from_observer(obs)))
+    n_direct = direct_count(run_dir)
+    print(f"-- deliveries: {f.delivered} accounted by the shim, {n_direct} of them on direct "
+          "edges: those take the path 'direct' below (sender -> router -> receiver, the "
+          "receiver a client of the router like the observer), the shim adds nothing to it")
+    figures: dict[str, Any] = {"vehicles": n, "speed": speed, "via_shim": via_shim,
+                               "delivered": f.delivered, "direct_deliveries": n_direct}
     for label, rx in sources:
         lat = latencies(rx)
+        # every delivery: through the inbox (measured) or on a direct edge (0 added)
+        added = np.concatenate([lat.added_ms, np.zeros(n_direct)])
         print(f"-- receive times from the {label}: {len(rx.chi)} chi, "
-              f"{len(rx.deliveries)} deliveries ({lat.unmatched} without their chi)")
-        print(f"   direct (vehicle -> router -> client):      {fmt_dist(lat.direct_ms)}")
+              f"{len(rx.deliveries)} inbox deliveries ({lat.unmatched} without their chi)")
+        direct_ms = np.array([(recv - wall) / 1e6 for (_t, wall, recv) in rx.chi.values()])
+        print(f"   direct (vehicle -> router -> client):      {fmt_dist(direct_ms)}")
         print(f"   via shim (-> shim -> inbox -> client):     {fmt_dist(lat.via_ms)}")
-        print(f"   added by the shim (via - direct):          {fmt_dist(lat.added_ms)}")
-        print("   added p50 by the rank of the chi's send among those of its instant t_k: "
-              + ", ".join(f"#{k + 1} {v:.2f}" for k, v in enumerate(lat.added_by_rank_p50_ms))
-              + " ms")
-        a50, a99 = pct(lat.added_ms, 50), pct(lat.added_ms, 99)
+        print(f"   added by the shim (via - direct), inbox:   {fmt_dist(lat.added_ms)}")
+        if lat.added_by_rank_p50_ms:
+            print("   added p50 by the rank of the chi's send among those of its instant t_k: "
+                  + ", ".join(f"#{k + 1} {v:.2f}"
+                              for k, v in enumerate(lat.added_by_rank_p50_ms)) + " ms")
+        print(f"   added by the shim, every delivery:         {fmt_dist(added)}")
+        a50, a99 = pct(added, 50), pct(added, 99)
+        figures[label.split()[0]] = {
+            "direct_p50_ms": pct(direct_ms, 50), "direct_p99_ms": pct(direct_ms, 99),
+            "added_p50_ms": a50, "added_p99_ms": a99,
+            "inbox_added_p50_ms": pct(lat.added_ms, 50) if lat.added_ms.size else None,
+            "inbox_added_p99_ms": pct(lat.added_ms, 99) if lat.added_ms.size else None}
         print(f"   added p50 {a50:.3f} ms: {'meets' if a50 <= TARGET_ADDED_P50_MS else 'MISSES'}"
               f" <= {TARGET_ADDED_P50_MS} (ratio {a50 / TARGET_ADDED_P50_MS:.2f}); added p99 "
               f"{a99:.3f} ms: {'meets' if a99 <= TARGET_ADDED_P99_MS else 'MISSES'} <= "
               f"{TARGET_ADDED_P99_MS} (ratio {a99 / TARGET_ADDED_P99_MS:.2f})")
     jit = jitter(sources[0][1])
     j99 = pct(jit.all_ms, 99)
+    figures["jitter_p50_ms"], figures["jitter_p99_ms"] = pct(jit.all_ms, 50), j99
     print(f"-- jitter wall_ns - (wall0 + (t_k - t0)/speed): {fmt_dist(jit.all_ms)}")
     print(f"   p99 {j99:.3f} ms: {'meets' if j99 <= TARGET_JITTER_P99_MS else 'MISSES'} <= "
           f"{TARGET_JITTER_P99_MS} (ratio {j99 / TARGET_JITTER_P99_MS:.2f})")
@@ -299,6 +331,7 @@ def bench_fleet_realtime(work: Path, n: int, duration: float, speed: float,
               f"#{k + 1} {a:.2f}/{b:.2f}"
               for k, (a, b) in enumerate(zip(jit.by_rank_p50_ms, jit.by_rank_p99_ms,
                                              strict=True))))
+    return figures
 
 
 # --------------------------------------------------------------------------- micro-benchmarks
@@ -779,6 +812,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--skip-fleet", action="store_true")
     ap.add_argument("--skip-micro", action="store_true")
     ap.add_argument("--keep", type=Path, default=None, help="keep the run under this directory")
+    ap.add_argument("--via-shim", action="store_true",
+                    help="A with 'cpf run --via-shim' only (the shim forwards every delivery)")
+    ap.add_argument("--compare-via-shim", action="store_true",
+                    help="A twice, side by side: direct edges, then --via-shim")
+    ap.add_argument("--json", type=Path, default=None, metavar="FILE",
+                    help="also write the figures of A as JSON to FILE")
     args = ap.parse_args(argv)
     if args.router_side is not None:
         return router_side_child(args.router_side, args.vehicles)
@@ -789,17 +828,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         bench_micro(args.micro, args.paced, args.gap, in_process=args.in_process)
         bench_burst(args.vehicles, args.bursts, args.gap, in_process=args.in_process)
     if not args.skip_fleet:
+        variants = ([False, True] if args.compare_via_shim else [args.via_shim])
         if args.keep is not None:
             args.keep.mkdir(parents=True, exist_ok=True)
-            bench_fleet_realtime(args.keep.resolve(), args.vehicles, args.duration, args.speed,
-                                 args.topology, parse_nice(args.nice), args.tdma_slot)
+            work = args.keep.resolve()
         else:
             work = Path(tempfile.mkdtemp(prefix="cpf-bench-rt-"))
-            try:
-                bench_fleet_realtime(work, args.vehicles, args.duration, args.speed,
-                                     args.topology, parse_nice(args.nice), args.tdma_slot)
-            finally:
+        try:
+            results = [bench_fleet_realtime(work, args.vehicles, args.duration, args.speed,
+                                            args.topology, parse_nice(args.nice),
+                                            args.tdma_slot, via_shim=v) for v in variants]
+        finally:
+            if args.keep is None:
                 shutil.rmtree(work, ignore_errors=True)
+        if args.json is not None:
+            args.json.write_text(json.dumps(results, indent=2) + "\n")
     print(f"bench_realtime: done in {time.perf_counter() - t0:.0f} s")
     return 0
 
