@@ -1139,9 +1139,11 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
             else:
                 shim.run_realtime()
             say(f"shim: {shim.grants} grants, {shim.core.delivered} delivered, "
-                f"{shim.core.dropped} dropped ({shim.direct_deliveries} delivered on direct "
-                f"edges) in {time.perf_counter() - t_wall:.2f} s wall; "
+                f"{shim.core.dropped} dropped in {time.perf_counter() - t_wall:.2f} s wall; "
                 f"rejected {shim.rejects.total} {shim.rejects.by_reason or ''}")
+            if shim.direct_deliveries:
+                say(f"shim: {shim.direct_deliveries} of the deliveries were on direct edges "
+                    "(carried by Zenoh, accounted here)")
             shim.finish()
             shim.close_faults()
             if shim.faults:
