@@ -132,6 +132,17 @@ def test_realtime_speed_30_converges_like_the_reference(cpf: CpfCli) -> None:
         assert s["pf_error"] < 0.05, vid
     chis = [m.data for m in iter_messages(out) if m.topic.endswith("/chi")]
     assert len(chis) == 93 and all("wall_ns" in c for c in chis)
+    # the paper's ring is ideal: every edge is direct (Zenoh carries the chi to the
+    # receiver, the shim accounts it); every receiver accepted the 30 before the end (the
+    # last, at t_end, comes after its final state) and refused none
+    logs = info.path / "logs"
+    shim_log = (logs / "shim.log").read_text()
+    assert "shim: 3 direct edges" in shim_log, shim_log
+    assert "shim: 93 of the deliveries were on direct edges" in shim_log, shim_log
+    for vid, src in ((1, 2), (2, 3), (3, 1)):
+        text = (logs / f"vehicle-{vid}.log").read_text()
+        assert (f"direct edges from [{src}]: 30 accepted, 0 refused, 0 from non-neighbours "
+                "(not applied), 0 judged under an old topology") in text, text
 
 
 @pytest.mark.integration
