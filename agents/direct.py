@@ -80,6 +80,13 @@ class DirectIn:
         self.rejects.reject(now, key[:256], Reason.SIZE.value,
                             f"{size} bytes, more than {LIMITS.chi}", size)
 
+    def before_start(self, key: str, data: bytes | int, t: float) -> None:
+        """A chi that came before the receiver has the run's clock (a restarted vehicle
+        before its start message): refused, as a delivery in its inbox would be."""
+        size = data if isinstance(data, int) else len(data)
+        self.rejects.reject(t, key[:256], Reason.SEQUENCE.value,
+                            "a direct chi before the start message", size)
+
     def neighbors_at(self, t: float) -> frozenset[int]:
         """N_i of the version holding at t (s), as far as the switches received say."""
         cur = self._views[0][2]

@@ -75,6 +75,7 @@ from cpf.messages import (
     encode_telemetry,
     user_name,
 )
+from cpf.network.ingress import DIRECT_BURST, DIRECT_RATE_FACTOR, RateBudget
 from cpf.rundir import (
     ROUTER_WAIT_S,
     Mode,
@@ -464,10 +465,12 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         qable.undeclare()
 
 
-def on_direct_sample(inbox: Inbox, key: str) -> Callable[[Any], None]:
+def on_direct_sample(inbox: Inbox, key: str, budget: RateBudget) -> Callable[[Any], None]:
     """The callback of a direct edge's subscriber (``key``: the sender's chi key): (key,
-    payload), or (key, its size) when over the limit."""
+    payload), or (key, its size) when over the limit; nothing beyond ``budget``."""
     def on_chi(sample: Any) -> None:
+        if not budget.take():
+            return
         size = len(sample.payload)
         inbox.q.put((key, sample.payload.to_bytes() if size <= LIMITS.chi else size))
 
@@ -493,7 +496,12 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
     inbox = Inbox()
     sub = session.declare_subscriber(keys.inbox(vid), on_inbox_sample(inbox))
     heard = () if direct is None else direct.sources
-    subs = [session.declare_subscriber(keys.chi(j), on_direct_sample(inbox, keys.chi(j)))
+    # a flood on a direct edge is cut before it is copied (the shim, which sees the same
+    # stream, takes the sender's edges back at a tenth of this: see Shim.on_sample)
+    budgets = {j: RateBudget(DIRECT_RATE_FACTOR * run.speed / core.config.h, DIRECT_BURST)
+               for j in heard}
+    subs = [session.declare_subscriber(keys.chi(j),
+                                       on_direct_sample(inbox, keys.chi(j), budgets[j]))
             for j in heard]
     # The shim probes the inbox before it starts the run (or hands a restarted vehicle
     # the clock) and sends nothing to it until this answers: declared after the
@@ -592,8 +600,7 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 assert direct is not None
                 key, data = raw
                 if wall0 is None:  # no clock yet (a restart before its start): as the inbox
-                    counters.reject(Reason.SEQUENCE.value, "direct chi before the start "
-                                                           "message")
+                    direct.before_start(key, data, core.t)
                     continue
                 now = target()
                 if isinstance(data, int):
@@ -654,6 +661,11 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
             direct.rejects.flush()
             for reason, n in direct.rejects.by_reason.items():
                 counters.rejected[f"direct-{reason}"] = n
+            flood = {j: b.dropped for j, b in budgets.items() if b.dropped}
+            if flood:
+                counters.rejected["direct-flood"] = sum(flood.values())
+                print(f"agent: direct chi over the rate allowance, not read: {flood} (by "
+                      "sender)", file=sys.stderr, flush=True)
 
 
 def install_stop_handlers(stop: threading.Event) -> None:

@@ -189,6 +189,43 @@ class RejectLog:
 
 Accepted = Transmission | Telemetry | Heartbeat
 
+#: A direct edge's burst allowance at its receiver (messages) and the refill of every
+#: direct-edge budget, in multiples of the honest rate (one chi per period h): a sender
+#: catching up after a freeze stays far within them; a flood is cut to this rate.
+DIRECT_BURST = 1000
+DIRECT_RATE_FACTOR = 4.0
+#: The shim's allowance per direct sender: a tenth of the receivers', so the shim takes
+#: a flooding sender's edges back (it forwards them again) long before any receiver cuts.
+SHIM_DIRECT_BURST = 100
+
+
+class RateBudget:
+    """A token bucket: at most ``burst`` messages at once and ``rate_per_s`` after that
+    (wall clock ``clock``, s); :meth:`take` is False, and counts in :attr:`dropped`, for
+    a message over it.  Cheap enough for a Zenoh callback."""
+
+    def __init__(self, rate_per_s: float, burst: int,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if not (rate_per_s > 0 and burst >= 1):
+            raise CpfError(f"a rate budget needs rate > 0 and burst >= 1, got {rate_per_s!r}, "
+                           f"{burst!r}")
+        self.rate = rate_per_s
+        self.burst = float(burst)
+        self.clock = clock
+        self.tokens = float(burst)
+        self.last = clock()
+        self.dropped = 0
+
+    def take(self) -> bool:
+        now = self.clock()
+        self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
+        self.last = now
+        if self.tokens < 1.0:
+            self.dropped += 1
+            return False
+        self.tokens -= 1.0
+        return True
+
 
 class Ingress:
     """Validates what vehicles publish (see the module docstring).

@@ -83,7 +83,14 @@ from cpf.messages import (
     encode_topology,
 )
 from cpf.network.control import ControlPlane, remaining_graph_report
-from cpf.network.ingress import Bounds, Ingress, RejectLog
+from cpf.network.ingress import (
+    DIRECT_RATE_FACTOR,
+    SHIM_DIRECT_BURST,
+    Bounds,
+    Ingress,
+    RateBudget,
+    RejectLog,
+)
 from cpf.network.liveness import Liveness
 from cpf.rundir import (
     DESIGN_FILE,
@@ -304,6 +311,14 @@ class Shim:
             fleet.direct_sources() if run.mode is Mode.REALTIME and run.direct else {})
         self._direct: dict[int, frozenset[int]] = {}
         self.direct_deliveries = 0
+        #: per direct sender's chi key: (sender, its budget); a sender over it (a flood,
+        #: valid or not) has its edges taken back: the shim forwards them from then on
+        speed_h = run.speed / fleet.scenario.time.h
+        self._direct_budgets: dict[str, tuple[int, RateBudget]] = {
+            self.keys.chi(j): (j, RateBudget(DIRECT_RATE_FACTOR * speed_h, SHIM_DIRECT_BURST,
+                                             clock=clock))
+            for j in sorted({j for js in self._direct_allowed.values() for j in js})}
+        self._demoted: set[int] = set()
         self._started = False  # realtime: the start message went out
         #: the logger's end-of-trace message, once it came
         self.logger_done: LoggerDone | None = None
@@ -504,6 +519,9 @@ class Shim:
         """Validate one vehicle publication; realtime routes a chi at once."""
         # lockstep: this round's grant T (no honest message is later)
         now = self.core.next_grant() if self.run.mode is Mode.LOCKSTEP else self.now_sim()
+        budget = self._direct_budgets.get(ev.key)
+        if budget is not None and not budget[1].take():
+            self.demote(budget[0], now)
         if not ev.raw and ev.size:
             limit = (LIMITS.state if ev.key.endswith("/state") else
                      LIMITS.heartbeat if ev.key.endswith("/heartbeat") else LIMITS.chi)
@@ -615,12 +633,24 @@ class Shim:
         """Vehicle ``vid`` subscribed to the chi of ``subscribed`` (its probe's answer):
         the edges the ACL allows and it subscribed to are direct; any other delivery to
         it goes through its inbox (a vehicle that did not subscribe loses nothing)."""
-        allowed = set(self._direct_allowed.get(vid, ()))
+        allowed = set(self._direct_allowed.get(vid, ())) - self._demoted
         got = set(subscribed)
         if got != allowed:
             self.log(f"shim: vehicle {vid} subscribed to the chi of {sorted(got)} itself, "
                      f"direct edges allow {sorted(allowed)}: the shim forwards the others")
         self._direct[vid] = frozenset(allowed & got)
+
+    def demote(self, src: int, now: float) -> None:
+        """Sender ``src`` published chi beyond its direct-edge budget (a flood, valid or
+        not): from now on the shim forwards its deliveries to every receiver.  Its
+        receivers, whose allowance is ten times larger, have cut nothing of it yet; what
+        still reaches them directly is a duplicate their agent drops."""
+        del self._direct_budgets[self.keys.chi(src)]
+        self._demoted.add(src)
+        self._direct = {i: js - {src} for i, js in self._direct.items()}
+        self.log(f"shim: vehicle {src} published chi beyond {SHIM_DIRECT_BURST} at once or "
+                 f"{DIRECT_RATE_FACTOR:g} x its rate at t = {now:.3f} s: its direct edges go "
+                 "through the shim from now on")
 
     def probe(self, vid: int) -> None:
         """Realtime: probe vehicle ``vid``'s inbox (again every PROBE_RETRY_S until it

@@ -38,6 +38,7 @@ from cpf.messages import (
     split_net_events,
     user_name,
 )
+from cpf.network.ingress import DIRECT_BURST, SHIM_DIRECT_BURST, RateBudget
 from cpf.network.shim import Inbound, Ready, Sample, Shim
 from cpf.network.zenoh_config import (
     AclMessage,
@@ -337,3 +338,55 @@ def test_the_shim_accounts_direct_deliveries_and_sends_the_others(via_shim: bool
         assert inbox_srcs(shim, ports, 3) == [1, 2]  # it subscribed to none: all forwarded
         assert shim.direct_deliveries == 3
     assert math.isfinite(shim.now_sim())
+
+
+def test_a_chi_before_the_start_is_refused_and_counted() -> None:
+    fleet = fleet_of(3)
+    rx = receiver(fleet)
+    rx.before_start(Keys(fleet.scenario.fleet).chi(2), chi(2, 0), 0.0)
+    assert rx.rejects.by_reason == {"sequence": 1} and rx.accepted == 0
+
+
+def test_the_direct_budget_cuts_a_flood_and_refills_at_its_rate() -> None:
+    now = [0.0]
+    budget = RateBudget(rate_per_s=4.0, burst=DIRECT_BURST, clock=lambda: now[0])
+    assert all(budget.take() for _ in range(DIRECT_BURST))  # a burst: a catch-up, say
+    assert not budget.take() and budget.dropped == 1
+    now[0] = 1.0  # one second: four more
+    assert [budget.take() for _ in range(5)] == [True] * 4 + [False]
+    assert budget.dropped == 2
+    now[0] = 1e6  # refilled, never beyond the burst
+    assert sum(budget.take() for _ in range(DIRECT_BURST + 10)) == DIRECT_BURST
+
+
+def test_a_sender_that_floods_loses_its_direct_edges_before_any_receiver_cuts() -> None:
+    """A flood on vehicle 2's chi key (junk and exact replays alike): the shim, whose
+    allowance is a tenth of the receivers', forwards 2's deliveries again from the
+    message that exceeds it; the edges of the others stay direct."""
+    fleet = fleet_of(3)
+    shim, ports = fleet_shim(fleet)
+    for vid, subscribed in ((1, (2, 3)), (2, (1, 3)), (3, (1, 2))):
+        shim.handle(Ready(vid, subscribed))
+    key = shim.keys.chi(2)
+    honest = chi(2, 0)
+    shim.on_sample(Sample(key, honest, len(honest)))
+    shim.send_due()  # direct: nothing to put
+    assert inbox_srcs(shim, ports, 1) == inbox_srcs(shim, ports, 3) == []
+    for n in range(SHIM_DIRECT_BURST + 5):  # the clock does not move: no refill
+        junk = honest if n % 2 else b"junk %d" % n
+        shim.on_sample(Sample(key, junk, len(junk)))
+    assert SHIM_DIRECT_BURST < DIRECT_BURST
+    later = chi(2, 1, t=1.0)
+    assert isinstance(shim.clock, Clock)
+    shim.clock.now += 1.0
+    shim.on_sample(Sample(key, later, len(later)))
+    raw3 = chi(3, 1, t=1.0)
+    shim.on_sample(Sample(shim.keys.chi(3), raw3, len(raw3)))
+    shim.send_due()
+    # seq 1 is forwarded to both receivers of 2
+    assert inbox_srcs(shim, ports, 1) == [2] and inbox_srcs(shim, ports, 3) == [2]
+    assert inbox_srcs(shim, ports, 2) == []  # 3 -> 2 is still direct
+    assert shim._direct == {1: frozenset({3}), 2: frozenset({1, 3}), 3: frozenset({1})}
+    # a receiver that rejoins (a new probe answer) does not get 2's edges back
+    shim.handle(Ready(1, (2, 3)))
+    assert shim._direct[1] == frozenset({3})
