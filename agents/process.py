@@ -75,7 +75,7 @@ from cpf.messages import (
     encode_telemetry,
     user_name,
 )
-from cpf.network.ingress import DIRECT_BURST, DIRECT_RATE_FACTOR, RateBudget
+from cpf.network.ingress import DIRECT_BURST, DIRECT_RATE_FACTOR, RateBudget, direct_bounds
 from cpf.rundir import (
     ROUTER_WAIT_S,
     Mode,
@@ -150,8 +150,8 @@ def load_setup(run: RunInfo, vehicle: int) -> VehicleSetup:
     cfg = fleet.configs[vehicle]
     direct = None
     if run.mode is Mode.REALTIME and run.direct:  # as the launcher's setup would say
-        direct = fleet.direct_bounds(
-            [vehicle], t_end=math.inf if run.forever else None).get(vehicle)
+        direct = direct_bounds(
+            fleet, [vehicle], t_end=math.inf if run.forever else None).get(vehicle)
     return VehicleSetup(config=cfg, t_end=cfg.t0 + fleet.scenario.time.duration,
                         direct=direct)
 

@@ -15,8 +15,8 @@ designs its gains by the scenario's rule, as for the scenario's ``[[events]]``.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, replace
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 from cpf.agent import AgentConfig, AgentCore, PlantConfig, next_update_instant
@@ -138,19 +138,6 @@ class Fleet:
                 if i in out and j != i and always(j, i):
                     out[i].add(j)
         return {i: tuple(sorted(js)) for i, js in out.items()}
-
-    def direct_bounds(self, vids: Iterable[int] | None = None,
-                      t_end: float | None = None) -> dict[int, Any]:
-        """For each receiver of ``vids`` (default all) with direct edges, the shim's
-        ingress bounds (:class:`cpf.network.ingress.Bounds`, run ending at ``t_end``,
-        default the scenario's end) restricted to its direct senders: a vehicle checks
-        what they send it exactly as the shim does."""
-        from cpf.network.ingress import Bounds
-
-        full = Bounds.of(self.configs, self.t_end if t_end is None else t_end)
-        src = self.direct_sources()
-        return {i: replace(full, configs={j: self.configs[j] for j in src[i]})
-                for i in (self.graph.ids if vids is None else vids) if src.get(i)}
 
 
 def scenario_graph(scn: Scenario, topology: TopologySpec | None = None) -> Digraph:

@@ -173,6 +173,7 @@ def render_bundles(
     Raises ScenarioError (bad scenario or placement) or LaunchError (the folder).
     """
     from cpf.fleet import build_fleet
+    from cpf.network.ingress import direct_bounds
     from cpf.network.zenoh_config import (
         fleet_acl,
         generate_credentials,
@@ -224,8 +225,8 @@ def render_bundles(
         write_run_design(info, design)
         vids = placement[h.name]
         write_vehicle_setups(info, {v: fleet.configs[v] for v in vids}, scn.time.duration,
-                             direct=None if direct is None else fleet.direct_bounds(
-                                 vids, t_end=math.inf if forever else None))
+                             direct=None if direct is None else direct_bounds(
+                                 fleet, vids, t_end=math.inf if forever else None))
         local_users = [u for u in (_user_of(n) for n in local) if u is not None]
         if h.name == hosts.shim:
             local_users.append(user_name(Role.OPERATOR))

@@ -442,6 +442,7 @@ class Launcher:
         """Write the run's shared design (gains, scheduled topology versions)."""
         from cpf.errors import CpfError
         from cpf.fleet import build_fleet
+        from cpf.network.ingress import direct_bounds
         from cpf.rundir import write_run_design, write_vehicle_setups
 
         if self.host is not None:
@@ -451,7 +452,7 @@ class Launcher:
             write_run_design(self.info, fleet.design_json())
             # each vehicle starts from its own setup file: no scenario, SOCP or numpy
             info = self.info
-            direct = (fleet.direct_bounds(t_end=math.inf if info.forever else None)
+            direct = (direct_bounds(fleet, t_end=math.inf if info.forever else None)
                       if info.mode is Mode.REALTIME and info.direct else None)
             write_vehicle_setups(info, fleet.configs, self.scenario.time.duration,
                                  direct=direct)

@@ -35,8 +35,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 from cpf.agent import TIME_TOL, AgentConfig, AgentCore, CoordinationLaw, Telemetry, Transmission
 from cpf.errors import CpfError, MessageError
@@ -52,6 +53,9 @@ from cpf.messages import (
     decode_heartbeat,
     decode_telemetry,
 )
+
+if TYPE_CHECKING:  # the core never imports this package; it only uses the fleet's data
+    from cpf.fleet import Fleet
 
 #: Largest accepted jump of a sequence number above the previous one.
 SEQ_WINDOW = 1000
@@ -129,6 +133,18 @@ class Bounds:
         """Whether ``vid`` transmits by the event law (at grid instants t0 + m dt of its
         own choosing, not on a schedule)."""
         return self.configs[vid].law is CoordinationLaw.EVENT
+
+
+def direct_bounds(fleet: Fleet, vids: Iterable[int] | None = None,
+                  t_end: float | None = None) -> dict[int, Bounds]:
+    """For each receiver of ``vids`` (default all) with direct edges
+    (:meth:`cpf.fleet.Fleet.direct_sources`), the shim's bounds (run ending at ``t_end``,
+    default the scenario's end) restricted to its direct senders: a vehicle checks what
+    they send it exactly as the shim does."""
+    full = Bounds.of(fleet.configs, fleet.t_end if t_end is None else t_end)
+    src = fleet.direct_sources()
+    return {i: replace(full, configs={j: fleet.configs[j] for j in src[i]})
+            for i in (fleet.graph.ids if vids is None else vids) if src.get(i)}
 
 
 @dataclass

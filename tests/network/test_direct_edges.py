@@ -38,7 +38,7 @@ from cpf.messages import (
     split_net_events,
     user_name,
 )
-from cpf.network.ingress import DIRECT_BURST, SHIM_DIRECT_BURST, RateBudget
+from cpf.network.ingress import DIRECT_BURST, SHIM_DIRECT_BURST, RateBudget, direct_bounds
 from cpf.network.shim import Inbound, Ready, Sample, Shim
 from cpf.network.zenoh_config import (
     AclMessage,
@@ -171,7 +171,7 @@ def test_a_receiver_gets_its_direct_senders_chi_and_nothing_else(tmp_path: Path)
 
 # --------------------------------------------------------------------------- receiver
 def receiver(fleet: Fleet, vid: int = 1, log: list[str] | None = None) -> DirectIn:
-    bounds = fleet.direct_bounds([vid])[vid]
+    bounds = direct_bounds(fleet, [vid])[vid]
     cfg = fleet.configs[vid]
     lines = [] if log is None else log
     return DirectIn(Keys(fleet.scenario.fleet), vid, bounds, cfg.neighbors,
