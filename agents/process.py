@@ -36,6 +36,7 @@ import sys
 import threading
 import time
 import zlib
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -398,7 +399,7 @@ def await_end(inbox: Inbox, stop: threading.Event, counters: Counters) -> int:
                   "the run", file=sys.stderr, flush=True)
             return EXIT_NO_END
         item = inbox.take(stop, min(POLL_S, left))
-        if item is None or isinstance(item, tuple):  # (a direct chi: the run is over)
+        if item is None:
             continue
         if not isinstance(item, bytes):  # a late query (lockstep): nothing to grant
             item.reply_err(dumps({"v": 1, "error": "the run has ended"}))
@@ -465,14 +466,22 @@ def run_lockstep(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         qable.undeclare()
 
 
-def on_direct_sample(inbox: Inbox, key: str, budget: RateBudget) -> Callable[[Any], None]:
-    """The callback of a direct edge's subscriber (``key``: the sender's chi key): (key,
-    payload), or (key, its size) when over the limit; nothing beyond ``budget``."""
+#: What a direct edge's subscriber hands the main thread: (key, payload or its size when
+#: over the limit, wall time of arrival s).
+DirectItem = tuple[str, bytes | int, float]
+
+
+def on_direct_sample(pending: deque[DirectItem], key: str,
+                     budget: RateBudget) -> Callable[[Any], None]:
+    """The callback of a direct edge's subscriber (``key``: the sender's chi key): appends
+    to ``pending`` without waking the main thread (it takes them before it next advances
+    the state, as of their arrival: see run_realtime); nothing beyond ``budget``."""
     def on_chi(sample: Any) -> None:
         if not budget.take():
             return
         size = len(sample.payload)
-        inbox.q.put((key, sample.payload.to_bytes() if size <= LIMITS.chi else size))
+        pending.append((key, sample.payload.to_bytes() if size <= LIMITS.chi else size,
+                        time.time()))
 
     return on_chi
 
@@ -500,8 +509,9 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
     # stream, takes the sender's edges back at a tenth of this: see Shim.on_sample)
     budgets = {j: RateBudget(DIRECT_RATE_FACTOR * run.speed / core.config.h, DIRECT_BURST)
                for j in heard}
+    pending: deque[DirectItem] = deque()
     subs = [session.declare_subscriber(keys.chi(j),
-                                       on_direct_sample(inbox, keys.chi(j), budgets[j]))
+                                       on_direct_sample(pending, keys.chi(j), budgets[j]))
             for j in heard]
     # The shim probes the inbox before it starts the run (or hands a restarted vehicle
     # the clock) and sends nothing to it until this answers: declared after the
@@ -551,8 +561,34 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         out_next = core.next_output_time()
         return max(tgt - lag, out_next) if out_next <= tgt + TIME_TOL else tgt - lag
 
+    def take_direct() -> None:
+        """Apply what the direct edges brought, each as of its arrival: the state has not
+        moved since (only this thread advances it, and it takes these first), so this is
+        what handling each at once would have done -- without waking for every one (ten
+        vehicles on a complete graph: nine wakes each per instant)."""
+        assert direct is not None
+        while pending:
+            key, data, arrived = pending.popleft()
+            if wall0 is None:  # no clock yet (a restart before its start): as the inbox
+                direct.before_start(key, data, core.t)
+                continue
+            now = t0 + (arrived - wall0) * speed
+            if t_end is not None:
+                now = min(now, t_end)  # as target()
+            if isinstance(data, int):
+                direct.oversize(key, data, now)
+                continue
+            dl = direct.accept(key, data, now)
+            if dl is not None:
+                if not held and (upto := due(now)) >= core.t:
+                    send(outputs.prepare(core.advance(upto)))
+                core.queue(dl, at=max(dl.t_deliver, core.t))
+                counters.deliveries += 1
+
     try:
         while True:
+            if pending:
+                take_direct()
             if wall0 is None:
                 timeout = POLL_S
             else:
@@ -594,24 +630,9 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                     wake = nxt
                 timeout = min(POLL_S, max(0.0, (wake - t0) / speed + wall0 - time.time()))
             raw = inbox.take(stop, timeout)
+            if pending:  # (before what the inbox brings advances the state)
+                take_direct()
             if raw is None:
-                continue
-            if isinstance(raw, tuple):  # a chi on a direct edge
-                assert direct is not None
-                key, data = raw
-                if wall0 is None:  # no clock yet (a restart before its start): as the inbox
-                    direct.before_start(key, data, core.t)
-                    continue
-                now = target()
-                if isinstance(data, int):
-                    direct.oversize(key, data, now)
-                    continue
-                dl = direct.accept(key, data, now)
-                if dl is not None:
-                    if not held and (upto := due(now)) >= core.t:
-                        send(outputs.prepare(core.advance(upto)))
-                    core.queue(dl, at=max(dl.t_deliver, core.t))
-                    counters.deliveries += 1
                 continue
             try:
                 if isinstance(raw, int):

@@ -332,6 +332,42 @@ def bench_fleet_realtime(work: Path, n: int, duration: float, speed: float,
     return figures
 
 
+def bench_keep_up(work: Path, n: int, duration: float, speed: float, repeats: int
+                  ) -> list[dict[str, Any]]:
+    """D. Does the fleet keep up: ``line_fleet_toml(n)``, complete graph, h = 1 s, at
+    ``speed``, run ``repeats`` times with direct edges and with ``--via-shim``, alternating
+    (side by side in one invocation).  Late = the shim's count of messages more than h
+    late (its keep-up watchdog), summed over who was late."""
+    print(f"== D. keeping up: line_fleet_toml({n}), complete, h = 1 s, {duration:g} s at "
+          f"speed {speed:g}, {repeats} x (direct edges, --via-shim) alternating")
+    scn = work / f"keep{n}.toml"
+    scn.write_text(line_fleet_toml(n, duration=duration, h=1.0, topology="complete",
+                                   mode="realtime", fleet=f"keep{n}"))
+    rows: list[dict[str, Any]] = []
+    for k in range(repeats):
+        for via in (False, True):
+            rd = work / f"keep-{k}-{'via' if via else 'direct'}"
+            f = run_fleet(scn, rd, work / f"{rd.name}.mcap", mode="realtime", speed=speed,
+                          label=f"keep-up {n}", sample=False, allow_failure=True,
+                          extra=("--via-shim",) if via else ())
+            text = (rd / "logs" / "shim.log").read_text()
+            late = sum(int(x) for x in re.findall(r"(\d+) message\(s\) more than h", text))
+            worst = max((float(x) for x in re.findall(r"the worst by ([\d.]+) s", text)),
+                        default=0.0)
+            row = {"via_shim": via, "late": late, "worst_s": worst, "rc": f.rc,
+                   "cores": f.cpu_total / f.wall_total, "wall_s": f.wall_total}
+            rows.append(row)
+            print(f"   {'via shim' if via else 'direct  '} #{k + 1}: {late:4d} messages more "
+                  f"than h late (worst {worst:.2f} s), exit {f.rc}, the run used "
+                  f"{row['cores']:.2f} cores over {f.wall_total:.1f} s")
+    for via in (False, True):
+        lates = sorted(r["late"] for r in rows if r["via_shim"] is via)
+        print(f"   {'via shim' if via else 'direct'}: late messages per run {lates} "
+              f"(median {lates[len(lates) // 2]}); keeps up in "
+              f"{sum(1 for x in lates if x == 0)} of {len(lates)}")
+    return rows
+
+
 # --------------------------------------------------------------------------- micro-benchmarks
 def _publisher(session: Any, key: str) -> Any:
     """A publisher with the fleet's QoS (reliable, congestion control BLOCK)."""
@@ -815,7 +851,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--compare-via-shim", action="store_true",
                     help="A twice, side by side: direct edges, then --via-shim")
     ap.add_argument("--json", type=Path, default=None, metavar="FILE",
-                    help="also write the figures of A as JSON to FILE")
+                    help="also write the figures of A (and D) as JSON to FILE")
+    ap.add_argument("--keep-up", type=int, default=0, metavar="R",
+                    help="D: R runs each of direct edges and --via-shim, alternating, at "
+                         "--speed for --duration (e.g. --speed 60 --duration 600 --keep-up 3)")
     args = ap.parse_args(argv)
     if args.router_side is not None:
         return router_side_child(args.router_side, args.vehicles)
@@ -825,7 +864,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.skip_micro:
         bench_micro(args.micro, args.paced, args.gap, in_process=args.in_process)
         bench_burst(args.vehicles, args.bursts, args.gap, in_process=args.in_process)
-    if not args.skip_fleet:
+    if args.keep_up:
+        work = Path(tempfile.mkdtemp(prefix="cpf-bench-keep-"))
+        try:
+            rows = bench_keep_up(work, args.vehicles, args.duration, args.speed, args.keep_up)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        if args.json is not None:
+            args.json.write_text(json.dumps(rows, indent=2) + "\n")
+    elif not args.skip_fleet:
         variants = ([False, True] if args.compare_via_shim else [args.via_shim])
         if args.keep is not None:
             args.keep.mkdir(parents=True, exist_ok=True)

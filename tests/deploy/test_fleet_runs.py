@@ -138,7 +138,10 @@ def test_realtime_speed_30_converges_like_the_reference(cpf: CpfCli) -> None:
     logs = info.path / "logs"
     shim_log = (logs / "shim.log").read_text()
     assert "shim: 3 direct edges" in shim_log, shim_log
-    assert "shim: 93 of the deliveries were on direct edges" in shim_log, shim_log
+    # (its summary counts what it routed by t_end; the last instant's may come after it)
+    routed = re.search(r"shim: 0 grants, (\d+) delivered, 0 dropped", shim_log)
+    direct = re.search(r"shim: (\d+) of the deliveries were on direct edges", shim_log)
+    assert routed and direct and routed.group(1) == direct.group(1), shim_log
     for vid, src in ((1, 2), (2, 3), (3, 1)):
         text = (logs / f"vehicle-{vid}.log").read_text()
         assert (f"direct edges from [{src}]: 30 accepted, 0 refused, 0 from non-neighbours "
