@@ -53,20 +53,24 @@ class DirectIn:
     """
 
     def __init__(self, keys: Keys, vid: int, bounds: Bounds, neighbors: tuple[int, ...],
-                 log: Callable[[str], None]) -> None:
+                 log: Callable[[str], None], version: int = 1) -> None:
         self.vid = vid
         self.sources = tuple(sorted(bounds.configs))
         self._log = log
         self.rejects = RejectLog(self._emit)
         self.ingress = Ingress(keys, bounds, self.rejects)
-        #: version -> (t_effective s, N_i); version 1 holds from -inf
+        #: version -> (t_effective s, N_i); the one the agent holds now (``version``,
+        #: ``neighbors``: version 1 at the start, a restarted vehicle's from its
+        #: checkpoint) from -inf, later ones from the switches
         self._versions: dict[int, tuple[float, frozenset[int]]] = {
-            1: (-math.inf, frozenset(neighbors))}
-        self._views: list[tuple[float, int, frozenset[int]]] = [(-math.inf, 1,
+            version: (-math.inf, frozenset(neighbors))}
+        self._views: list[tuple[float, int, frozenset[int]]] = [(-math.inf, version,
                                                                    frozenset(neighbors))]
         #: recent judgments: (the delivery, whether it was accepted)
         self._recent: deque[tuple[Delivery, bool]] = deque(
             maxlen=RECENT_PERIODS * max(1, len(self.sources)))
+        #: senders whose chi this receiver no longer takes from Zenoh (see give_up)
+        self.given_up: set[int] = set()
         self.accepted = 0
         self.not_neighbour = 0
         self.misjudged = 0
@@ -80,12 +84,14 @@ class DirectIn:
         self.rejects.reject(now, key[:256], Reason.SIZE.value,
                             f"{size} bytes, more than {LIMITS.chi}", size)
 
-    def before_start(self, key: str, data: bytes | int, t: float) -> None:
-        """A chi that came before the receiver has the run's clock (a restarted vehicle
-        before its start message): refused, as a delivery in its inbox would be."""
-        size = data if isinstance(data, int) else len(data)
-        self.rejects.reject(t, key[:256], Reason.SEQUENCE.value,
-                            "a direct chi before the start message", size)
+    def give_up(self, src: int) -> None:
+        """Take nothing more from ``src`` directly: its subscriber cut a flood (so this
+        receiver's checks no longer saw all it sent).  The shim, whose allowance for
+        the same stream is a tenth of this one, forwards its deliveries already."""
+        if src not in self.given_up:
+            self.given_up.add(src)
+            self._log(f"agent: vehicle {src} sent chi beyond the direct allowance: they are "
+                      "taken from the shim's deliveries from now on")
 
     def neighbors_at(self, t: float) -> frozenset[int]:
         """N_i of the version holding at t (s), as far as the switches received say."""
@@ -100,6 +106,8 @@ class DirectIn:
         reads ``now`` (s); None when refused (counted in :attr:`rejects`), an exact
         replay, or from a sender that is not a neighbour at its instant (counted in
         :attr:`not_neighbour`: the shim sent no delivery either)."""
+        if self.given_up and self.ingress.keys.parse(key).vehicle in self.given_up:
+            return None
         tx = self.ingress.accept(key, raw, now)
         if not isinstance(tx, Transmission):  # refused, a replay (a chi key gives no other)
             return None
@@ -113,10 +121,12 @@ class DirectIn:
         self.accepted += 1
         return dl
 
-    def switch(self, sw: TopologySwitch) -> list[Delivery]:
-        """Record a topology switch (each version once).  Returns the deliveries that
-        chi judged before it, at or after its instant, now make due (to queue at once);
-        counts in :attr:`misjudged` those applied that it excludes."""
+    def switch(self, sw: TopologySwitch, agent_t: float) -> list[Delivery]:
+        """Record a topology switch (each version once), the agent's state being at
+        ``agent_t`` (s).  Returns the deliveries that chi judged before it, at or after
+        its instant, now make due (to queue, at their instant or at once); counts in
+        :attr:`misjudged` those it excludes that the agent has applied already (one it
+        has not reached yet is dropped by the agent itself, after the switch)."""
         if sw.version in self._versions:
             return []
         self._versions[sw.version] = (sw.t_effective, frozenset(sw.neighbors))
@@ -131,6 +141,9 @@ class DirectIn:
                     due.append(dl)
                     self.not_neighbour -= 1
                     self.accepted += 1
+                elif agent_t <= dl.t_deliver + TIME_TOL:  # the agent drops it itself
+                    self.accepted -= 1
+                    self.not_neighbour += 1
                 else:
                     self.misjudged += 1
                     self._log(f"agent: topology version {sw.version} (from t = "

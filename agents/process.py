@@ -152,7 +152,7 @@ def load_setup(run: RunInfo, vehicle: int) -> VehicleSetup:
     direct = None
     if run.mode is Mode.REALTIME and run.direct:  # as the launcher's setup would say
         direct = direct_bounds(
-            fleet, [vehicle], t_end=math.inf if run.forever else None).get(vehicle)
+            fleet, run.speed, [vehicle], t_end=math.inf if run.forever else None).get(vehicle)
     return VehicleSetup(config=cfg, t_end=cfg.t0 + fleet.scenario.time.duration,
                         direct=direct)
 
@@ -477,6 +477,9 @@ def on_direct_sample(pending: deque[DirectItem], key: str,
     to ``pending`` without waking the main thread (it takes them before it next advances
     the state, as of their arrival: see run_realtime); nothing beyond ``budget``."""
     def on_chi(sample: Any) -> None:
+        if budget.dropped:  # cut once: nothing more (the receiver gives the edge up)
+            budget.dropped += 1
+            return
         if not budget.take():
             return
         size = len(sample.payload)
@@ -567,12 +570,14 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         what handling each at once would have done -- without waking for every one (ten
         vehicles on a complete graph: nine wakes each per instant)."""
         assert direct is not None
+        if wall0 is None:  # no clock yet: judged once the start has come (bounded by
+            return         # the budgets)
+        for j, budget in budgets.items():
+            if budget.dropped:
+                direct.give_up(j)
         while pending:
             key, data, arrived = pending.popleft()
-            if wall0 is None:  # no clock yet (a restart before its start): as the inbox
-                direct.before_start(key, data, core.t)
-                continue
-            now = t0 + (arrived - wall0) * speed
+            now = max(t0, t0 + (arrived - wall0) * speed)  # as the shim's clock
             if t_end is not None:
                 now = min(now, t_end)  # as target()
             if isinstance(data, int):
@@ -658,8 +663,8 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                     if isinstance(item, TopologySwitch):
                         core.queue(item, at=max(item.t_effective, core.t))
                         if direct is not None:  # chi judged before it came (a late switch)
-                            for dl in direct.switch(item):
-                                core.queue(dl, at=core.t)
+                            for dl in direct.switch(item, core.t):
+                                core.queue(dl, at=max(dl.t_deliver, core.t))
                                 counters.deliveries += 1
                             core.late_deliveries += direct.misjudged - counted_misjudged
                             counted_misjudged = direct.misjudged
@@ -794,7 +799,8 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
                     rc = run_lockstep(core, session, run, stop, counters, ckpt, resume)
                 else:
                     direct = None if setup.direct is None or not run.direct else DirectIn(
-                        Keys(run.fleet), vehicle, setup.direct, setup.config.neighbors, say)
+                        Keys(run.fleet), vehicle, setup.direct, core.neighbors, say,
+                        version=core.topology_version)
                     rc = run_realtime(core, session, run, stop, counters,
                                       None if run.forever else scn_end, ckpt,
                                       resumed=resume is not None, direct=direct)

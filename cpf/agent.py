@@ -461,6 +461,11 @@ class AgentCore:
         return self._neighbors
 
     @property
+    def topology_version(self) -> int:
+        """The topology version applied last (1 until a switch)."""
+        return self._topology_version
+
+    @property
     def last_telemetry_seq(self) -> int:
         """Sequence number of the last telemetry sample produced (0: none yet)."""
         return self._tm_seq

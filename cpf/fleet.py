@@ -64,6 +64,13 @@ class Gains:
                    design=dict(obj.get("design", {})))
 
 
+#: Realtime direct edges: the most chi per wall second a receiver takes from Zenoh itself
+#: (above it, all its deliveries go through the shim, batched): measured, ten vehicles on
+#: a complete graph at speed 60 (540 a second each) kept up worse direct than via the
+#: shim on two cores; at speed 1 (9 a second) direct halved the receivers' latency.
+DIRECT_MAX_RATE_HZ = 100.0
+
+
 @dataclass(frozen=True)
 class Fleet:
     """Everything needed to run a scenario.
@@ -122,12 +129,15 @@ class Fleet:
     def t_end(self) -> float:
         return self.scenario.time.t0 + self.scenario.time.duration
 
-    def direct_sources(self) -> dict[int, tuple[int, ...]]:
-        """Realtime direct edges: for each receiver i, the senders j whose chi_j Zenoh may
-        carry to i itself (docs/protocol.md, "Direct edges"): j -> i is an edge of the
-        initial topology or of a scheduled version, and its link always delivers at once
-        and unchanged (:meth:`cpf.links.NetworkModel.always_delivers`).  The fleet's ACL
-        lets i subscribe to these chi keys and no others."""
+    def direct_sources(self, speed: float) -> dict[int, tuple[int, ...]]:
+        """Realtime direct edges at ``speed`` (simulated s per wall s): for each receiver
+        i, the senders j whose chi_j Zenoh may carry to i itself (docs/protocol.md,
+        "Direct edges"): j -> i is an edge of the initial topology or of a scheduled
+        version, and its link always delivers at once and unchanged
+        (:meth:`cpf.links.NetworkModel.always_delivers`).  A receiver that would take
+        more than DIRECT_MAX_RATE_HZ chi per wall second that way gets none: each costs
+        it a decode and the shim's checks, against one batch per instant from the shim.
+        The fleet's ACL lets i subscribe to these chi keys and no others."""
         from cpf.links import build_link_model
 
         scn = self.scenario
@@ -137,7 +147,9 @@ class Fleet:
             for j, i in ann.edges:
                 if i in out and j != i and always(j, i):
                     out[i].add(j)
-        return {i: tuple(sorted(js)) for i, js in out.items()}
+        rate = speed / self.scenario.time.h  # chi per wall second per sender
+        return {i: tuple(sorted(js)) if len(js) * rate <= DIRECT_MAX_RATE_HZ else ()
+                for i, js in out.items()}
 
 
 def scenario_graph(scn: Scenario, topology: TopologySpec | None = None) -> Digraph:

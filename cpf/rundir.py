@@ -375,7 +375,7 @@ def write_vehicle_setups(info: RunInfo, configs: Mapping[int, Any], duration: fl
                          direct: Mapping[int, Any] | None = None) -> None:
     """Write every vehicle's setup (mode 0644: the configuration is no secret); the run
     ends ``duration`` s after each configuration's t0.  ``direct``: vehicle -> the bounds
-    of its direct edges (:meth:`cpf.fleet.Fleet.direct_bounds`)."""
+    of its direct edges (:func:`cpf.network.ingress.direct_bounds`)."""
     d = info.path / SETUP_DIR
     d.mkdir(exist_ok=True)
     os.chmod(d, 0o755)

@@ -196,7 +196,7 @@ def render_bundles(
     fleet = build_fleet(scn)
     design = fleet.design_json()
     # realtime direct edges: each receiver may subscribe to these senders' chi
-    direct = fleet.direct_sources() if run_mode is Mode.REALTIME else None
+    direct = fleet.direct_sources(float(speed)) if run_mode is Mode.REALTIME else None
     members = [h.name for h in hosts.hosts if h.name != hosts.shim]
     users = [user_name(Role.LOGGER), user_name(Role.OPERATOR)]
     users += [user_name(Role.VEHICLE, i) for i in scn.vehicle_ids]
@@ -226,7 +226,7 @@ def render_bundles(
         vids = placement[h.name]
         write_vehicle_setups(info, {v: fleet.configs[v] for v in vids}, scn.time.duration,
                              direct=None if direct is None else direct_bounds(
-                                 fleet, vids, t_end=math.inf if forever else None))
+                                 fleet, float(speed), vids, t_end=math.inf if forever else None))
         local_users = [u for u in (_user_of(n) for n in local) if u is not None]
         if h.name == hosts.shim:
             local_users.append(user_name(Role.OPERATOR))

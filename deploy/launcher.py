@@ -452,7 +452,8 @@ class Launcher:
             write_run_design(self.info, fleet.design_json())
             # each vehicle starts from its own setup file: no scenario, SOCP or numpy
             info = self.info
-            direct = (direct_bounds(fleet, t_end=math.inf if info.forever else None)
+            direct = (direct_bounds(fleet, info.speed,
+                                    t_end=math.inf if info.forever else None)
                       if info.mode is Mode.REALTIME and info.direct else None)
             write_vehicle_setups(info, fleet.configs, self.scenario.time.duration,
                                  direct=direct)

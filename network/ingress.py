@@ -135,14 +135,14 @@ class Bounds:
         return self.configs[vid].law is CoordinationLaw.EVENT
 
 
-def direct_bounds(fleet: Fleet, vids: Iterable[int] | None = None,
+def direct_bounds(fleet: Fleet, speed: float, vids: Iterable[int] | None = None,
                   t_end: float | None = None) -> dict[int, Bounds]:
     """For each receiver of ``vids`` (default all) with direct edges
     (:meth:`cpf.fleet.Fleet.direct_sources`), the shim's bounds (run ending at ``t_end``,
     default the scenario's end) restricted to its direct senders: a vehicle checks what
     they send it exactly as the shim does."""
     full = Bounds.of(fleet.configs, fleet.t_end if t_end is None else t_end)
-    src = fleet.direct_sources()
+    src = fleet.direct_sources(speed)
     return {i: replace(full, configs={j: fleet.configs[j] for j in src[i]})
             for i in (fleet.graph.ids if vids is None else vids) if src.get(i)}
 
@@ -206,8 +206,10 @@ class RejectLog:
 Accepted = Transmission | Telemetry | Heartbeat
 
 #: A direct edge's burst allowance at its receiver (messages) and the refill of every
-#: direct-edge budget, in multiples of the honest rate (one chi per period h): a sender
-#: catching up after a freeze stays far within them; a flood is cut to this rate.
+#: direct-edge budget, in multiples of the honest rate (one chi per period h): a flood
+#: is cut to this rate.  A sender that catches up after a freeze of more than
+#: SHIM_DIRECT_BURST periods exceeds the shim's allowance: its edges then go through the
+#: shim (no loss, only the shim's latency).
 DIRECT_BURST = 1000
 DIRECT_RATE_FACTOR = 4.0
 #: The shim's allowance per direct sender: a tenth of the receivers', so the shim takes
@@ -232,10 +234,13 @@ class RateBudget:
         self.last = clock()
         self.dropped = 0
 
-    def take(self) -> bool:
-        now = self.clock()
-        self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
-        self.last = now
+    def take(self, now: float | None = None) -> bool:
+        """One message (arrived at ``now``, s on ``clock``'s scale; default: now)."""
+        if now is None:
+            now = self.clock()
+        # a clock stepped back refills nothing (and takes nothing back)
+        self.tokens = min(self.burst, self.tokens + max(0.0, now - self.last) * self.rate)
+        self.last = max(self.last, now)
         if self.tokens < 1.0:
             self.dropped += 1
             return False

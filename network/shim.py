@@ -308,7 +308,8 @@ class Shim:
         #: and -> those it said it subscribed to (its probe's answer): the shim sends no
         #: delivery on these edges, it still routes and accounts each one
         self._direct_allowed: dict[int, tuple[int, ...]] = (
-            fleet.direct_sources() if run.mode is Mode.REALTIME and run.direct else {})
+            fleet.direct_sources(run.speed) if run.mode is Mode.REALTIME and run.direct
+            else {})
         self._direct: dict[int, frozenset[int]] = {}
         self.direct_deliveries = 0
         #: per direct sender's chi key: (sender, its budget); a sender over it (a flood,
@@ -520,7 +521,8 @@ class Shim:
         # lockstep: this round's grant T (no honest message is later)
         now = self.core.next_grant() if self.run.mode is Mode.LOCKSTEP else self.now_sim()
         budget = self._direct_budgets.get(ev.key)
-        if budget is not None and not budget[1].take():
+        # charged at arrival, as the receivers' budgets are (the same stream, in order)
+        if budget is not None and not budget[1].take(ev.at or None):
             self.demote(budget[0], now)
         if not ev.raw and ev.size:
             limit = (LIMITS.state if ev.key.endswith("/state") else
@@ -1151,7 +1153,8 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
     signal.signal(signal.SIGINT, handler)
     cfg = router_config_for_run(
         run, fleet.graph.ids,
-        direct=fleet.direct_sources() if run.mode is Mode.REALTIME and run.direct else None)
+        direct=fleet.direct_sources(run.speed) if run.mode is Mode.REALTIME and run.direct
+        else None)
     keys = Keys(run.fleet)
     inbound = Inbound()
     with zenoh.open(cfg) as session:

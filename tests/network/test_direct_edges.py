@@ -67,9 +67,9 @@ def fleet_of(n: int, topology: str = "complete", extra: str = "") -> Fleet:
 # --------------------------------------------------------------------------- which edges
 def test_direct_sources_are_the_edges_whose_link_always_delivers() -> None:
     fleet = fleet_of(3)
-    assert fleet.direct_sources() == {1: (2, 3), 2: (1, 3), 3: (1, 2)}
+    assert fleet.direct_sources(1.0) == {1: (2, 3), 2: (1, 3), 3: (1, 2)}
     lossy = fleet_of(3, extra=LOSSY_EDGE)
-    assert lossy.direct_sources() == {1: (3,), 2: (1, 3), 3: (1, 2)}  # 2->1 goes via the shim
+    assert lossy.direct_sources(1.0) == {1: (3,), 2: (1, 3), 3: (1, 2)}  # 2->1 goes via the shim
 
 
 def test_always_delivers_means_the_decision_is_delivered_at_once_unchanged() -> None:
@@ -96,7 +96,7 @@ t_end = 20.0
 edges = "1->2"
 """
     fleet = fleet_of(3, extra=window)
-    src = fleet.direct_sources()
+    src = fleet.direct_sources(1.0)
     assert 1 not in src[2] and src[1] == (2, 3)
 
 
@@ -171,7 +171,7 @@ def test_a_receiver_gets_its_direct_senders_chi_and_nothing_else(tmp_path: Path)
 
 # --------------------------------------------------------------------------- receiver
 def receiver(fleet: Fleet, vid: int = 1, log: list[str] | None = None) -> DirectIn:
-    bounds = direct_bounds(fleet, [vid])[vid]
+    bounds = direct_bounds(fleet, 1.0, [vid])[vid]
     cfg = fleet.configs[vid]
     lines = [] if log is None else log
     return DirectIn(Keys(fleet.scenario.fleet), vid, bounds, cfg.neighbors,
@@ -243,7 +243,8 @@ def test_a_chi_from_a_sender_that_is_no_neighbour_at_its_instant_is_not_applied(
     rx = receiver(fleet)
     k = Keys(fleet.scenario.fleet)
     # from t = 2 vehicle 1 hears only vehicle 3 (sent ahead, as the shim does)
-    assert rx.switch(TopologySwitch(t_effective=2.0, version=2, neighbors=(3,), kc=0.1)) == []
+    sw = TopologySwitch(t_effective=2.0, version=2, neighbors=(3,), kc=0.1)
+    assert rx.switch(sw, agent_t=0.0) == []
     assert rx.accept(k.chi(2), chi(2, 1), now=1.0) is not None  # t = 1: version 1
     assert rx.accept(k.chi(2), chi(2, 2), now=2.0) is None      # t = 2: not a neighbour
     assert rx.accept(k.chi(3), chi(3, 2), now=2.0) is not None
@@ -258,17 +259,43 @@ def test_a_late_switch_rejudges_what_it_governs() -> None:
     assert rx.accept(k.chi(2), chi(2, 1), now=1.0) is not None  # t = 1: before the switch
     applied = rx.accept(k.chi(2), chi(2, 2), now=2.0)  # t = 2, judged under version 1
     assert applied is not None
-    # version 2 (from t = 2: only vehicle 3 is heard) arrives now, late
-    assert rx.switch(TopologySwitch(t_effective=2.0, version=2, neighbors=(3,), kc=0.1)) == []
+    # version 2 (from t = 2: only vehicle 3 is heard) arrives now, late: the agent has
+    # applied the chi of t = 2 already (its state is at 2.5)
+    sw2 = TopologySwitch(t_effective=2.0, version=2, neighbors=(3,), kc=0.1)
+    assert rx.switch(sw2, agent_t=2.5) == []
     assert rx.misjudged == 1 and "arrived after the direct chi of vehicle 2" in log[-1]
     # a switch back to 2 and 3 from t = 3, late too: a chi of 2 at t = 3 refused under
     # version 2 is now due
     assert rx.accept(k.chi(2), chi(2, 3), now=3.0) is None
-    due = rx.switch(TopologySwitch(t_effective=3.0, version=3, neighbors=(2, 3), kc=0.1))
+    due = rx.switch(TopologySwitch(t_effective=3.0, version=3, neighbors=(2, 3), kc=0.1),
+                    agent_t=3.0)
     assert [(d.src, d.seq) for d in due] == [(2, 3)]
     assert (rx.accepted, rx.not_neighbour, rx.misjudged) == (3, 0, 1)
     # a switch sent again (a rejoin) changes nothing
-    assert rx.switch(TopologySwitch(t_effective=3.0, version=3, neighbors=(2, 3), kc=0.1)) == []
+    again = TopologySwitch(t_effective=3.0, version=3, neighbors=(2, 3), kc=0.1)
+    assert rx.switch(again, agent_t=3.5) == []
+
+
+def test_a_late_switch_the_agent_has_not_reached_costs_nothing() -> None:
+    """The state lags the clock: a switch that comes after a chi it excludes was queued,
+    but before the agent reached that chi's instant, needs nothing: the agent applies the
+    switch first and drops the chi itself (and the shim had not routed it either)."""
+    fleet = fleet_of(3)
+    rx = receiver(fleet)
+    k = Keys(fleet.scenario.fleet)
+    assert rx.accept(k.chi(2), chi(2, 2), now=2.0) is not None
+    sw = TopologySwitch(t_effective=2.0, version=2, neighbors=(3,), kc=0.1)
+    assert rx.switch(sw, agent_t=1.95) == []
+    assert (rx.accepted, rx.not_neighbour, rx.misjudged) == (0, 1, 0)
+
+
+def test_a_restarted_receiver_starts_from_the_topology_it_holds() -> None:
+    fleet = fleet_of(3)
+    bounds = direct_bounds(fleet, 1.0, [1])[1]
+    rx = DirectIn(Keys(fleet.scenario.fleet), 1, bounds, (3,), lambda s: None, version=4)
+    k = Keys(fleet.scenario.fleet)
+    assert rx.accept(k.chi(2), chi(2, 0), now=0.0) is None  # 2 is not in version 4
+    assert rx.accept(k.chi(3), chi(3, 0), now=0.0) is not None
 
 
 # --------------------------------------------------------------------------- ready message
@@ -317,7 +344,7 @@ def delivered_events(shim: Shim, ports: Ports) -> list[tuple[int, int]]:
 def test_the_shim_accounts_direct_deliveries_and_sends_the_others(via_shim: bool) -> None:
     fleet = fleet_of(3, extra=LOSSY_EDGE.replace("0.5", "0.01"))  # 2->1: not ideal
     shim, ports = fleet_shim(fleet, direct=not via_shim)
-    assert fleet.direct_sources()[1] == (3,)
+    assert fleet.direct_sources(1.0)[1] == (3,)
     # vehicle 1 subscribed to 3 (its direct edge) and also, wrongly, to 2; vehicle 2 to 1
     # and 3; vehicle 3 to nothing (an old vehicle, or one started by hand)
     for vid, subscribed in ((1, (2, 3)), (2, (1, 3)), (3, ())):
@@ -340,11 +367,24 @@ def test_the_shim_accounts_direct_deliveries_and_sends_the_others(via_shim: bool
     assert math.isfinite(shim.now_sim())
 
 
-def test_a_chi_before_the_start_is_refused_and_counted() -> None:
+def test_a_receiver_that_gave_a_sender_up_takes_nothing_more_from_it() -> None:
     fleet = fleet_of(3)
-    rx = receiver(fleet)
-    rx.before_start(Keys(fleet.scenario.fleet).chi(2), chi(2, 0), 0.0)
-    assert rx.rejects.by_reason == {"sequence": 1} and rx.accepted == 0
+    log: list[str] = []
+    rx = receiver(fleet, log=log)
+    k = Keys(fleet.scenario.fleet)
+    rx.give_up(2)
+    rx.give_up(2)
+    assert len(log) == 1 and "vehicle 2" in log[0]
+    assert rx.accept(k.chi(2), chi(2, 0), now=0.0) is None
+    assert rx.accept(k.chi(3), chi(3, 0), now=0.0) is not None
+    assert rx.rejects.total == 0
+
+
+def test_a_receiver_above_the_direct_rate_gets_its_deliveries_from_the_shim() -> None:
+    fleet = fleet_of(10)  # complete graph, h = 1 s: nine senders a receiver
+    assert all(len(v) == 9 for v in fleet.direct_sources(10.0).values())  # 90 a second
+    assert fleet.direct_sources(60.0) == {i: () for i in range(1, 11)}  # 540 a second
+    assert direct_bounds(fleet, 60.0) == {}
 
 
 def test_the_direct_budget_cuts_a_flood_and_refills_at_its_rate() -> None:
