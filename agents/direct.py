@@ -72,6 +72,7 @@ class DirectIn:
         #: senders whose chi this receiver no longer takes from Zenoh (see give_up)
         self.given_up: set[int] = set()
         self.accepted = 0
+        self.skipped = 0  # from a sender given up (see give_up), not read
         self.not_neighbour = 0
         self.misjudged = 0
 
@@ -107,6 +108,7 @@ class DirectIn:
         replay, or from a sender that is not a neighbour at its instant (counted in
         :attr:`not_neighbour`: the shim sent no delivery either)."""
         if self.given_up and self.ingress.keys.parse(key).vehicle in self.given_up:
+            self.skipped += 1
             return None
         tx = self.ingress.accept(key, raw, now)
         if not isinstance(tx, Transmission):  # refused, a replay (a chi key gives no other)

@@ -807,6 +807,7 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
                     if direct is not None:
                         say(f"vehicle {vehicle}: direct edges from {list(direct.sources)}: "
                             f"{direct.accepted} accepted, {direct.rejects.total} refused, "
+                            f"{direct.skipped} skipped (from a sender given up), "
                             f"{direct.not_neighbour} from non-neighbours (not applied), "
                             f"{direct.misjudged} judged under an old topology")
         except StopRequested:
