@@ -169,7 +169,7 @@ from typing import Any
 import zenoh
 
 from cpf.errors import CpfError, MessageError
-from cpf.messages import Keys, Role, user_name
+from cpf.messages import LIMITS, Keys, Role, user_name
 
 LOOPBACK = "127.0.0.1"
 """The only interface the fleet listens on and connects to."""
@@ -425,7 +425,26 @@ def router_config_dict(
         }
     if acl is not None:
         cfg["access_control"] = access_control_section(acl)
+        cfg["low_pass_filter"] = [chi_size_filter()]
     return cfg
+
+
+#: A chi larger than this (bytes) never leaves a router towards its local clients: it is
+#: far over the chi limit (every receiver refuses it), and with direct edges vehicles
+#: subscribe to each other's chi.  The router's own session (the shim) and the links
+#: between routers are not filtered, so the shim still sees and records it.
+CHI_EGRESS_LIMIT = 2 * LIMITS.chi
+#: The interface of the fleet's client links (they all connect to 127.0.0.1).
+LOOPBACK_INTERFACE = "lo"
+
+
+def chi_size_filter() -> dict[str, Any]:
+    """Zenoh's low-pass filter (verified on 1.10: the router's own subscribers still get
+    the message, a client on the filtered interface does not): egress puts on every
+    vehicle's chi key over CHI_EGRESS_LIMIT, on the loopback links only."""
+    return {"id": "chi-size", "interfaces": [LOOPBACK_INTERFACE], "flows": ["egress"],
+            "messages": ["put"], "key_exprs": ["cpf/*/vehicle/*/chi"],
+            "size_limit": CHI_EGRESS_LIMIT}
 
 
 def router_config(

@@ -41,6 +41,7 @@ from cpf.messages import (
 from cpf.network.ingress import DIRECT_BURST, SHIM_DIRECT_BURST, RateBudget, direct_bounds
 from cpf.network.shim import Inbound, Ready, Sample, Shim
 from cpf.network.zenoh_config import (
+    CHI_EGRESS_LIMIT,
     AclMessage,
     fleet_acl,
     generate_credentials,
@@ -140,7 +141,8 @@ def test_a_receiver_gets_its_direct_senders_chi_and_nothing_else(tmp_path: Path)
                                         lambda s: at_router.put(str(s.key_expr)))
         rx: queue.Queue[str] = queue.Queue()
         v1 = client(1)
-        s2 = v1.declare_subscriber(k.chi(2), lambda s: rx.put(str(s.key_expr)))
+        s2 = v1.declare_subscriber(k.chi(2), lambda s: rx.put(
+            str(s.key_expr) if len(s.payload) <= CHI_EGRESS_LIMIT else "big"))
         s3 = v1.declare_subscriber(k.chi(3), lambda s: rx.put(str(s.key_expr)))
         marker = v1.declare_subscriber(k.inbox(1), lambda s: rx.put("marker"))
         # the receiver's declarations are known to the router once it answers a query
@@ -151,10 +153,13 @@ def test_a_receiver_gets_its_direct_senders_chi_and_nothing_else(tmp_path: Path)
             assert time.monotonic() < deadline, "the receiver's queryable never answered"
         v2, v3 = client(2), client(3)
         v3.put(k.chi(3), b"from 3", congestion_control=zenoh.CongestionControl.BLOCK)
+        # far over the chi limit: the router's own session (the shim) gets it, no client
+        v2.put(k.chi(2), b"x" * (CHI_EGRESS_LIMIT + 1),
+               congestion_control=zenoh.CongestionControl.BLOCK)
         v2.put(k.chi(2), b"from 2", congestion_control=zenoh.CongestionControl.BLOCK)
-        # both reached the router (and were routed on): its marker follows them to 1
-        assert {at_router.get(timeout=10.0), at_router.get(timeout=10.0)} == {k.chi(2),
-                                                                               k.chi(3)}
+        # all reached the router (and were routed on): its marker follows them to 1
+        assert sorted(at_router.get(timeout=10.0) for _ in range(3)) == sorted(
+            [k.chi(2), k.chi(2), k.chi(3)])
         router.put(k.inbox(1), b"marker", congestion_control=zenoh.CongestionControl.BLOCK)
         seen: list[str] = []
         while "marker" not in seen:
