@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import time
@@ -324,3 +325,11 @@ def test_realtime_at_speed_10_across_three_hosts_converges_like_the_reference(
     assert abs(last[1]["xi"] - last[2]["xi"] - 5.0) < 0.1
     assert abs(last[2]["xi"] - last[3]["xi"] + 5.0) < 0.1
     assert all(s["pf_error"] < 0.05 for s in last.values()), last
+    # the ring is ideal: every edge is direct, across hosts and on one host alike (the
+    # host routers' ACL and the link rules let each receiver subscribe to its sender's
+    # chi); each receiver took its sender's 30 chi before the end and refused none
+    logs = {log.stem: log.read_text() for log in rd.glob("*/logs/*.log")}
+    assert "shim: 3 direct edges" in logs["shim"], _host_logs(rd)
+    for vid in (1, 2, 3):
+        assert re.search(r"direct edges from \[\d+\]: 30 accepted, 0 refused",
+                         logs[f"vehicle-{vid}"]), _host_logs(rd)
