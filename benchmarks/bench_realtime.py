@@ -4,6 +4,17 @@ Usage::
 
     python benchmarks/bench_realtime.py [--vehicles 10] [--duration 60] [--speed 1]
                                         [--micro 2000] [--skip-fleet] [--skip-micro]
+                                        [--via-shim | --compare-via-shim] [--json FILE]
+    python benchmarks/bench_realtime.py --skip-micro --speed 60 --duration 600 --keep-up 3
+
+With direct edges (docs/protocol.md, "Direct edges", the default of ``cpf run``) an
+ideal edge's chi goes from the sender to the receiver through the router alone: such a
+delivery's path is the one called *direct* below (the receiver is a client of the
+router like the observer), the shim adds 0 to it, and the inbox holds no delivery for
+it.  ``--compare-via-shim`` runs A twice, side by side: direct edges, then
+``cpf run --via-shim`` (every delivery through the shim, the old path).  D
+(``--keep-up R``) runs R pairs of the two, alternating, and counts the messages the
+shim's keep-up watchdog found more than h late.
 
 A. **Fleet run** (real processes): ``line_fleet_toml(n, h = 1 s, topology "complete",
    mode "realtime")`` run with ``cpf run --mode realtime --speed S``.  Every chi_j
