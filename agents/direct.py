@@ -72,7 +72,6 @@ class DirectIn:
         #: senders whose chi this receiver no longer takes from Zenoh (see give_up)
         self.given_up: set[int] = set()
         self.accepted = 0
-        self.skipped = 0  # from a sender given up (see give_up), not read
         self.not_neighbour = 0
         self.misjudged = 0
 
@@ -86,9 +85,10 @@ class DirectIn:
                             f"{size} bytes, more than {LIMITS.chi}", size)
 
     def give_up(self, src: int) -> None:
-        """Take nothing more from ``src`` directly: its subscriber cut a flood (so this
-        receiver's checks no longer saw all it sent).  The shim, whose allowance for
-        the same stream is a tenth of this one, forwards its deliveries already."""
+        """``src``'s subscriber cut a flood and takes nothing more from it (what it took
+        before the cut, the whole stream up to there, is judged as usual: these checks
+        never miss a message they judge after).  The shim, whose allowance for the same
+        stream is a tenth of this one, forwards its deliveries already."""
         if src not in self.given_up:
             self.given_up.add(src)
             self._log(f"agent: vehicle {src} sent chi beyond the direct allowance: they are "
@@ -107,9 +107,6 @@ class DirectIn:
         reads ``now`` (s); None when refused (counted in :attr:`rejects`), an exact
         replay, or from a sender that is not a neighbour at its instant (counted in
         :attr:`not_neighbour`: the shim sent no delivery either)."""
-        if self.given_up and self.ingress.keys.parse(key).vehicle in self.given_up:
-            self.skipped += 1
-            return None
         tx = self.ingress.accept(key, raw, now)
         if not isinstance(tx, Transmission):  # refused, a replay (a chi key gives no other)
             return None

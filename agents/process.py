@@ -572,9 +572,6 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         assert direct is not None
         if wall0 is None:  # no clock yet: judged once the start has come (bounded by
             return         # the budgets)
-        for j, budget in budgets.items():
-            if budget.dropped:
-                direct.give_up(j)
         while pending:
             key, data, arrived = pending.popleft()
             now = max(t0, t0 + (arrived - wall0) * speed)  # as the shim's clock
@@ -589,6 +586,9 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                     send(outputs.prepare(core.advance(upto)))
                 core.queue(dl, at=max(dl.t_deliver, core.t))
                 counters.deliveries += 1
+        for j, budget in budgets.items():  # cut: its subscriber appends nothing more
+            if budget.dropped:
+                direct.give_up(j)
 
     try:
         while True:
@@ -807,7 +807,6 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
                     if direct is not None:
                         say(f"vehicle {vehicle}: direct edges from {list(direct.sources)}: "
                             f"{direct.accepted} accepted, {direct.rejects.total} refused, "
-                            f"{direct.skipped} skipped (from a sender given up), "
                             f"{direct.not_neighbour} from non-neighbours (not applied), "
                             f"{direct.misjudged} judged under an old topology")
         except StopRequested:

@@ -122,20 +122,20 @@ def test_hostile_messages_are_refused_counted_and_survived(cpf: CpfCli) -> None:
     assert meta["end"] == "ended" and json.loads(meta["missing_at_end"]) == {}
     # 1 -> 3 was a direct edge: vehicle 3 received vehicle 1's chi from Zenoh itself, the
     # hostile ones too, and refused each (the shim's checks) or cut the flood before
-    # reading it, and then took nothing more from 1 directly (all 31 real ones included,
-    # counted as cut).  The shim, whose allowance is smaller, took the edge back at the
-    # flood and forwarded 1's chi from then on: vehicle 3 applied each of the 30 real
-    # ones before the end once (a copy that came both ways is dropped as a duplicate)
+    # reading it (what it took before the cut it judged; after, it counts what it cut,
+    # vehicle 1's real chi among them: all 31 are accounted one way or the other).  The
+    # shim, whose allowance is smaller, took the edge back at the flood and forwarded 1's
+    # chi from then on: vehicle 3 applied each of the 30 real ones before the end once
+    # (a copy that came both ways is dropped as a duplicate)
     assert "shim: vehicle 1 published chi beyond" in (rd / "logs" / "shim.log").read_text()
     v3 = (rd / "logs" / "vehicle-3.log").read_text()
-    m = re.search(r"direct edges from \[1\]: (\d+) accepted, (\d+) refused, (\d+) skipped "
-                  r"\(from a sender given up\), 0 from non-neighbours \(not applied\), 0 judged",
-                  v3)
+    m = re.search(r"direct edges from \[1\]: (\d+) accepted, (\d+) refused, 0 from "
+                  r"non-neighbours \(not applied\), 0 judged", v3)
     assert m is not None, v3
     cut = re.search(r"direct chi over the rate allowance, not read: \{1: (\d+)\}", v3)
     n_cut = 0 if cut is None else int(cut.group(1))
     n_chi = sum(1 for key, _ in hostile if key == chi)
-    got = int(m.group(1)) + int(m.group(2)) + int(m.group(3)) + n_cut
+    got = int(m.group(1)) + int(m.group(2)) + n_cut
     assert got == n_chi + flood + 31, v3
     assert "vehicle 1 sent chi beyond the direct allowance" in v3, v3
     assert n_cut > 0, v3  # 20,000 at once: beyond the burst allowance (1,000)

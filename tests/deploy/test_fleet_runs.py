@@ -144,9 +144,8 @@ def test_realtime_speed_30_converges_like_the_reference(cpf: CpfCli) -> None:
     assert routed and direct and routed.group(1) == direct.group(1), shim_log
     for vid, src in ((1, 2), (2, 3), (3, 1)):
         text = (logs / f"vehicle-{vid}.log").read_text()
-        assert (f"direct edges from [{src}]: 30 accepted, 0 refused, 0 skipped (from a sender "
-                "given up), 0 from non-neighbours (not applied), 0 judged under an old "
-                "topology") in text, text
+        assert (f"direct edges from [{src}]: 30 accepted, 0 refused, 0 from non-neighbours "
+                "(not applied), 0 judged under an old topology") in text, text
 
 
 @pytest.mark.integration

@@ -157,14 +157,20 @@ def test_a_receiver_gets_its_direct_senders_chi_and_nothing_else(tmp_path: Path)
         v2.put(k.chi(2), b"x" * (CHI_EGRESS_LIMIT + 1),
                congestion_control=zenoh.CongestionControl.BLOCK)
         v2.put(k.chi(2), b"from 2", congestion_control=zenoh.CongestionControl.BLOCK)
-        # all reached the router (and were routed on): its marker follows them to 1
+        # all reached the router; vehicle 1 gets vehicle 2's small chi (in order after the
+        # big one, which the filter dropped), never vehicle 3's
         assert sorted(at_router.get(timeout=10.0) for _ in range(3)) == sorted(
             [k.chi(2), k.chi(2), k.chi(3)])
-        router.put(k.inbox(1), b"marker", congestion_control=zenoh.CongestionControl.BLOCK)
-        seen: list[str] = []
-        while "marker" not in seen:
+        seen: list[str] = [rx.get(timeout=10.0)]
+        for _ in range(2):  # twice more: chi_3 again, then chi_2, then the router's marker
+            v3.put(k.chi(3), b"again", congestion_control=zenoh.CongestionControl.BLOCK)
+            v2.put(k.chi(2), b"again", congestion_control=zenoh.CongestionControl.BLOCK)
             seen.append(rx.get(timeout=10.0))
-        assert seen == [k.chi(2), "marker"]
+            router.put(k.inbox(1), b"marker",
+                       congestion_control=zenoh.CongestionControl.BLOCK)
+            seen.append(rx.get(timeout=10.0))
+        assert seen == [k.chi(2), k.chi(2), "marker", k.chi(2), "marker"]
+        assert rx.empty()
         tap.undeclare()
         for e in (s2, s3, marker, ready):
             e.undeclare()
@@ -372,17 +378,13 @@ def test_the_shim_accounts_direct_deliveries_and_sends_the_others(via_shim: bool
     assert math.isfinite(shim.now_sim())
 
 
-def test_a_receiver_that_gave_a_sender_up_takes_nothing_more_from_it() -> None:
+def test_giving_a_sender_up_is_said_once() -> None:
     fleet = fleet_of(3)
     log: list[str] = []
     rx = receiver(fleet, log=log)
-    k = Keys(fleet.scenario.fleet)
     rx.give_up(2)
     rx.give_up(2)
-    assert len(log) == 1 and "vehicle 2" in log[0]
-    assert rx.accept(k.chi(2), chi(2, 0), now=0.0) is None
-    assert rx.accept(k.chi(3), chi(3, 0), now=0.0) is not None
-    assert rx.rejects.total == 0
+    assert len(log) == 1 and "vehicle 2" in log[0] and rx.given_up == {2}
 
 
 def test_a_receiver_above_the_direct_rate_gets_its_deliveries_from_the_shim() -> None:
