@@ -66,8 +66,9 @@ class DirectIn:
             version: (-math.inf, frozenset(neighbors))}
         self._views: list[tuple[float, int, frozenset[int]]] = [(-math.inf, version,
                                                                    frozenset(neighbors))]
-        #: recent judgments: (the delivery, whether it was accepted)
-        self._recent: deque[tuple[Delivery, bool]] = deque(
+        #: recent judgments: (the delivery, whether it was accepted, the instant the agent
+        #: queued it at, s)
+        self._recent: deque[tuple[Delivery, bool, float]] = deque(
             maxlen=RECENT_PERIODS * max(1, len(self.sources)))
         #: senders whose chi this receiver no longer takes from Zenoh (see give_up)
         self.given_up: set[int] = set()
@@ -102,18 +103,28 @@ class DirectIn:
                 cur = nb
         return cur
 
-    def accept(self, key: str, raw: bytes, now: float) -> Delivery | None:
+    def before_start(self, key: str, size: int, t: float) -> None:
+        """A chi that came before a restarted receiver had the run's clock back: refused,
+        as a delivery in its inbox would be (the shim may have routed it while it counted
+        the receiver as down)."""
+        self.rejects.reject(t, key[:256], Reason.SEQUENCE.value,
+                            "a direct chi before the start message of the rejoin", size)
+
+    def accept(self, key: str, raw: bytes, now: float, agent_t: float = -math.inf
+               ) -> Delivery | None:
         """The delivery of the chi ``raw`` received on ``key`` when the receiver's clock
-        reads ``now`` (s); None when refused (counted in :attr:`rejects`), an exact
-        replay, or from a sender that is not a neighbour at its instant (counted in
-        :attr:`not_neighbour`: the shim sent no delivery either)."""
+        reads ``now`` (s), the agent's state being at ``agent_t`` (s: the caller queues
+        the delivery at max(t_deliver, agent_t)); None when refused (counted in
+        :attr:`rejects`), an exact replay, or from a sender that is not a neighbour at
+        its instant (counted in :attr:`not_neighbour`: the shim sent no delivery
+        either)."""
         tx = self.ingress.accept(key, raw, now)
         if not isinstance(tx, Transmission):  # refused, a replay (a chi key gives no other)
             return None
         # the network core's delivery on an edge that always delivers (cpf.sim._one)
         dl = Delivery(t_deliver=tx.t, src=tx.src, chi=tx.chi, t_send=tx.t, seq=tx.seq)
         ok = dl.src in self.neighbors_at(dl.t_send)
-        self._recent.append((dl, ok))
+        self._recent.append((dl, ok, max(dl.t_deliver, agent_t)))
         if not ok:
             self.not_neighbour += 1
             return None
@@ -133,14 +144,14 @@ class DirectIn:
         due: list[Delivery] = []
         recent = list(self._recent)
         self._recent.clear()
-        for dl, was in recent:
+        for dl, was, at in recent:
             now_ok = dl.src in self.neighbors_at(dl.t_send)
             if dl.t_send >= sw.t_effective - TIME_TOL and now_ok != was:
                 if now_ok:
                     due.append(dl)
                     self.not_neighbour -= 1
                     self.accepted += 1
-                elif agent_t <= dl.t_deliver + TIME_TOL:  # the agent drops it itself
+                elif agent_t <= at + TIME_TOL:  # not applied yet: the agent drops it itself
                     self.accepted -= 1
                     self.not_neighbour += 1
                 else:
@@ -149,5 +160,5 @@ class DirectIn:
                               f"{sw.t_effective:g} s) arrived after the direct chi of vehicle "
                               f"{dl.src} at t = {dl.t_send:g} s was applied; that edge is not "
                               "in it (counted as a late delivery)")
-            self._recent.append((dl, now_ok))
+            self._recent.append((dl, now_ok, at))
         return due

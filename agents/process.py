@@ -538,6 +538,7 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
 
     dt = core.config.dt
     counted_misjudged = 0  # direct chi a late switch showed were applied wrongly
+    started_at = math.inf  # wall clock when the start message was taken
     unsaved = False  # a transmission went out since the last checkpoint
     # the outputs of the next instant, computed up to one step dt before it and sent at it;
     # only where a step is short against h: a delivery that arrives in that step is
@@ -565,9 +566,10 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         return max(tgt - lag, out_next) if out_next <= tgt + TIME_TOL else tgt - lag
 
     def take_direct() -> None:
-        """Apply what the direct edges brought, each as of its arrival: the state has not
-        moved since (only this thread advances it, and it takes these first), so this is
-        what handling each at once would have done -- without waking for every one (ten
+        """Apply what the direct edges brought, each as of its arrival: only this thread
+        advances the state, and it takes these before it does, so this is what handling
+        each at once would have done (up to the advance that may run while one arrives,
+        at most a step dt, as on the inbox path) -- without waking for every one (ten
         vehicles on a complete graph: nine wakes each per instant)."""
         assert direct is not None
         if wall0 is None:  # no clock yet: judged once the start has come (bounded by
@@ -577,13 +579,18 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
             now = max(t0, t0 + (arrived - wall0) * speed)  # as the shim's clock
             if t_end is not None:
                 now = min(now, t_end)  # as target()
+            if resumed and arrived < started_at:
+                # before the rejoin's start: possibly routed while the shim counted this
+                # vehicle as down; refused, as an inbox delivery before the start is
+                direct.before_start(key, data if isinstance(data, int) else len(data), now)
+                continue
             if isinstance(data, int):
                 direct.oversize(key, data, now)
                 continue
-            dl = direct.accept(key, data, now)
+            if not held and (upto := due(now)) >= core.t:
+                send(outputs.prepare(core.advance(upto)))
+            dl = direct.accept(key, data, now, agent_t=core.t)
             if dl is not None:
-                if not held and (upto := due(now)) >= core.t:
-                    send(outputs.prepare(core.advance(upto)))
                 core.queue(dl, at=max(dl.t_deliver, core.t))
                 counters.deliveries += 1
         for j, budget in budgets.items():  # cut: its subscriber appends nothing more
@@ -647,6 +654,7 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 if isinstance(msg, Start):
                     if wall0 is None:
                         wall0, t0 = msg.wall0, msg.t0
+                        started_at = time.time()
                         outputs.skip_chi, outputs.skip_state = msg.chi_seq, msg.state_seq
                         if resumed:
                             print(f"agent: rejoining at t = {target():.3f} s from t = "

@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from cpf.agent import AgentConfig, AgentCore, PlantConfig, next_update_instant
+from cpf.agent import AgentConfig, AgentCore, CoordinationLaw, PlantConfig, next_update_instant
 from cpf.errors import CoordinationParameterError, ScenarioError
 from cpf.formation import FormationSchedule, Transition
 from cpf.graphs import EXPLICIT, Digraph, TopologyError, topology_graph
@@ -145,7 +145,10 @@ class Fleet:
         out: dict[int, set[int]] = {i: set() for i in self.graph.ids}
         for ann in (self.topology, *self.scheduled):
             for j, i in ann.edges:
-                if i in out and j != i and always(j, i):
+                # an event-law sender has no schedule to bound its rate by (and runs in
+                # lockstep only)
+                if (i in out and j != i and always(j, i)
+                        and self.configs[j].law is not CoordinationLaw.EVENT):
                     out[i].add(j)
         rate = speed / self.scenario.time.h  # chi per wall second per sender
         return {i: tuple(sorted(js)) if len(js) * rate <= DIRECT_MAX_RATE_HZ else ()

@@ -13,6 +13,7 @@ from typing import Any
 import pytest
 from conftest import ROOT, CpfCli, line_fleet
 
+from cpf.network.zenoh_config import CHI_EGRESS_LIMIT
 from cpf.rundir import RunInfo, read_secret
 from cpf.trace import iter_messages, read_metadata
 
@@ -81,6 +82,7 @@ def test_hostile_messages_are_refused_counted_and_survived(cpf: CpfCli) -> None:
         (chi, b'{"v":1,"id":1,"seq":1,"t":-50.0,"chi":0.0}'),
         (chi, b'{"v":1,"id":1,"seq":2,"t":1000000000000.0,"chi":0.0}'),
         (chi, b'{"v":true,"id":1,"seq":3,"t":30.0,"chi":0.0}'),
+        (chi, b'{"v":1,"id":1,"pad":"' + b"x" * 3000 + b'"}'),  # over 2 KiB: no client
         (state, big), (state, big), (state, big),
     ]
     flood = 20_000
@@ -106,7 +108,8 @@ def test_hostile_messages_are_refused_counted_and_survived(cpf: CpfCli) -> None:
         counted[r["reason"]] += r["count"]
     # every hostile message was refused by the shim and accounted in its records
     assert sum(counted.values()) == len(hostile) + flood, counted
-    assert counted["size"] == 4 and counted["schema"] == 1  # 3 x 10 MB, 100 kB of "["
+    # 3 x 10 MB, 100 kB of "[", the 3 KB chi (which only the shim saw)
+    assert counted["size"] == 5 and counted["schema"] == 1
     # vehicle 1's 31 real transmissions were all routed (nothing poisoned its sequence)
     events = [m.data for m in iter_messages(out, [f"cpf/{info.fleet}/net/event"])]
     assert len([e for e in events if e["src"] == 1]) == 31
@@ -134,7 +137,8 @@ def test_hostile_messages_are_refused_counted_and_survived(cpf: CpfCli) -> None:
     assert m is not None, v3
     cut = re.search(r"direct chi over the rate allowance, not read: \{1: (\d+)\}", v3)
     n_cut = 0 if cut is None else int(cut.group(1))
-    n_chi = sum(1 for key, _ in hostile if key == chi)
+    # (a chi over 2 KiB never reaches a client: only the shim saw it)
+    n_chi = sum(1 for key, raw in hostile if key == chi and len(raw) <= CHI_EGRESS_LIMIT)
     got = int(m.group(1)) + int(m.group(2)) + n_cut
     assert got == n_chi + flood + 31, v3
     assert "vehicle 1 sent chi beyond the direct allowance" in v3, v3

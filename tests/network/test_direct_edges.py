@@ -300,6 +300,26 @@ def test_a_late_switch_the_agent_has_not_reached_costs_nothing() -> None:
     assert (rx.accepted, rx.not_neighbour, rx.misjudged) == (0, 1, 0)
 
 
+def test_a_late_switch_while_the_chi_waits_in_a_held_instant_costs_nothing() -> None:
+    """Outputs held: the agent queued the chi of t = 2 at its held instant 2.5; a switch
+    that excludes it and comes while the agent is at 2.2 is applied first by the agent,
+    which then drops the chi itself: nothing was misjudged."""
+    fleet = fleet_of(3)
+    rx = receiver(fleet)
+    k = Keys(fleet.scenario.fleet)
+    assert rx.accept(k.chi(2), chi(2, 2), now=2.0, agent_t=2.5) is not None
+    sw = TopologySwitch(t_effective=2.0, version=2, neighbors=(3,), kc=0.1)
+    assert rx.switch(sw, agent_t=2.2) == []
+    assert (rx.misjudged, rx.not_neighbour) == (0, 1)
+
+
+def test_a_chi_before_a_rejoins_start_is_refused_and_counted() -> None:
+    fleet = fleet_of(3)
+    rx = receiver(fleet)
+    rx.before_start(Keys(fleet.scenario.fleet).chi(2), 60, 5.0)
+    assert rx.rejects.by_reason == {"sequence": 1} and rx.accepted == 0
+
+
 def test_a_restarted_receiver_starts_from_the_topology_it_holds() -> None:
     fleet = fleet_of(3)
     bounds = direct_bounds(fleet, 1.0, [1])[1]
