@@ -570,7 +570,12 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
         advances the state, and it takes these before it does, so this is what handling
         each at once would have done (up to the advance that may run while one arrives,
         at most a step dt, as on the inbox path) -- without waking for every one (ten
-        vehicles on a complete graph: nine wakes each per instant)."""
+        vehicles on a complete graph: nine wakes each per instant).  Each is handled as
+        its own pass of the loop would have: outputs held for an instant that had come
+        by its arrival go out first, then the state moves to ``due`` of its arrival (a
+        vehicle frozen while it held outputs applies what came meanwhile late, and
+        counts it)."""
+        nonlocal held
         assert direct is not None
         if wall0 is None:  # no clock yet: judged once the start has come (bounded by
             return         # the budgets)
@@ -587,6 +592,9 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
             if isinstance(data, int):
                 direct.oversize(key, data, now)
                 continue
+            if held and now >= held_at - TIME_TOL:
+                send(held)  # its instant had come when this chi arrived
+                held = []
             if not held and (upto := due(now)) >= core.t:
                 send(outputs.prepare(core.advance(upto)))
             dl = direct.accept(key, data, now, agent_t=core.t)
