@@ -19,9 +19,10 @@ An accepted chi becomes the :class:`~cpf.agent.Delivery` the shim's network core
 for that edge (delivered at t, chi unchanged).  A switch that reaches the receiver after
 chi it governs were judged (the shim sends switches at least max(h/2, a wall margin)
 ahead, so only a starved machine does this) re-judges them: a chi it now admits is
-queued at once (late, and counted late by the agent); one it now excludes was applied
-already and is counted in :attr:`DirectIn.misjudged`, which the vehicle adds to its
-late deliveries (a fault of the run, see cpf.analysis.faults).
+queued at its instant (or at once, and counted late by the agent); one it now excludes
+that the agent had already applied is counted in :attr:`DirectIn.misjudged`, which the
+vehicle adds to its late deliveries (a fault of the run, see cpf.analysis.faults); one
+the agent had not reached yet it drops itself, after the switch.
 """
 
 from __future__ import annotations
@@ -47,14 +48,15 @@ class DirectIn:
         vid: the receiver i.
         bounds: the shim's ingress bounds restricted to the direct senders of ``vid``
             (``bounds.configs``: their agent configurations).
-        neighbors: N_i of the initial topology (version 1, from t0).
+        neighbors: N_i of the version the agent holds now (``version``: 1 at the start,
+            a restarted vehicle's from its checkpoint).
         log: where a rejection summary goes (at most one line per second per key and
             reason, with its count).
+        version: that version's number.
     """
 
     def __init__(self, keys: Keys, vid: int, bounds: Bounds, neighbors: tuple[int, ...],
                  log: Callable[[str], None], version: int = 1) -> None:
-        self.vid = vid
         self.sources = tuple(sorted(bounds.configs))
         self._log = log
         self.rejects = RejectLog(self._emit)

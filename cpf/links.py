@@ -576,8 +576,8 @@ class NetworkModel:
                 channel = self._modems.get(src)
                 if channel is None:
                     channel = self._modems[src] = _Channel(cap)
-        trivial = link.is_ideal and not windows and self._acoustic is None  # always_delivers
-        e = _Edge(link, _edge_key(self.seed, src, dst), windows, channel, trivial)
+        e = _Edge(link, _edge_key(self.seed, src, dst), windows, channel,
+                  self.always_delivers(src, dst))
         self._edges[(src, dst)] = e
         return e
 
