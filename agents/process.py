@@ -58,7 +58,6 @@ from cpf.lockstep import ack_of, apply_grant
 from cpf.messages import (
     HEARTBEAT_PERIOD_S,
     LIMITS,
-    ChiMessage,
     End,
     Heartbeat,
     InboxBatch,
@@ -70,10 +69,11 @@ from cpf.messages import (
     decode_inbox,
     dumps,
     encode_ack,
-    encode_chi,
+    encode_chi_unstamped,
     encode_heartbeat,
     encode_ready,
     encode_telemetry,
+    stamp_chi,
     user_name,
 )
 from cpf.network.ingress import DIRECT_BURST, DIRECT_RATE_FACTOR, RateBudget, direct_bounds
@@ -288,6 +288,26 @@ def state_dir(run: RunInfo, vid: int) -> Path:
     return d
 
 
+#: Timer slack of a realtime vehicle's main thread, ns (Linux default 50 us): the wait
+#: for a transmission instant ends up to the slack late.  Measured on the 2-core VM, the
+#: lateness of a timed wait, median: 132 us with the default, 62 us with 1 us.
+TIMER_SLACK_NS = 1_000
+_PR_SET_TIMERSLACK = 29
+
+
+def cut_timer_slack() -> int | None:
+    """Set the calling thread's timer slack to TIMER_SLACK_NS (Linux; no privilege
+    needed); the slack set, None where it could not be."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)  # the process's own symbols: libc's prctl
+    if libc.prctl(_PR_SET_TIMERSLACK, TIMER_SLACK_NS, 0, 0, 0) != 0:
+        return None
+    return TIMER_SLACK_NS
+
+
 class Outputs:
     """Publishes telemetry and transmissions of one vehicle."""
 
@@ -309,29 +329,33 @@ class Outputs:
         self.skipped = 0
 
     def prepare(self, outs: list[Telemetry | Transmission]) -> list[Prepared]:
-        """Outputs in the order they go out, telemetry encoded (a transmission is encoded
-        when it is sent: it carries the wall time of its put); at one instant the
-        transmission goes before the telemetry (it is what the other vehicles wait for).
-        What a rejoining vehicle's predecessor already published is left out."""
+        """Outputs in the order they go out, each encoded (a transmission without the wall
+        stamp of its put, which :meth:`send` adds: at the instant only the stamp and the
+        put remain); at one instant the transmission goes before the telemetry (it is
+        what the other vehicles wait for).  What a rejoining vehicle's predecessor
+        already published is left out."""
         ready: list[Prepared] = []
         for out in sorted(outs, key=lambda o: (o.t, isinstance(o, Telemetry))):
-            if (out.seq <= self.skip_state if isinstance(out, Telemetry)
-                    else out.seq <= self.skip_chi):
-                self.skipped += 1
-                continue
-            ready.append((out, encode_telemetry(out) if isinstance(out, Telemetry) else None))
+            if isinstance(out, Telemetry):
+                if out.seq <= self.skip_state:
+                    self.skipped += 1
+                    continue
+                ready.append((out, encode_telemetry(out)))
+            else:
+                if out.seq <= self.skip_chi:
+                    self.skipped += 1
+                    continue
+                ready.append((out, encode_chi_unstamped(out)))
         return ready
 
     def send(self, ready: list[Prepared]) -> list[Transmission]:
         """Put prepared outputs; the transmissions among them."""
         txs: list[Transmission] = []
         for out, data in ready:
-            if data is not None:
+            if isinstance(out, Telemetry):
                 self._state.put(data)
             else:
-                assert isinstance(out, Transmission)
-                wall = time.time_ns() if self._wall else None
-                self._chi.put(encode_chi(ChiMessage(out, wall)))
+                self._chi.put(stamp_chi(data, time.time_ns()) if self._wall else data)
                 txs.append(out)
             self._counters.published += 1
         return txs
@@ -341,8 +365,9 @@ class Outputs:
         return self.send(self.prepare(outs))
 
 
-#: An output ready to go: telemetry with its payload, or a transmission (payload None).
-Prepared = tuple[Telemetry | Transmission, bytes | None]
+#: An output ready to go: telemetry with its payload, or a transmission with its payload
+#: before the wall stamp (:func:`~cpf.messages.encode_chi_unstamped`).
+Prepared = tuple[Telemetry | Transmission, bytes]
 
 
 class Inbox:
@@ -607,6 +632,9 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
 
     try:
         while True:
+            if held and wall0 is not None and target() >= held_at - TIME_TOL:
+                send(held)  # the instant has come: first (what came is applied after it)
+                held = []
             if pending:
                 take_direct()
             if wall0 is None:
@@ -650,10 +678,10 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                     wake = nxt
                 timeout = min(POLL_S, max(0.0, (wake - t0) / speed + wall0 - time.time()))
             raw = inbox.take(stop, timeout)
+            if raw is None:
+                continue  # (the top of the loop sends what is held, then takes `pending`)
             if pending:  # (before what the inbox brings advances the state)
                 take_direct()
-            if raw is None:
-                continue
             try:
                 if isinstance(raw, int):
                     raise MessageError(Reason.SIZE.value, f"{raw} bytes, more than "
@@ -817,6 +845,8 @@ def main(run_dir: Path, vehicle: int, *, log: Callable[[str], None] | None = Non
                     direct = None if setup.direct is None or not run.direct else DirectIn(
                         Keys(run.fleet), vehicle, setup.direct, core.neighbors, say,
                         version=core.topology_version)
+                    if (slack := cut_timer_slack()) is not None:
+                        say(f"vehicle {vehicle}: timer slack {slack / 1000:g} us")
                     rc = run_realtime(core, session, run, stop, counters,
                                       None if run.forever else scn_end, ckpt,
                                       resumed=resume is not None, direct=direct)

@@ -563,6 +563,19 @@ def encode_chi(msg: ChiMessage) -> bytes:
     return dumps(obj)
 
 
+def encode_chi_unstamped(tx: Transmission) -> bytes:
+    """A transmission encoded ahead of its put, without its wall stamp: :func:`stamp_chi`
+    adds the stamp at the put in a few bytes' concatenation (the encoding itself costs
+    tens of us, which a realtime vehicle spends before its instant instead of at it)."""
+    return dumps(_chi_obj(tx))
+
+
+def stamp_chi(unstamped: bytes, wall_ns: int) -> bytes:
+    """``unstamped`` (from :func:`encode_chi_unstamped`) with its wall stamp: the bytes
+    ``encode_chi(ChiMessage(tx, wall_ns))`` gives (``wall_ns`` is the last member)."""
+    return b"%b,\"wall_ns\":%d}" % (unstamped[:-1], wall_ns)
+
+
 def decode_chi(raw: bytes | str, key_id: int | None = None) -> ChiMessage:
     """A chi message; ``key_id``: the id of the key it arrived on (must equal ``id``)."""
     def build(obj: dict[str, Any]) -> ChiMessage:

@@ -47,6 +47,7 @@ from cpf.messages import (
     decode_topology_request,
     encode_ack,
     encode_chi,
+    encode_chi_unstamped,
     encode_grant,
     encode_heartbeat,
     encode_inbox,
@@ -60,6 +61,7 @@ from cpf.messages import (
     encode_topology_request,
     parse,
     parse_key,
+    stamp_chi,
     user_name,
 )
 
@@ -142,6 +144,23 @@ def test_round_trip(name: str, value: Any, enc: Callable[[Any], bytes],
     assert isinstance(data, bytes)
     assert dec(data) == value
     assert enc(dec(data)) == data  # encoding is canonical
+
+
+@pytest.mark.parametrize("tx", [
+    Transmission(src=1, seq=0, t=0.0, chi=0.0),
+    Transmission(src=12, seq=123456, t=1234.5, chi=-3.25e-17),
+    Transmission(src=3, seq=7, t=1e-300, chi=1.7976931348623157e308),
+])
+@pytest.mark.parametrize("wall_ns", [0, 1, 1_765_000_000_123_456_789, 2**63 - 1])
+def test_a_chi_stamped_at_its_put_is_the_chi_encoded_with_its_stamp(
+        tx: Transmission, wall_ns: int) -> None:
+    """A realtime vehicle encodes ahead and stamps at the put: the bytes must be those of
+    the plain encoder (the logger and the shim see one encoding)."""
+    pre = encode_chi_unstamped(tx)
+    assert pre == encode_chi(ChiMessage(tx))
+    stamped = stamp_chi(pre, wall_ns)
+    assert stamped == encode_chi(ChiMessage(tx, wall_ns))
+    assert decode_chi(stamped, key_id=tx.src) == ChiMessage(tx, wall_ns)
 
 
 def test_status_request_is_a_schema_1_object() -> None:
