@@ -312,6 +312,74 @@ def read_processes(info: RunInfo) -> list[dict[str, Any]]:
 DESIGN_FILE = "gains.json"
 
 
+#: ``RUN/design.pending``: the launcher is designing the gains; a shim started meanwhile
+#: (it imports its code during the design) waits for DESIGN_FILE (:func:`await_design`).
+#: Removed once the design is written, or once it failed.
+DESIGN_PENDING = "design.pending"
+
+_IN_CLOSE_WRITE, _IN_MOVED_TO, _IN_DELETE = 0x008, 0x080, 0x200
+_IN_NONBLOCK, _IN_CLOEXEC = 0o4000, 0o2000000
+
+
+def design_wait_supported() -> bool:
+    """Whether a process can wait for the design without polling (Linux inotify)."""
+    return sys.platform.startswith("linux")
+
+
+def mark_design_pending(info: RunInfo) -> None:
+    """Say the design is under way (:data:`DESIGN_PENDING`), before the shim starts."""
+    write_shared(info.path / DESIGN_PENDING, b"")
+
+
+def clear_design_pending(info: RunInfo) -> None:
+    """The design is written or failed: a waiting shim goes on (or fails) at once."""
+    with contextlib.suppress(FileNotFoundError):
+        (info.path / DESIGN_PENDING).unlink()
+
+
+def await_design(info: RunInfo, stopped: Callable[[], bool], timeout_s: float,
+                 poll_s: float = 0.1) -> bool:
+    """Wait, on inotify's events for the run directory, until the launcher's design is
+    written.  True once DESIGN_FILE exists; False at once when none is pending (the
+    shim then loads or makes it as before), and when ``stopped()`` (looked at every
+    ``poll_s``: a SIGTERM while waiting; the caller looks too).  RunDirError when the
+    launcher ended the design without writing it (it failed) or after ``timeout_s``."""
+    import ctypes
+    import select
+    import time
+
+    pending, design = info.path / DESIGN_PENDING, info.path / DESIGN_FILE
+    if not pending.exists() or not design_wait_supported():
+        return False
+    libc = ctypes.CDLL(None, use_errno=True)
+    fd = libc.inotify_init1(_IN_NONBLOCK | _IN_CLOEXEC)
+    if fd < 0:
+        raise RunDirError(f"inotify_init1: {os.strerror(ctypes.get_errno())}")
+    try:
+        # the watch first, then the look: a rename between the two is not missed
+        if libc.inotify_add_watch(fd, os.fsencode(info.path),
+                                  _IN_CLOSE_WRITE | _IN_MOVED_TO | _IN_DELETE) < 0:
+            raise RunDirError(f"inotify_add_watch {info.path}: "
+                              f"{os.strerror(ctypes.get_errno())}")
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if design.exists():
+                return True
+            if not pending.exists():
+                raise RunDirError(f"the launcher ended the gain design without writing "
+                                  f"{DESIGN_FILE} (it failed: see its report)")
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise RunDirError(f"no {DESIGN_FILE} within {timeout_s:g} s of the start")
+            if stopped():
+                return False
+            if select.select([fd], [], [], min(left, poll_s))[0]:
+                with contextlib.suppress(BlockingIOError):
+                    os.read(fd, 65536)  # the events only wake us: the files are looked at
+    finally:
+        os.close(fd)
+
+
 def write_run_design(info: RunInfo, design: Mapping[str, Any]) -> None:
     """The shim's gain design (gains + scheduled topology versions), shared with the run."""
     write_shared(info.path / DESIGN_FILE, json.dumps(design, sort_keys=True))

@@ -117,7 +117,10 @@ from cpf.rundir import (
     RESULT_FILE,
     Mode,
     RunInfo,
+    clear_design_pending,
+    design_wait_supported,
     make_private_dirs,
+    mark_design_pending,
     read_secret,
     runs_root,
     write_credentials,
@@ -411,6 +414,9 @@ class Launcher:
         self.host = host
         if host is not None:
             self.programs, self.remote = host.programs, host.remote
+        #: the shim starts with the others and waits for the design (cpf.rundir
+        #: .await_design): its imports overlap the design instead of following it
+        self.early_shim = host is None and design_wait_supported()
         self.keys = Keys(info.fleet)
         self.rpc = Supervisor(socket_path(info.run_dir))
         #: restarts per program seen during the run, and the last pid of each
@@ -449,16 +455,20 @@ class Launcher:
             return  # a host bundle carries the run's design (cpf deploy render made it)
         try:
             fleet = build_fleet(self.scenario)
-            write_run_design(self.info, fleet.design_json())
-            # each vehicle starts from its own setup file: no scenario, SOCP or numpy
+            # each vehicle starts from its own setup file: no scenario, SOCP or numpy;
+            # written before the design, whose file lets the waiting shim go on (its
+            # router up, a vehicle reads its setup at once)
             info = self.info
             direct = (direct_bounds(fleet, info.speed,
                                     t_end=math.inf if info.forever else None)
                       if info.mode is Mode.REALTIME and info.direct else None)
             write_vehicle_setups(info, fleet.configs, self.scenario.time.duration,
                                  direct=direct)
+            write_run_design(self.info, fleet.design_json())
         except (CpfError, OSError) as exc:
             self._design_error = f"gain design failed: {exc}"
+        finally:
+            clear_design_pending(self.info)  # a waiting shim goes on, or fails at once
 
     def start_supervisord(self) -> None:
         """Start supervisord (child, own session) and wait until its RPC answers RUNNING."""
@@ -620,17 +630,23 @@ class Launcher:
             return
         shim, logger, *vehicles = self.programs
         t0 = time.monotonic()
-        # supervisord spawns them in one request; they wait for the router
-        self.say(f"starting the logger and {len(vehicles)} vehicles ("
-                 f"{', '.join(v.name for v in vehicles)}) ...", end="")
-        self._start_many([logger, *vehicles])
+        early = [shim] if self.early_shim else []
+        # supervisord spawns them in one request; they wait for the router (and the
+        # shim, started with them where it can wait for the design, for the design)
+        self.say(f"starting {'the shim, ' if early else ''}the logger and {len(vehicles)} "
+                 f"vehicles ({', '.join(v.name for v in vehicles)}) ...", end="")
+        self._start_many([*early, logger, *vehicles])
         self.write_processes()
-        self.say(" started; they wait for the shim's router")
+        self.say(" started; they wait for the gain design" if early
+                 else " started; they wait for the shim's router")
         self._await_design(designer)
         t1 = time.monotonic()
-        self.say("starting shim ...", end="")
-        self._start(shim)
-        self.write_processes()
+        if early:
+            self.say("design written; waiting for the shim ...", end="")
+        else:
+            self.say("starting shim ...", end="")
+            self._start(shim)
+            self.write_processes()
         self._connect(shim, t1 + self.start_timeout)
         self._wait_alive([shim], t1)
         self._router_up()
@@ -867,6 +883,8 @@ class Launcher:
             # The gain design (cvxpy import + SOCP, ~1 s) overlaps supervisord's start-up;
             # the shim and every other process then read it from the run directory.
             # The logger and the vehicles start during the design too (start_fleet).
+            if self.early_shim:
+                mark_design_pending(self.info)  # the shim starts during the design
             designer = threading.Thread(target=self._design, name="design", daemon=True)
             designer.start()
             self.start_supervisord()

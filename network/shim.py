@@ -95,7 +95,9 @@ from cpf.network.liveness import Liveness
 from cpf.rundir import (
     DESIGN_FILE,
     Mode,
+    RunDirError,
     RunInfo,
+    await_design,
     exit_process,
     load_run_fleet,
     run_profiled,
@@ -104,6 +106,9 @@ from cpf.rundir import (
 from cpf.scenario import load_scenario
 from cpf.sim import NetworkCore, Record, RecordKind, drive_lockstep
 
+#: Wall seconds a shim started during the launcher's gain design waits for it (the
+#: launcher ends the wait at once when the design fails).
+DESIGN_WAIT_S = 600.0
 #: Wall seconds a vehicle may take to acknowledge one grant before the run fails.
 ACK_DEADLINE_S = 30.0
 #: Wall seconds to wait for every process to come alive.
@@ -1135,7 +1140,23 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
 
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
     run = RunInfo.load(run_dir)
-    # the launcher designs the gains while supervisord starts; design them here otherwise
+    stop = threading.Event()
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    # The launcher designs the gains while the fleet starts (this process imported its
+    # code meanwhile): wait for the design it is writing; design them here otherwise.
+    try:
+        await_design(run, stop.is_set, DESIGN_WAIT_S)
+    except RunDirError as exc:
+        say(f"shim: error: {exc}")
+        return EXIT_FAULT
+    if stop.is_set():
+        say("shim: stop requested before the design was written")
+        return 0
     if (run.path / DESIGN_FILE).exists():
         fleet = load_run_fleet(run)
     else:
@@ -1144,13 +1165,6 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
             write_run_design(run, fleet.design_json())
         except OSError as exc:  # a shim started by hand, as a user who cannot write RUN
             say(f"shim: the design stays in memory (cannot write it: {exc.strerror})")
-    stop = threading.Event()
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
     cfg = router_config_for_run(
         run, fleet.graph.ids,
         direct=fleet.direct_sources(run.speed) if run.mode is Mode.REALTIME and run.direct

@@ -249,7 +249,9 @@ def test_cpf_run_lockstep_writes_the_simulators_trace(fleet_dir: Path, cpf: CpfC
     rd = fleet_dir / "run"
     res = cpf.run("run", str(scn), "--out", str(out), "--run-dir", str(rd), timeout=180)
     assert res.returncode == 0, res.stderr + res.stdout
-    assert re.search(r"starting shim \.\.\. alive \(\d+\.\d s\)", res.stderr), res.stderr
+    # the shim starts with the others and waits for the design (cpf.rundir.await_design)
+    assert re.search(r"design written; waiting for the shim \.\.\. alive \(\d+\.\d s\)",
+                     res.stderr), res.stderr
     assert "ok" in res.stdout.splitlines()[-1]
     assert leftovers(fleet_dir) == []
 
