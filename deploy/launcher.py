@@ -615,10 +615,11 @@ class Launcher:
     def start_fleet(self, designer: threading.Thread | None = None) -> None:
         """Start the fleet's programs and wait until all are alive.
 
-        On one host, the logger and the vehicles start at once, while the gain design
-        (``designer``) is still running: they import their code meanwhile and wait for
-        the router (Zenoh retries the connection).  The shim starts once the design is
-        written (it reads it, and so do the others once the router listens).  Across
+        On one host, the shim, the logger and the vehicles start at once, while the
+        gain design (``designer``) is still running: they import their code meanwhile;
+        the shim waits for the design (``RUN/design.pending``, cpf.rundir.await_design;
+        where it cannot, it starts once the design is written), the others for its
+        router (Zenoh retries the connection) and read the design once connected.  Across
         hosts, the shim first, then the rest (the other hosts start their own)."""
         if self.host is not None:
             self._await_design(designer)

@@ -267,14 +267,23 @@ def test_frozen_logger_is_never_taken_as_finished(cpf: CpfCli) -> None:
     rc, stdout = run.wait(240)
     assert rc == 1, stdout
     progs = _results(rd)
-    assert progs["logger"]["exitstatus"] in (0, 3), stdout  # 3: incomplete, with counts
+    shim_log = (rd / "logs" / "shim.log").read_text()
+    # 3: incomplete, with counts.  4: it refused messages, each recorded: seen once (of
+    # many runs) after the lease expired, a state payload garbled below the logger (its
+    # first 400 bytes a real sample, then bytes of another Zenoh frame); the strict
+    # decoder refused it and the run failed, as it must
+    assert progs["logger"]["exitstatus"] in (0, 3, 4), stdout
+    if progs["logger"]["exitstatus"] == 4:
+        assert "the logger left before the end of the run" in shim_log, shim_log
+        meta = read_metadata(out)["cpf.logger"]
+        refused = list(iter_messages(out, [f"cpf/{RunInfo.load(rd).fleet}/logger/reject"]))
+        assert int(meta["rejected_total"]) == len(refused) > 0, meta
     if progs["logger"]["exitstatus"] == 3:
         log = (rd / "logs" / "logger.log").read_text()
         assert "keys are incomplete" in log
         assert progs["shim"]["exitstatus"] == 5, stdout
         meta = read_metadata(out)["cpf.logger"]
         assert meta["end"] == "incomplete" and json.loads(meta["missing_at_end"])
-    shim_log = (rd / "logs" / "shim.log").read_text()
     # the run ended while the logger was frozen (the shim waits for its word, and the
     # logger reports what it missed), or its lease expired first: either way the shim
     # never took the token's end for the logger's, and the run failed loudly
