@@ -83,9 +83,10 @@ SAMPLE_S = 0.25
 RUN_TIMEOUT_S = 600.0
 
 _ALIVE_RE = re.compile(r"all (\d+) processes alive in ([\d.]+) s")
-_STEP_RE = re.compile(r"starting (shim|logger|\d+ vehicles)\b.*?\.\.\. alive \(([\d.]+) s\)")
+_STEP_RE = re.compile(r"(?:starting|waiting for the) (shim|logger|\d+ vehicles)\b.*?\.\.\. "
+                      r"alive \(([\d.]+) s\)")
 _SHIM_RE = re.compile(r"shim: (\d+) grants, (\d+) delivered, (\d+) dropped in ([\d.]+) s wall")
-_SHIM_ALIVE_RE = re.compile(r"starting shim\b.*alive")
+_SHIM_ALIVE_RE = re.compile(r"(?:starting|waiting for the) shim\b.*alive")
 _SIM_RE = re.compile(r"in ([\d.]+) s wall, (\d+) grants")
 ROLES = ("launcher", "supervisord", "shim", "logger", "vehicle", "spawning")
 

@@ -314,70 +314,113 @@ DESIGN_FILE = "gains.json"
 
 #: ``RUN/design.pending``: the launcher is designing the gains; a shim started meanwhile
 #: (it imports its code during the design) waits for DESIGN_FILE (:func:`await_design`).
-#: Removed once the design is written, or once it failed.
+#: It holds the launcher's pid; ``failed`` once the design failed; removed once the
+#: design is written (after DESIGN_FILE) and when the launcher ends.
 DESIGN_PENDING = "design.pending"
+_DESIGN_FAILED = "failed"
 
 _IN_CLOSE_WRITE, _IN_MOVED_TO, _IN_DELETE = 0x008, 0x080, 0x200
-_IN_NONBLOCK, _IN_CLOEXEC = 0o4000, 0o2000000
 
 
 def design_wait_supported() -> bool:
-    """Whether a process can wait for the design without polling (Linux inotify)."""
+    """Whether a process can wait for the design on events (Linux inotify)."""
     return sys.platform.startswith("linux")
 
 
 def mark_design_pending(info: RunInfo) -> None:
     """Say the design is under way (:data:`DESIGN_PENDING`), before the shim starts."""
-    write_shared(info.path / DESIGN_PENDING, b"")
+    write_shared(info.path / DESIGN_PENDING, f"{os.getpid()}\n")
+
+
+def fail_design_pending(info: RunInfo) -> None:
+    """The design failed: a waiting shim fails at once (it would otherwise design)."""
+    write_shared(info.path / DESIGN_PENDING, f"{_DESIGN_FAILED}\n")
 
 
 def clear_design_pending(info: RunInfo) -> None:
-    """The design is written or failed: a waiting shim goes on (or fails) at once."""
+    """The design is written (or the launcher ends): nothing is pending any more."""
     with contextlib.suppress(FileNotFoundError):
         (info.path / DESIGN_PENDING).unlink()
 
 
+def _pending_state(path: Path) -> str | None:
+    """Why the design is still pending: None while it runs; else what ended it."""
+    try:
+        text = path.read_text(errors="replace").strip()
+    except FileNotFoundError:
+        return "the launcher ended the gain design without writing it"
+    except OSError as exc:
+        return f"cannot read {path.name}: {exc.strerror}"
+    if text == _DESIGN_FAILED:
+        return "the launcher's gain design failed (see its report)"
+    if text.isdigit() and len(text) <= 10:
+        try:
+            os.kill(int(text), 0)
+        except ProcessLookupError:
+            return f"the launcher (pid {text}) is gone and left no design"
+        except PermissionError:  # alive, another user's
+            pass
+    return None
+
+
+def _inotify(directory: Path) -> int | None:
+    """An inotify fd watching ``directory`` for files written or renamed into it; None
+    where inotify is unavailable (no Linux, or the user's instances used up)."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)  # the process's own symbols: libc's
+        fd = int(libc.inotify_init1(os.O_NONBLOCK | os.O_CLOEXEC))
+    except (OSError, AttributeError):
+        return None
+    if fd < 0:
+        return None
+    if libc.inotify_add_watch(fd, os.fsencode(directory),
+                              _IN_CLOSE_WRITE | _IN_MOVED_TO | _IN_DELETE) < 0:
+        os.close(fd)
+        return None
+    return fd
+
+
 def await_design(info: RunInfo, stopped: Callable[[], bool], timeout_s: float,
                  poll_s: float = 0.1) -> bool:
-    """Wait, on inotify's events for the run directory, until the launcher's design is
-    written.  True once DESIGN_FILE exists; False at once when none is pending (the
-    shim then loads or makes it as before), and when ``stopped()`` (looked at every
-    ``poll_s``: a SIGTERM while waiting; the caller looks too).  RunDirError when the
-    launcher ended the design without writing it (it failed) or after ``timeout_s``."""
-    import ctypes
+    """Wait until the launcher's design is written, woken by inotify's events for the
+    run directory.  True once DESIGN_FILE exists; False at once when none is pending
+    (the shim then loads or makes it as before), and when ``stopped()`` (looked at
+    every ``poll_s``: a SIGTERM while waiting; the caller looks too).  RunDirError when
+    the design failed, the launcher went away without one, or after ``timeout_s``.
+    Where inotify is unavailable the files are looked at every ``poll_s``."""
     import select
     import time
 
     pending, design = info.path / DESIGN_PENDING, info.path / DESIGN_FILE
-    if not pending.exists() or not design_wait_supported():
+    if not pending.exists():
         return False
-    libc = ctypes.CDLL(None, use_errno=True)
-    fd = libc.inotify_init1(_IN_NONBLOCK | _IN_CLOEXEC)
-    if fd < 0:
-        raise RunDirError(f"inotify_init1: {os.strerror(ctypes.get_errno())}")
+    fd = _inotify(info.path)  # the watch first, then the look: no rename is missed
     try:
-        # the watch first, then the look: a rename between the two is not missed
-        if libc.inotify_add_watch(fd, os.fsencode(info.path),
-                                  _IN_CLOSE_WRITE | _IN_MOVED_TO | _IN_DELETE) < 0:
-            raise RunDirError(f"inotify_add_watch {info.path}: "
-                              f"{os.strerror(ctypes.get_errno())}")
         deadline = time.monotonic() + timeout_s
         while True:
             if design.exists():
                 return True
-            if not pending.exists():
-                raise RunDirError(f"the launcher ended the gain design without writing "
-                                  f"{DESIGN_FILE} (it failed: see its report)")
+            why = _pending_state(pending)
+            if why is not None:
+                if design.exists():  # written, then the marker removed, between looks
+                    return True
+                raise RunDirError(f"no {DESIGN_FILE}: {why}")
             left = deadline - time.monotonic()
             if left <= 0:
                 raise RunDirError(f"no {DESIGN_FILE} within {timeout_s:g} s of the start")
             if stopped():
                 return False
-            if select.select([fd], [], [], min(left, poll_s))[0]:
+            wait = min(left, poll_s)
+            if fd is None:
+                time.sleep(wait)  # no inotify here: a bounded look every poll_s
+            elif select.select([fd], [], [], wait)[0]:
                 with contextlib.suppress(BlockingIOError):
                     os.read(fd, 65536)  # the events only wake us: the files are looked at
     finally:
-        os.close(fd)
+        if fd is not None:
+            os.close(fd)
 
 
 def write_run_design(info: RunInfo, design: Mapping[str, Any]) -> None:

@@ -119,6 +119,7 @@ from cpf.rundir import (
     RunInfo,
     clear_design_pending,
     design_wait_supported,
+    fail_design_pending,
     make_private_dirs,
     mark_design_pending,
     read_secret,
@@ -467,8 +468,15 @@ class Launcher:
             write_run_design(self.info, fleet.design_json())
         except (CpfError, OSError) as exc:
             self._design_error = f"gain design failed: {exc}"
+        except Exception as exc:  # a bug: reported as the run's error, not as the shim's
+            self._design_error = f"gain design failed: {exc!r}"
+            raise
         finally:
-            clear_design_pending(self.info)  # a waiting shim goes on, or fails at once
+            if self.early_shim:  # a waiting shim goes on, or fails at once
+                if self._design_error is None:
+                    clear_design_pending(self.info)
+                else:
+                    fail_design_pending(self.info)
 
     def start_supervisord(self) -> None:
         """Start supervisord (child, own session) and wait until its RPC answers RUNNING."""
@@ -654,8 +662,9 @@ class Launcher:
         self.say(f"waiting for the logger and {len(vehicles)} vehicles ...", end="")
         self._wait_alive([logger, *vehicles], time.monotonic())
         now = time.monotonic()
-        self.say(f"all {len(self.programs)} processes alive in {now - t1:.1f} s from the "
-                 f"shim's start ({now - t0:.1f} s from the first program's): fleet "
+        since = "the design was written" if early else "the shim's start"
+        self.say(f"all {len(self.programs)} processes alive in {now - t1:.1f} s from "
+                 f"{since} ({now - t0:.1f} s from the first program's): fleet "
                  f"{self.info.fleet}, run dir {self._rel(self.info.run_dir)}")
 
     def _start_coordinator(self, shim: Program, rest: Sequence[Program]) -> None:
@@ -912,6 +921,8 @@ class Launcher:
             self.close_session()
             if not keep:
                 final, leftovers = self.teardown()
+                if self.early_shim:  # (interrupted during the design: no marker left)
+                    clear_design_pending(self.info)
                 infos = final if final is not None else (infos or [])
                 results = summarize(self.info, self.programs, infos, self.pids,
                                     killed=self.killed)

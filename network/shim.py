@@ -1165,6 +1165,9 @@ def main(run_dir: Path, *, log: Callable[[str], None] | None = None) -> int:
             write_run_design(run, fleet.design_json())
         except OSError as exc:  # a shim started by hand, as a user who cannot write RUN
             say(f"shim: the design stays in memory (cannot write it: {exc.strerror})")
+        if stop.is_set():
+            say("shim: stop requested during the gain design")
+            return 0
     cfg = router_config_for_run(
         run, fleet.graph.ids,
         direct=fleet.direct_sources(run.speed) if run.mode is Mode.REALTIME and run.direct

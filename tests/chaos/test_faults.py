@@ -276,8 +276,11 @@ def test_frozen_logger_is_never_taken_as_finished(cpf: CpfCli) -> None:
     if progs["logger"]["exitstatus"] == 4:
         assert "the logger left before the end of the run" in shim_log, shim_log
         meta = read_metadata(out)["cpf.logger"]
-        refused = list(iter_messages(out, [f"cpf/{RunInfo.load(rd).fleet}/logger/reject"]))
+        refused = [m.data for m in iter_messages(
+            out, [f"cpf/{RunInfo.load(rd).fleet}/logger/reject"])]
         assert int(meta["rejected_total"]) == len(refused) > 0, meta
+        # garbled bytes, not a message the logger misjudged: anything else is a bug
+        assert all(r["reason"] == "json" for r in refused), refused
     if progs["logger"]["exitstatus"] == 3:
         log = (rd / "logs" / "logger.log").read_text()
         assert "keys are incomplete" in log
