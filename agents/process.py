@@ -632,18 +632,15 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
 
     try:
         while True:
-            if held and wall0 is not None and target() >= held_at - TIME_TOL:
-                send(held)  # the instant has come: first (what came is applied after it)
-                held = []
-            if pending:
-                take_direct()
             if wall0 is None:
-                timeout = POLL_S
+                timeout = POLL_S  # (what the direct edges bring waits for the start)
             else:
                 tgt = target()
                 if held and tgt >= held_at - TIME_TOL:
-                    send(held)  # the instant has come
+                    send(held)  # the instant has come: first (what came is applied after it)
                     held = []
+                if pending:
+                    take_direct()
                 if not held and (upto := due(tgt)) >= core.t:  # (the start comes before t0)
                     send(outputs.prepare(core.advance(upto)))
                 if t_end is not None and tgt >= t_end and not held:
@@ -679,7 +676,7 @@ def run_realtime(core: AgentCore, session: Any, run: RunInfo, stop: threading.Ev
                 timeout = min(POLL_S, max(0.0, (wake - t0) / speed + wall0 - time.time()))
             raw = inbox.take(stop, timeout)
             if raw is None:
-                continue  # (the top of the loop sends what is held, then takes `pending`)
+                continue  # (the loop sends what is held, then takes `pending`)
             if pending:  # (before what the inbox brings advances the state)
                 take_direct()
             try:

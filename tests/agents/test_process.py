@@ -4,6 +4,7 @@ payloads are validated) and applied all or nothing."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -274,3 +275,27 @@ def test_the_vehicle_command_line_refuses_or_helps_through_argparse(
     out = capsys.readouterr()
     assert ex.value.code == code
     assert needle in out.out + out.err
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux prctl only")
+def test_the_realtime_wait_has_a_1_us_timer_slack_on_its_own_thread() -> None:
+    """cut_timer_slack sets the calling thread's slack (read back with PR_GET_TIMERSLACK),
+    and only that thread's: the Zenoh and heartbeat threads keep theirs."""
+    import ctypes
+    import threading
+
+    from cpf.agents.process import TIMER_SLACK_NS, cut_timer_slack
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    pr_get_timerslack = 30
+    before = libc.prctl(pr_get_timerslack, 0, 0, 0, 0)
+    got: list[tuple[int | None, int]] = []
+
+    def worker() -> None:
+        got.append((cut_timer_slack(), libc.prctl(pr_get_timerslack, 0, 0, 0, 0)))
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert got == [(TIMER_SLACK_NS, TIMER_SLACK_NS)]
+    assert libc.prctl(pr_get_timerslack, 0, 0, 0, 0) == before != TIMER_SLACK_NS
