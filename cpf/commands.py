@@ -36,6 +36,7 @@ from cpf.errors import (
     UnknownPresetError,
 )
 from cpf.fleet import Fleet, build_fleet, scenario_graph
+from cpf.foxglove import sample_of
 from cpf.graphs import Digraph, Family
 from cpf.messages import (
     ChiMessage,
@@ -216,11 +217,7 @@ def simulate(
                 assert isinstance(tm, Telemetry)
                 summary.observe(tm)
                 if writer is not None:
-                    # what the Foxglove derivation reads of the encoded sample, as decoded
-                    # JSON gives it (floats round-trip through JSON exactly)
-                    sample = {"id": tm.vehicle_id, "t": tm.t, "pf_error": tm.pf_error,
-                              "eta": None if tm.eta is None else list(tm.eta),
-                              "xi": tm.xi, "chi": tm.chi}
+                    sample = sample_of(tm)
             if writer is not None:
                 topic, data = record_to_wire(keys, rec)
                 writer.write(topic, seconds_to_ns(rec.t), data, sample=sample)

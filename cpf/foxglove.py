@@ -37,6 +37,7 @@ from importlib import resources
 from json.encoder import encode_basestring_ascii
 from typing import Any
 
+from cpf.agent import Telemetry
 from cpf.errors import MessageError
 from cpf.messages import KeyKind, parse_key
 
@@ -95,6 +96,16 @@ def _entity(t_ns: int, eid: str, **parts: Any) -> dict[str, Any]:
 
 def _dumps(obj: Mapping[str, Any]) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def sample_of(tm: Telemetry) -> dict[str, Any]:
+    """What :meth:`FoxgloveChannels.derive` reads of a telemetry sample, from the sample
+    as decoded (:func:`cpf.messages.decode_telemetry`) or produced (the simulator): the
+    ``sample`` that spares it a second JSON decode.  Numbers are those of the encoded
+    sample (floats round-trip through JSON exactly; a number the decoder accepted as an
+    integer is given as its float)."""
+    return {"id": tm.vehicle_id, "t": tm.t, "pf_error": tm.pf_error,
+            "eta": None if tm.eta is None else list(tm.eta), "xi": tm.xi, "chi": tm.chi}
 
 
 @lru_cache(maxsize=1024)

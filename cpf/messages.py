@@ -237,13 +237,32 @@ class Keys:
             MessageError(reason='key'): not a key of this fleet's key space.
         """
         info = parse_key(key)
-        if not key.startswith(self.prefix + "/"):
+        if not key.startswith(f"cpf/{self.fleet}/"):
             raise MessageError(Reason.KEY.value, f"key {key[:120]!r} is outside {self.prefix}/**")
         return info
 
 
+#: Keys parsed lately (the fleet's few keys come again and again: about 90,000 parses
+#: a wall second in a logger at speed 60).  Bounded: a flood of distinct keys only
+#: evicts; a bad key raises and is never kept.
+_PARSED_KEYS: dict[str, KeyInfo] = {}
+_PARSED_KEYS_MAX = 4096
+
+
 def parse_key(key: str) -> KeyInfo:
     """The kind of a key ``cpf/<any fleet>/...``; MessageError(reason='key') otherwise."""
+    if type(key) is str:
+        info = _PARSED_KEYS.get(key)
+        if info is not None:
+            return info
+    info = _parse_key(key)
+    if len(_PARSED_KEYS) >= _PARSED_KEYS_MAX:
+        _PARSED_KEYS.clear()  # bounded, and cheaper than LRU order for a rare flood
+    _PARSED_KEYS[key] = info  # KeyInfo is frozen: sharing it is safe
+    return info
+
+
+def _parse_key(key: str) -> KeyInfo:
     if not isinstance(key, str) or len(key) > 256:
         raise MessageError(Reason.KEY.value, "key is not a string of at most 256 characters")
     parts = key.split("/")

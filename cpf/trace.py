@@ -248,8 +248,6 @@ class TraceWriter:
 
     def _write_derived(self, topic: str, log_time_ns: int, data: bytes,
                        publish_time_ns: int | None, sample: Mapping[str, Any] | None) -> None:
-        from cpf.foxglove import schema_text
-
         assert self._foxglove is not None
         for dtopic, schema, payload in self._foxglove.derive(
                 topic, log_time_ns, data, first=self.derived_written == 0, sample=sample):
@@ -257,6 +255,8 @@ class TraceWriter:
             if cid is None:
                 sid = self._fox_schemas.get(schema)
                 if sid is None:
+                    from cpf.foxglove import schema_text
+
                     sid = self._writer.register_schema(name=schema, encoding="jsonschema",
                                                        data=schema_text(schema))
                     self._fox_schemas[schema] = sid

@@ -53,6 +53,7 @@ from typing import Any
 
 from cpf.errors import CpfError, MessageError
 from cpf.fleet import Fleet
+from cpf.foxglove import sample_of
 from cpf.messages import (
     KeyKind,
     Keys,
@@ -135,12 +136,15 @@ class Accepted:
         seq: its per-key sequence number (None for unsequenced keys).
         t: its simulated time, s (None when it has none: inbox messages).
         expected: for the shim's "ended" status, the last seq per key it announced.
+        sample: for telemetry, what the Foxglove derivation reads of it (as
+            :func:`cpf.foxglove.sample_of` gives it: no second decode).
     """
 
     kind: KeyKind
     seq: int | None
     t: float | None
     expected: dict[str, int] | None = None
+    sample: Mapping[str, Any] | None = None
 
 
 def validate(keys: Keys, key: str, payload: bytes, ingress: Ingress | None = None,
@@ -161,11 +165,13 @@ def validate(keys: Keys, key: str, payload: bytes, ingress: Ingress | None = Non
     seq: int | None = None
     t: float | None = None
     expected: dict[str, int] | None = None
+    sample: Mapping[str, Any] | None = None
     if kind is KeyKind.STATE:
         tm = decode_telemetry(payload, key_id=vid)
         if ingress is not None:
             ingress.check_telemetry(tm, math.inf)
         seq, t = tm.seq, tm.t
+        sample = sample_of(tm)
     elif kind is KeyKind.CHI:
         tx = decode_chi(payload, key_id=vid).tx
         if ingress is not None:
@@ -200,7 +206,7 @@ def validate(keys: Keys, key: str, payload: bytes, ingress: Ingress | None = Non
         raise MessageError(Reason.RANGE.value, f"t = {t:g} s is beyond an MCAP timestamp")
     if t is not None and t < 0.0:
         raise MessageError(Reason.RANGE.value, f"t = {t:g} s is negative (t0 >= 0)")
-    return Accepted(kind=kind, seq=seq, t=t, expected=expected)
+    return Accepted(kind=kind, seq=seq, t=t, expected=expected, sample=sample)
 
 
 # --------------------------------------------------------------------------- the sink
@@ -276,7 +282,7 @@ class LogSink:
             return exc.reason
         if acc.t is not None:
             self.last_t = acc.t
-        self.writer.write(key, self._log_time_ns(), payload, wall_ns)
+        self.writer.write(key, self._log_time_ns(), payload, wall_ns, sample=acc.sample)
         self.written += 1
         if acc.expected is not None:
             # Announced twice? The later announcement wins (it knows at least as much).
@@ -381,7 +387,7 @@ Item = tuple[str, bytes, int]
 """What the Zenoh callback enqueues: (key, payload bytes, wall receive time ns)."""
 
 
-def drain(sink: LogSink, rx: queue.Queue[Item]) -> int:
+def drain(sink: LogSink, rx: queue.SimpleQueue[Item]) -> int:
     """Feed everything already queued (no blocking); the number of messages fed."""
     n = 0
     while True:
@@ -395,7 +401,7 @@ def drain(sink: LogSink, rx: queue.Queue[Item]) -> int:
 
 def pump(
     sink: LogSink,
-    rx: queue.Queue[Item],
+    rx: queue.SimpleQueue[Item],
     stop: threading.Event,
     *,
     end_wait: float = END_WAIT_S,
@@ -479,7 +485,7 @@ def _record(run: RunInfo, session: Any, say: Callable[[str], None]) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
 
-    rx: queue.Queue[Item] = queue.Queue()
+    rx: queue.SimpleQueue[Item] = queue.SimpleQueue()  # C: the callback's put is cheap
 
     heartbeats = [0]
 

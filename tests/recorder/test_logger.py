@@ -328,6 +328,51 @@ def test_simulator_trace_passes_unchanged(paper_trace: Path, tmp_path: Path) -> 
     assert all(json.loads(v)["gaps"] == 0 for v in seq.values())
 
 
+def _raw_messages(path: Path) -> list[tuple[str, int, bytes]]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time, bytes(m.data))
+                for _s, c, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+def test_the_logger_derives_the_simulators_foxglove_channels(
+        paper_trace: Path, paper_scenario_path: Path, tmp_path: Path) -> None:
+    """The logger hands the Foxglove derivation the telemetry it decoded
+    (cpf.foxglove.sample_of), as the simulator does: the derived messages are the
+    simulator's, byte for byte, in the same order."""
+    from cpf.foxglove import channels_for
+    from cpf.scenario import load_scenario
+
+    fox = channels_for(load_scenario(paper_scenario_path))
+    path = tmp_path / "copy.mcap"
+    sink = LogSink("paper", TraceWriter(path, foxglove=fox))
+    src = _raw_messages(paper_trace)
+    for k, (topic, _t, data) in enumerate(src):
+        if not topic.startswith("/foxglove/"):
+            assert sink.feed(topic, data, k) is None, topic
+    sink.close(EndReason.ENDED)
+    derived = [m for m in src if m[0].startswith("/foxglove/")]
+    assert len(derived) > 3 * 3 * 30  # 3 vessels, 3 channels, a sample a second
+    assert [m for m in _raw_messages(path) if m[0].startswith("/foxglove/")] == derived
+
+
+def test_parsed_keys_are_kept_bounded_and_bad_keys_never() -> None:
+    """parse_key's cache: a flood of distinct valid keys stays within its bound, a bad
+    key raises every time and is not kept."""
+    from cpf import messages
+    from cpf.errors import MessageError
+
+    for k in range(messages._PARSED_KEYS_MAX + 10):
+        assert messages.parse_key(key_state(F, k + 1)).vehicle == k + 1
+        assert len(messages._PARSED_KEYS) <= messages._PARSED_KEYS_MAX
+    for _ in range(2):
+        with pytest.raises(MessageError):
+            messages.parse_key(f"cpf/{F}/vehicle/1/nope")
+    assert f"cpf/{F}/vehicle/1/nope" not in messages._PARSED_KEYS
+    assert messages.parse_key(key_state(F, 7)) == messages.parse_key(key_state(F, 7))
+
+
 def test_metadata_and_attachment_written_once(tmp_path: Path) -> None:
     path = tmp_path / "t.mcap"
     sink = new_sink(path)
@@ -378,7 +423,8 @@ def test_pump_flushes_when_idle(tmp_path: Path) -> None:
     now[0] = 1.5
     stop = threading.Event()
     stop.set()  # one pass over an empty queue, then return
-    assert pump(sink, queue.Queue(), stop, poll=0.01, clock=lambda: now[0]) is EndReason.SIGNAL
+    assert pump(sink, queue.SimpleQueue(), stop, poll=0.01,
+                clock=lambda: now[0]) is EndReason.SIGNAL
     assert chunks_on_disk(path) == 1
     sink.close(EndReason.SIGNAL)
     assert [m.data["seq"] for m in messages(path)] == [0]
@@ -390,7 +436,7 @@ def test_pump_flushes_when_idle(tmp_path: Path) -> None:
 def test_pump_ends_when_every_expected_seq_arrived(tmp_path: Path) -> None:
     path = tmp_path / "t.mcap"
     sink = new_sink(path)
-    rx: queue.Queue = queue.Queue()
+    rx: queue.SimpleQueue = queue.SimpleQueue()
     ks, kc = key_state(F, 1), key_chi(F, 1)
     expected = {ks: 2, kc: 0, key_net_event(F): -1}  # -1: nothing was sent there
     # the status overtakes the vehicle's last messages (different routes through the router)
@@ -415,7 +461,7 @@ def test_pump_ends_when_every_expected_seq_arrived(tmp_path: Path) -> None:
 def test_pump_reports_missing_after_the_bounded_wait(tmp_path: Path) -> None:
     path = tmp_path / "t.mcap"
     sink = new_sink(path)
-    rx: queue.Queue = queue.Queue()
+    rx: queue.SimpleQueue = queue.SimpleQueue()
     ks = key_state(F, 2)
     rx.put((ks, tm(2, 0, 0.0), WALL))
     rx.put((key_status(F), status_ended(5.0, {ks: 4, key_chi(F, 2): 1}), WALL))
@@ -435,7 +481,7 @@ def test_pump_stops_on_signal_flag(tmp_path: Path) -> None:
     sink = new_sink(tmp_path / "t.mcap")
     stop = threading.Event()
     stop.set()
-    assert pump(sink, queue.Queue(), stop, poll=0.01) is EndReason.SIGNAL
+    assert pump(sink, queue.SimpleQueue(), stop, poll=0.01) is EndReason.SIGNAL
     sink.close(EndReason.SIGNAL)
 
 
