@@ -1021,7 +1021,24 @@ def _opt_bounded(obj: Mapping[str, Any], name: str, lo: float, hi: float) -> flo
 
 
 def encode_net_event(ev: NetEvent) -> bytes:
+    """``dumps(net_event_obj(ev))``, byte for byte; a delivery without acoustic fields
+    (what a realtime shim encodes about 5,000 times a second at speed 60) is written
+    directly, at a third of the cost."""
+    t, dl, de = ev.t_send, ev.t_deliver, ev.delay
+    if (ev.reason is None and ev.range_m is None and ev.snr_db is None and ev.p_loss is None
+            and type(t) is float and type(dl) is float and type(de) is float
+            and t - t == 0.0 and dl - dl == 0.0 and de - de == 0.0  # finite
+            and type(ev.seq) is int and type(ev.src) is int and type(ev.dst) is int
+            and type(ev.tx_seq) is int):
+        # json writes a float as float.__repr__ and an int as int.__repr__
+        return (f'{{"v":{SCHEMA_VERSION},"seq":{ev.seq},"t":{t!r},"src":{ev.src},'
+                f'"dst":{ev.dst},"tx_seq":{ev.tx_seq},"t_send":{t!r},"outcome":'
+                f'{_OUTCOME_JSON[ev.outcome]},"t_deliver":{dl!r},"delay":{de!r},'
+                '"reason":null}').encode()
     return dumps(net_event_obj(ev))
+
+
+_OUTCOME_JSON = {o: json.dumps(o.value) for o in Outcome}
 
 
 #: Net events in one :func:`encode_net_events` batch at most.

@@ -3,7 +3,11 @@ and the strict decoder against hostile bytes (pure, no Zenoh)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
+import random
+import struct
 from collections.abc import Callable
 from typing import Any
 
@@ -161,6 +165,44 @@ def test_a_chi_stamped_at_its_put_is_the_chi_encoded_with_its_stamp(
     stamped = stamp_chi(pre, wall_ns)
     assert stamped == encode_chi(ChiMessage(tx, wall_ns))
     assert decode_chi(stamped, key_id=tx.src) == ChiMessage(tx, wall_ns)
+
+
+_EDGE_FLOATS = [0.0, -0.0, 5e-324, 2.2250738585072014e-308, 1e-300, 0.1, 1.0 / 3.0, 40.0,
+                1234.5, 1e16, 1.7976931348623157e308, -3.25e-17]
+
+
+def test_a_net_event_written_directly_is_the_json_encoding() -> None:
+    """encode_net_event writes a plain delivery by hand: the bytes must be those of
+    ``dumps(net_event_obj(ev))`` (the logger and the simulator's trace see one
+    encoding), for edge floats and ints; anything else takes dumps itself (bools, ints
+    as times, reasons, acoustic fields), and a non-finite time is still refused."""
+    from cpf.messages import NetEvent, Outcome, dumps, net_event_obj
+
+    rng = random.Random(7)
+    ints = [0, 1, 7, 10**9 - 1, 2**63 - 1, 10**19 - 1]
+    cases = [NetEvent(seq=rng.choice(ints), src=rng.choice(ints[1:]),
+                      dst=rng.choice(ints[1:]), tx_seq=rng.choice(ints),
+                      t_send=rng.choice(_EDGE_FLOATS), outcome=Outcome.DELIVERED,
+                      t_deliver=rng.choice(_EDGE_FLOATS), delay=rng.choice(_EDGE_FLOATS))
+             for _ in range(2000)]
+    for _ in range(2000):  # random bit patterns (finite ones)
+        x = struct.unpack("<d", rng.getrandbits(64).to_bytes(8, "little"))[0]
+        if math.isfinite(x):
+            cases.append(NetEvent(seq=3, src=1, dst=2, tx_seq=4, t_send=x,
+                                  outcome=Outcome.DELIVERED, t_deliver=x, delay=-x))
+    base = NetEvent(seq=3, src=1, dst=2, tx_seq=4, t_send=1.5, outcome=Outcome.DELIVERED,
+                    t_deliver=2.0, delay=0.5)
+    cases += [dataclasses.replace(base, **kw) for kw in (
+        {"outcome": Outcome.DROPPED, "t_deliver": None, "delay": None, "reason": "loss"},
+        {"reason": 'q"uote\\ \u00e9'}, {"range_m": 12.5}, {"snr_db": -3.0}, {"p_loss": 0.25},
+        {"t_send": 2}, {"delay": 0}, {"seq": True}, {"src": False})]
+    for ev in cases:
+        assert encode_net_event(ev) == dumps(net_event_obj(ev)), ev
+    for bad in (math.inf, -math.inf, math.nan):
+        for field in ("t_send", "t_deliver", "delay"):
+            with pytest.raises(MessageError):
+                kw: dict[str, Any] = {field: bad}
+                encode_net_event(dataclasses.replace(base, **kw))
 
 
 def test_status_request_is_a_schema_1_object() -> None:
