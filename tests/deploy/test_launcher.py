@@ -352,6 +352,41 @@ def test_killed_vehicle_fails_the_run_and_leaves_nothing(fleet_dir: Path, cpf: C
 
 
 @pytest.mark.integration
+@pytest.mark.timeout(180)  # well below the shim's own bound on the wait (DESIGN_WAIT_S)
+def test_a_failed_gain_design_ends_the_run_at_once_and_leaves_nothing(
+        fleet_dir: Path, cpf: CpfCli, short_scenario: ShortScenario,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """On Linux the shim, the logger and the vehicles start while the launcher designs
+    the gains, and the shim waits for the design.  A design that fails ends the run at
+    once: the launcher says why and exits non-zero, the waiting shim fails on the
+    marker (not after its 600 s bound), and nothing is left behind.  The design is made
+    to fail in the launcher only: a sitecustomize on the launcher's own path (the
+    fleet's programs run with the run's PYTHONPATH, without it)."""
+    inject = fleet_dir / "inject"
+    inject.mkdir()
+    (inject / "sitecustomize.py").write_text(
+        "import cpf.fleet\n"
+        "from cpf.errors import GainDesignError\n"
+        "def _fail(self):\n"
+        "    raise GainDesignError('injected by the test: no feasible gains')\n"
+        "cpf.fleet.Fleet.design_json = _fail\n")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
+        [str(inject), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    rd = fleet_dir / "run"
+    run = cpf.start("run", str(short_scenario(60.0)), "--out", str(fleet_dir / "t.mcap"),
+                    "--run-dir", str(rd))
+    rc, out = run.wait(150)
+    err = "".join(run.err)
+    assert rc != 0, err + out
+    assert "gain design failed: injected by the test: no feasible gains" in err
+    assert "all 5 processes alive" not in err
+    shim_log = (rd / "logs" / "shim.log").read_text()
+    assert "the launcher's gain design failed" in shim_log, shim_log
+    assert not (rd / "gains.json").exists()
+    assert leftovers(fleet_dir) == []
+
+
+@pytest.mark.integration
 @pytest.mark.timeout(240)
 def test_ctrl_c_stops_the_fleet_and_leaves_nothing(fleet_dir: Path, cpf: CpfCli,
                                                    short_scenario: ShortScenario) -> None:
