@@ -380,9 +380,22 @@ def test_a_failed_gain_design_ends_the_run_at_once_and_leaves_nothing(
     assert rc != 0, err + out
     assert "gain design failed: injected by the test: no feasible gains" in err
     assert "all 5 processes alive" not in err
-    shim_log = (rd / "logs" / "shim.log").read_text()
-    assert "the launcher's gain design failed" in shim_log, shim_log
     assert not (rd / "gains.json").exists()
+    result = json.loads((rd / "result.json").read_text())
+    assert (result["ok"], result["rc"], result["error"]) == (
+        False, rc, "gain design failed: injected by the test: no feasible gains")
+    # The shim either saw the failed marker and ended on its own (exit 1, the design's
+    # failure in its log) or was stopped by the launcher before it began to wait (a
+    # loaded machine: still importing).  Never anything else.
+    shim = next(p for p in result["programs"] if p["program"] == "shim")
+    shim_log = Path(shim["log"]).read_text()
+    if shim["message"] == "terminated by SIGTERM":
+        assert "Traceback" not in shim_log, shim_log
+    else:
+        assert shim["exitstatus"] == 1, shim
+        assert "the launcher's gain design failed" in shim_log, shim_log
+    # every program stopped within supervisord's stop window (none had to be killed)
+    assert not any(p["killed"] for p in result["programs"]), result["programs"]
     assert leftovers(fleet_dir) == []
 
 
