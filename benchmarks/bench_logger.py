@@ -10,9 +10,11 @@ Usage::
 The stream is that of a trace: by default ``cpf simulate`` of ``line_fleet_toml(n)``
 (complete graph, h = 1 s, telemetry every 1 s: the realtime keep-up benchmark's
 scenario); with ``--trace``, a fleet run's own trace (a realtime run's inbox messages
-included).  The net events are put back into the batches the shim sends (one batch per
-instant, split at 256, :func:`cpf.messages.encode_net_events`), so the sink splits
-them as the logger does.
+included).  The net events are put back into batches as the shim sends them
+(:func:`cpf.messages.encode_net_events`, split at 256, a lone event alone): here
+consecutive events of one send instant, which approximates the shim's batches (one per
+pass of its loop) closely in lockstep and at a high speed, where a pass takes what one
+instant brought.
 
 Side by side in one run, each ``--repeats`` times (median and best, us per record):
 
@@ -60,7 +62,9 @@ def stream_of(trace: Path) -> list[Item]:
 
     def flush_events() -> None:
         for k in range(0, len(pending), NET_EVENT_BATCH_MAX):
-            out.append((event_key, encode_net_events(pending[k:k + NET_EVENT_BATCH_MAX]), 0))
+            chunk = pending[k:k + NET_EVENT_BATCH_MAX]
+            out.append((event_key, chunk[0] if len(chunk) == 1 else encode_net_events(chunk),
+                         0))
         pending.clear()
 
     with open(trace, "rb") as f:
@@ -166,8 +170,14 @@ def records_of(items: list[Item]) -> list[tuple[str, bytes]]:
     return out
 
 
+def simulated_span(records: list[tuple[str, bytes]]) -> float:
+    """The simulated time (s) the records cover, from their telemetry's t."""
+    ts = [json.loads(d)["t"] for topic, d in records if topic.endswith("/state")]
+    return max(ts) - min(ts) if len(ts) > 1 else math.nan
+
+
 def main(vehicles: int, duration: float, repeats: int, trace: Path | None,
-         scenario: Path | None, json_out: Path | None) -> int:
+         scenario: Path | None, json_out: Path | None, speed: float) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-logger-") as tmp:
         work = Path(tmp)
         if trace is None:
@@ -213,8 +223,11 @@ def main(vehicles: int, duration: float, repeats: int, trace: Path | None,
             result["cases"][name] = {"median_us": med, "best_us": best}
             print(f"   {name:20s} {med:7.2f} {best:7.2f}")
         sink_med = result["cases"]["sink"]["median_us"]
-        print(f"   the sink at 10 vehicles, speed 60 ({math.ceil(n / duration * 60)} records "
-              f"a wall second): {sink_med * n / duration * 60 / 1e6:.2f} cores")
+        rate = n / simulated_span(records) * speed  # records a wall second at `speed`
+        result["cores_at_speed"] = {"speed": speed, "records_per_s": rate,
+                                    "cores": sink_med * rate / 1e6}
+        print(f"   this stream at speed {speed:g} ({rate:,.0f} records a wall second): the "
+              f"sink takes {sink_med * rate / 1e6:.2f} cores")
         if json_out is not None:
             json_out.write_text(json.dumps(result, indent=2))
     return 0
@@ -228,6 +241,11 @@ if __name__ == "__main__":
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--trace", type=Path, help="replay this trace (default: cpf simulate)")
     ap.add_argument("--scenario", type=Path, help="the scenario of --trace")
+    ap.add_argument("--speed", type=float, default=60.0,
+                    help="the realtime speed the cores figure is for (default 60)")
     ap.add_argument("--json", type=Path, dest="json_out", help="also write the figures here")
     a = ap.parse_args()
-    sys.exit(main(a.vehicles, a.duration, a.repeats, a.trace, a.scenario, a.json_out))
+    if not (a.speed > 0 and math.isfinite(a.speed)):
+        ap.error(f"--speed must be finite and > 0, not {a.speed}")
+    sys.exit(main(a.vehicles, a.duration, a.repeats, a.trace, a.scenario, a.json_out,
+                  a.speed))

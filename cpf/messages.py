@@ -256,9 +256,10 @@ def parse_key(key: str) -> KeyInfo:
         if info is not None:
             return info
     info = _parse_key(key)
-    if len(_PARSED_KEYS) >= _PARSED_KEYS_MAX:
-        _PARSED_KEYS.clear()  # bounded, and cheaper than LRU order for a rare flood
-    _PARSED_KEYS[key] = info  # KeyInfo is frozen: sharing it is safe
+    if type(key) is str:  # (a str subclass may compare or split otherwise: not kept)
+        if len(_PARSED_KEYS) >= _PARSED_KEYS_MAX:
+            _PARSED_KEYS.clear()  # bounded, and cheaper than LRU order for a rare flood
+        _PARSED_KEYS[key] = info  # KeyInfo is frozen: sharing it is safe
     return info
 
 
@@ -706,6 +707,14 @@ def encode_telemetry(tm: Telemetry) -> bytes:
 
 def decode_telemetry(raw: bytes | str, key_id: int | None = None) -> Telemetry:
     """A telemetry sample; ``key_id``: the id of the key it arrived on."""
+    return decode_telemetry_obj(raw, key_id)[0]
+
+
+def decode_telemetry_obj(raw: bytes | str, key_id: int | None = None
+                         ) -> tuple[Telemetry, dict[str, Any]]:
+    """:func:`decode_telemetry`, with the JSON object it was decoded from (for a reader
+    of the raw fields, such as the logger's Foxglove derivation, without a second
+    parse)."""
     def build(obj: dict[str, Any]) -> Telemetry:
         vid = _int(obj, "id", 1)
         _check_sender(vid, key_id)
@@ -741,7 +750,8 @@ def decode_telemetry(raw: bytes | str, key_id: int | None = None) -> Telemetry:
             late=_opt_int(obj, "late") or 0,
         )
 
-    return _decode(raw, LIMITS.state, build)
+    obj = parse(raw, max_bytes=LIMITS.state)
+    return build(obj), obj
 
 
 # =========================================================================== inbox
@@ -1030,11 +1040,13 @@ def encode_net_event(ev: NetEvent) -> bytes:
             and t - t == 0.0 and dl - dl == 0.0 and de - de == 0.0  # finite
             and type(ev.seq) is int and type(ev.src) is int and type(ev.dst) is int
             and type(ev.tx_seq) is int):
-        # json writes a float as float.__repr__ and an int as int.__repr__
-        return (f'{{"v":{SCHEMA_VERSION},"seq":{ev.seq},"t":{t!r},"src":{ev.src},'
-                f'"dst":{ev.dst},"tx_seq":{ev.tx_seq},"t_send":{t!r},"outcome":'
-                f'{_OUTCOME_JSON[ev.outcome]},"t_deliver":{dl!r},"delay":{de!r},'
-                '"reason":null}').encode()
+        try:  # json writes a float as float.__repr__ and an int as int.__repr__
+            return (f'{{"v":{SCHEMA_VERSION},"seq":{ev.seq},"t":{t!r},"src":{ev.src},'
+                    f'"dst":{ev.dst},"tx_seq":{ev.tx_seq},"t_send":{t!r},"outcome":'
+                    f'{_OUTCOME_JSON[ev.outcome]},"t_deliver":{dl!r},"delay":{de!r},'
+                    '"reason":null}').encode()
+        except (KeyError, ValueError):  # not an Outcome; an int beyond str()'s limit
+            pass  # dumps says what is wrong, as for any other event
     return dumps(net_event_obj(ev))
 
 

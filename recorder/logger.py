@@ -53,7 +53,6 @@ from typing import Any
 
 from cpf.errors import CpfError, MessageError
 from cpf.fleet import Fleet
-from cpf.foxglove import sample_of
 from cpf.messages import (
     KeyKind,
     Keys,
@@ -71,7 +70,7 @@ from cpf.messages import (
     decode_net_event,
     decode_reject,
     decode_status,
-    decode_telemetry,
+    decode_telemetry_obj,
     decode_topology,
     encode_logger_done,
     encode_reject,
@@ -136,8 +135,8 @@ class Accepted:
         seq: its per-key sequence number (None for unsequenced keys).
         t: its simulated time, s (None when it has none: inbox messages).
         expected: for the shim's "ended" status, the last seq per key it announced.
-        sample: for telemetry, what the Foxglove derivation reads of it (as
-            :func:`cpf.foxglove.sample_of` gives it: no second decode).
+        sample: for telemetry, the JSON object it was decoded from (the Foxglove
+            derivation reads it: no second parse).
     """
 
     kind: KeyKind
@@ -167,11 +166,10 @@ def validate(keys: Keys, key: str, payload: bytes, ingress: Ingress | None = Non
     expected: dict[str, int] | None = None
     sample: Mapping[str, Any] | None = None
     if kind is KeyKind.STATE:
-        tm = decode_telemetry(payload, key_id=vid)
+        tm, sample = decode_telemetry_obj(payload, key_id=vid)
         if ingress is not None:
             ingress.check_telemetry(tm, math.inf)
         seq, t = tm.seq, tm.t
-        sample = sample_of(tm)
     elif kind is KeyKind.CHI:
         tx = decode_chi(payload, key_id=vid).tx
         if ingress is not None:

@@ -193,6 +193,7 @@ def test_a_net_event_written_directly_is_the_json_encoding() -> None:
     base = NetEvent(seq=3, src=1, dst=2, tx_seq=4, t_send=1.5, outcome=Outcome.DELIVERED,
                     t_deliver=2.0, delay=0.5)
     cases += [dataclasses.replace(base, **kw) for kw in (
+        {"outcome": Outcome.DROPPED},  # (the fast path, as the shim never writes it)
         {"outcome": Outcome.DROPPED, "t_deliver": None, "delay": None, "reason": "loss"},
         {"reason": 'q"uote\\ \u00e9'}, {"range_m": 12.5}, {"snr_db": -3.0}, {"p_loss": 0.25},
         {"t_send": 2}, {"delay": 0}, {"seq": True}, {"src": False})]
@@ -203,6 +204,13 @@ def test_a_net_event_written_directly_is_the_json_encoding() -> None:
             with pytest.raises(MessageError):
                 kw: dict[str, Any] = {field: bad}
                 encode_net_event(dataclasses.replace(base, **kw))
+    # what dumps refuses, refused as dumps does (an int beyond str()'s digit limit)
+    huge = dataclasses.replace(base, seq=10**5000)
+    with pytest.raises(MessageError) as fast:
+        encode_net_event(huge)
+    with pytest.raises(MessageError) as slow:
+        dumps(net_event_obj(huge))
+    assert fast.value.reason == slow.value.reason
 
 
 def test_status_request_is_a_schema_1_object() -> None:

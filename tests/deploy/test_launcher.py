@@ -360,8 +360,9 @@ def test_a_failed_gain_design_ends_the_run_at_once_and_leaves_nothing(
     the gains, and the shim waits for the design.  A design that fails ends the run at
     once: the launcher says why and exits non-zero, the waiting shim fails on the
     marker (not after its 600 s bound), and nothing is left behind.  The design is made
-    to fail in the launcher only: a sitecustomize on the launcher's own path (the
-    fleet's programs run with the run's PYTHONPATH, without it)."""
+    to fail in the launcher only: a sitecustomize on the launcher's own path (the shim
+    and the logger run with the run's PYTHONPATH, without it; the vehicles run
+    ``python -S``, which imports no sitecustomize)."""
     inject = fleet_dir / "inject"
     inject.mkdir()
     (inject / "sitecustomize.py").write_text(
@@ -379,7 +380,7 @@ def test_a_failed_gain_design_ends_the_run_at_once_and_leaves_nothing(
     err = "".join(run.err)
     assert rc != 0, err + out
     assert "gain design failed: injected by the test: no feasible gains" in err
-    assert "all 5 processes alive" not in err
+    assert not re.search(r"all \d+ processes alive", err), err
     assert not (rd / "gains.json").exists()
     result = json.loads((rd / "result.json").read_text())
     assert (result["ok"], result["rc"], result["error"]) == (

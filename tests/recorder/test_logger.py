@@ -9,12 +9,14 @@ import json
 import queue
 import threading
 from pathlib import Path
+from typing import SupportsIndex
 
 import pytest
 
 from cpf.agent import Telemetry, Transmission
 from cpf.messages import (
     ChiMessage,
+    KeyKind,
     Keys,
     NetEvent,
     Outcome,
@@ -357,9 +359,33 @@ def test_the_logger_derives_the_simulators_foxglove_channels(
     assert [m for m in _raw_messages(path) if m[0].startswith("/foxglove/")] == derived
 
 
+def test_the_logger_derives_from_the_json_it_decoded(tmp_path: Path) -> None:
+    """The logger hands the derivation the object it decoded: the derived messages are
+    those of a derivation that parses the payload itself, also for a valid sample
+    whose numbers are integers (their text in the scene's metadata is unchanged)."""
+    from cpf.foxglove import FoxgloveChannels
+    from cpf.trace import seconds_to_ns
+
+    obj = json.loads(tm(1, 0, 5.0))
+    obj.update({"t": 5, "pf_error": 0, "xi": 12345678901234567, "chi": 0, "eta": [1, 2, 0]})
+    payload = dumps(obj)
+    key = key_state(F, 1)
+    path = tmp_path / "t.mcap"
+    sink = LogSink(F, TraceWriter(path, foxglove=FoxgloveChannels()))
+    assert sink.feed(key, payload, WALL) is None
+    sink.close(EndReason.SIGNAL)
+    got = [(topic, data) for topic, _t, data in _raw_messages(path)
+           if topic.startswith("/foxglove/")]
+    want = [(topic, data) for topic, _schema, data in FoxgloveChannels().derive(
+        key, seconds_to_ns(5.0), payload, first=True)]
+    assert len(want) == 3 and got == want
+    assert b'"value":"12345678901234567"' in got[0][1]  # an int stays an int
+
+
 def test_parsed_keys_are_kept_bounded_and_bad_keys_never() -> None:
     """parse_key's cache: a flood of distinct valid keys stays within its bound, a bad
-    key raises every time and is not kept."""
+    key raises every time and is not kept, nor is a str subclass (it may compare and
+    split otherwise); a key parsed again is the kept result."""
     from cpf import messages
     from cpf.errors import MessageError
 
@@ -370,7 +396,16 @@ def test_parsed_keys_are_kept_bounded_and_bad_keys_never() -> None:
         with pytest.raises(MessageError):
             messages.parse_key(f"cpf/{F}/vehicle/1/nope")
     assert f"cpf/{F}/vehicle/1/nope" not in messages._PARSED_KEYS
-    assert messages.parse_key(key_state(F, 7)) == messages.parse_key(key_state(F, 7))
+    assert messages.parse_key(key_state(F, 7)) is messages.parse_key(key_state(F, 7))
+
+    class Odd(str):
+        def split(self, sep: str | None = None, maxsplit: SupportsIndex = -1) -> list[str]:
+            return ["cpf", F, "topology"]
+
+    messages._PARSED_KEYS.clear()
+    assert messages.parse_key(Odd(key_state(F, 1))).kind is KeyKind.TOPOLOGY
+    assert messages._PARSED_KEYS == {}
+    assert messages.parse_key(key_state(F, 1)).kind is KeyKind.STATE
 
 
 def test_metadata_and_attachment_written_once(tmp_path: Path) -> None:
