@@ -35,7 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -49,8 +49,8 @@ Item = tuple[str, bytes, int]
 
 def stream_of(trace: Path) -> list[Item]:
     """(key, payload, wall ns) of every data message of ``trace`` in the order it was
-    written (the order the logger took them), with the
-    net events of one instant joined into the shim's batches."""
+    written (the order the logger took them), with the net events of one send instant
+    joined into batches as the shim sends them."""
     from mcap.reader import make_reader
 
     from cpf.messages import NET_EVENT_BATCH_MAX, encode_net_events
@@ -88,37 +88,23 @@ def stream_of(trace: Path) -> list[Item]:
 
 
 def make_sink(scenario_text: str, out: Path, *, foxglove: bool, fleet_name: str) -> Any:
-    """The logger's sink for this scenario, as ``cpf.recorder.logger`` builds it, on the
-    key space of ``fleet_name`` (a fleet run's is the scenario's fleet with a suffix)."""
+    """The logger's own sink (:func:`cpf.recorder.logger.build_sink`) for this scenario,
+    on the key space of ``fleet_name`` (a fleet run's is the scenario's with a suffix)."""
     from cpf.fleet import build_fleet
-    from cpf.network.ingress import Bounds, Ingress, RejectLog
-    from cpf.recorder.logger import LogSink
+    from cpf.recorder.logger import build_sink
     from cpf.scenario import parse_scenario
-    from cpf.trace import TraceWriter, seconds_to_ns
 
     fleet = build_fleet(parse_scenario(scenario_text))
-    bounds = Bounds.of(fleet.configs, fleet.t_end)
-    keys_fleet = fleet_name
-    from cpf.messages import Keys
-
-    ingress = Ingress(Keys(keys_fleet), bounds, RejectLog(lambda _rec: None))
-    fox = None
-    if foxglove:
-        from cpf.foxglove import channels_for
-
-        fox = channels_for(fleet.scenario)
-        fox.prepare(seconds_to_ns(fleet.scenario.time.t0))
-    return LogSink(keys_fleet, TraceWriter(out, foxglove=fox), ingress=ingress)
+    return build_sink(fleet, fleet_name, out, t_end=fleet.t_end, foxglove=foxglove)
 
 
-def fleet_of(items: list[Item]) -> str:
-    """The key space's fleet name F of a stream (its keys are ``cpf/F/...``)."""
-    return items[0][0].split("/")[1]
+def fleet_of(stream: Sequence[tuple[Any, ...]]) -> str:
+    """The key space's fleet name F of a stream of (key, ...) (keys are ``cpf/F/...``)."""
+    return str(stream[0][0]).split("/")[1]
 
 
-def time_sink(items: list[Item], scenario_text: str, work: Path, foxglove: bool
-              ) -> tuple[float, int]:
-    """(CPU s, records written) of one replay into a fresh sink."""
+def time_sink(items: list[Item], scenario_text: str, work: Path, foxglove: bool) -> float:
+    """CPU s of one replay into a fresh sink."""
     sink = make_sink(scenario_text, work / "replay.mcap", foxglove=foxglove,
                      fleet_name=fleet_of(items))
     t0 = time.process_time()
@@ -128,7 +114,7 @@ def time_sink(items: list[Item], scenario_text: str, work: Path, foxglove: bool
     dt = time.process_time() - t0
     if sink.rejected_total:
         raise SystemExit(f"bench_logger: the sink rejected {sink.rejected} of the replay")
-    return dt, sink.written
+    return dt
 
 
 def time_writer(records: list[tuple[str, bytes]], work: Path) -> float:
@@ -148,7 +134,7 @@ def time_validate(records: list[tuple[str, bytes]], scenario_text: str, work: Pa
     from cpf.recorder.logger import validate
 
     sink = make_sink(scenario_text, work / "v.mcap", foxglove=False,
-                     fleet_name=records[0][0].split("/")[1])
+                     fleet_name=fleet_of(records))
     t0 = time.process_time()
     for topic, data in records:
         validate(sink.keys, topic, data, sink.ingress)
@@ -205,8 +191,8 @@ def main(vehicles: int, duration: float, repeats: int, trace: Path | None,
         print(f"   {len(items)} messages, {len(records)} records "
               f"({', '.join(f'{v} {k}' for k, v in sorted(kinds.items()))})")
         cases: dict[str, Callable[[], float]] = {
-            "sink": lambda: time_sink(items, text, work, True)[0],
-            "sink, no Foxglove": lambda: time_sink(items, text, work, False)[0],
+            "sink": lambda: time_sink(items, text, work, True),
+            "sink, no Foxglove": lambda: time_sink(items, text, work, False),
             "writer only": lambda: time_writer(records, work),
             "validate only": lambda: time_validate(records, text, work),
         }

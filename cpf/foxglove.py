@@ -99,11 +99,12 @@ def _dumps(obj: Mapping[str, Any]) -> bytes:
 
 
 def sample_of(tm: Telemetry) -> dict[str, Any]:
-    """What :meth:`FoxgloveChannels.derive` reads of a telemetry sample, from the sample
-    as decoded (:func:`cpf.messages.decode_telemetry`) or produced (the simulator): the
-    ``sample`` that spares it a second JSON decode.  Numbers are those of the encoded
-    sample (floats round-trip through JSON exactly; a number the decoder accepted as an
-    integer is given as its float)."""
+    """What :meth:`FoxgloveChannels.derive` reads of a telemetry sample the simulator
+    produced, as decoding its encoding would give it (its numbers are floats, which
+    round-trip through JSON exactly): the ``sample`` that spares the derivation a
+    decode.  Not for a received sample: a number sent as an integer would be given as
+    its float, so the logger passes the JSON object it decoded instead
+    (:func:`cpf.messages.decode_telemetry_obj`)."""
     return {"id": tm.vehicle_id, "t": tm.t, "pf_error": tm.pf_error,
             "eta": None if tm.eta is None else list(tm.eta), "xi": tm.xi, "chi": tm.chi}
 

@@ -251,12 +251,11 @@ _PARSED_KEYS_MAX = 4096
 
 def parse_key(key: str) -> KeyInfo:
     """The kind of a key ``cpf/<any fleet>/...``; MessageError(reason='key') otherwise."""
-    if type(key) is str:
-        info = _PARSED_KEYS.get(key)
-        if info is not None:
-            return info
-    info = _parse_key(key)
-    if type(key) is str:  # (a str subclass may compare or split otherwise: not kept)
+    if type(key) is not str:  # (a str subclass may compare or split otherwise: not kept)
+        return _parse_key(key)
+    info = _PARSED_KEYS.get(key)
+    if info is None:
+        info = _parse_key(key)  # raises for a bad key: never kept
         if len(_PARSED_KEYS) >= _PARSED_KEYS_MAX:
             _PARSED_KEYS.clear()  # bounded, and cheaper than LRU order for a rare flood
         _PARSED_KEYS[key] = info  # KeyInfo is frozen: sharing it is safe

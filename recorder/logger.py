@@ -381,6 +381,25 @@ class LogSink:
             self.writer.finish()
 
 
+def build_sink(fleet: Fleet, fleet_name: str, out: str | Path, *, t_end: float,
+               foxglove: bool, report: Callable[[str], None] | None = None,
+               flush_interval: float = FLUSH_S) -> LogSink:
+    """The logger's sink for a run of ``fleet`` on the key space of ``fleet_name``,
+    writing ``out``: the run's bounds up to ``t_end`` (s; inf: until stopped) and, with
+    ``foxglove``, the derived channels, whose path scene is encoded now (before the
+    run, not at its first sample)."""
+    ingress = Ingress(Keys(fleet_name), Bounds.of(fleet.configs, t_end),
+                      RejectLog(lambda _rec: None))
+    fox = None
+    if foxglove:
+        from cpf.foxglove import channels_for
+
+        fox = channels_for(fleet.scenario)
+        fox.prepare(seconds_to_ns(fleet.scenario.time.t0))
+    return LogSink(fleet_name, TraceWriter(out, flush_interval=flush_interval, foxglove=fox),
+                   report=report, ingress=ingress)
+
+
 Item = tuple[str, bytes, int]
 """What the Zenoh callback enqueues: (key, payload bytes, wall receive time ns)."""
 
@@ -497,16 +516,8 @@ def _record(run: RunInfo, session: Any, say: Callable[[str], None]) -> int:
         rx.put((key, payload.to_bytes() if payload is not None else b"", time.time_ns()))
 
     keys = Keys(run.fleet)
-    bounds = Bounds.of(fleet.configs, math.inf if run.forever else fleet.t_end)
-    ingress = Ingress(keys, bounds, RejectLog(lambda _rec: None))
-    fox = None
-    if run.foxglove:
-        from cpf.foxglove import channels_for
-
-        fox = channels_for(fleet.scenario)
-        fox.prepare(seconds_to_ns(fleet.scenario.time.t0))  # before the run, not at its start
-    sink = LogSink(run.fleet, TraceWriter(run.out, flush_interval=FLUSH_S, foxglove=fox),
-                   report=say, ingress=ingress)
+    sink = build_sink(fleet, run.fleet, run.out, t_end=math.inf if run.forever else fleet.t_end,
+                      foxglove=run.foxglove, report=say)
     end = EndReason.ERROR
     sub: Any = None
     token: Any = None
