@@ -39,6 +39,11 @@ A. **Fleet run** (real processes): ``line_fleet_toml(n, h = 1 s, topology "compl
    same instant t_k (all vehicles share the grid t0 + k h), which shows the queueing of
    n vehicles on the machine's cores.
 
+E. **The jitter floor** (``--floor``, after each fleet run of A): ``bench_jitter_floor.py``
+   with the same n, instants and pacing: n bare processes that only wake, stamp and put
+   at the fleet's instants, with the fleet's traffic around them (``callback``) and
+   without any puts (``wake``).  What the fleet's jitter cannot go below on the machine.
+
 B. **Micro-benchmark** (one process, no fleet): a router session and two client
    sessions on loopback (the shim's configuration without ACL).  Client A puts a chi
    message; client B receives it either directly (A -> router -> B) or after the
@@ -85,7 +90,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_fleet import BenchError, Observer, Record, run_fleet  # noqa: E402
-from benchmarks.scenarios import line_fleet_toml  # noqa: E402
+from benchmarks.scenarios import LINE_DT, line_fleet_toml  # noqa: E402
 from cpf.messages import KeyKind, Keys, parse_key  # noqa: E402
 
 TARGET_ADDED_P50_MS = 0.3
@@ -341,6 +346,31 @@ def bench_fleet_realtime(work: Path, n: int, duration: float, speed: float,
               for k, (a, b) in enumerate(zip(jit.by_rank_p50_ms, jit.by_rank_p99_ms,
                                              strict=True))))
     return figures
+
+
+def bench_floor(n: int, duration: float, speed: float, fleet_p99_ms: float | None
+                ) -> dict[str, Any]:
+    """E: the jitter floor of the same shape, measured after the fleet run: n bare
+    senders (``bench_jitter_floor.py``) at the fleet's instants (h = 1 s at ``speed``,
+    first wake one step dt of ``line_fleet_toml`` before each), with the fleet's traffic
+    (``callback``) and with the wakes alone (``wake``)."""
+    from benchmarks.bench_jitter_floor import FloorError, describe, run_floor
+
+    period, instants = 1.0 / speed, max(1, round(duration))
+    prewake = LINE_DT / speed  # a vehicle's first wake: one step dt before
+    print(f"== E. the jitter floor: {n} bare senders (no cpf at the instant), {instants} "
+          f"instants {period * 1e3:.1f} ms apart, the same traffic (bench_jitter_floor.py)")
+    out: dict[str, Any] = {}
+    for rx in ("callback", "wake"):
+        try:
+            fig = run_floor(n, instants, period, rx, prewake).figures(period)
+        except FloorError as exc:
+            raise BenchError(f"jitter floor ({rx}): {exc}") from exc
+        out[rx] = fig
+        ratio = ("" if fleet_p99_ms is None else
+                 f"; the fleet's p99 / this p99 = {fleet_p99_ms / fig['p99_ms']:.2f}")
+        print(f"   {describe(rx, fig)}{ratio}")
+    return out
 
 
 def bench_keep_up(work: Path, n: int, duration: float, speed: float, repeats: int
@@ -863,6 +893,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="A twice, side by side: direct edges, then --via-shim")
     ap.add_argument("--json", type=Path, default=None, metavar="FILE",
                     help="also write the figures of A (and D) as JSON to FILE")
+    ap.add_argument("--floor", action="store_true",
+                    help="E: after each fleet run, the jitter floor of the same shape "
+                         "(bench_jitter_floor.py), side by side")
     ap.add_argument("--keep-up", type=int, default=0, metavar="R",
                     help="D: R runs each of direct edges and --via-shim, alternating, at "
                          "--speed for --duration (e.g. --speed 60 --duration 600 --keep-up 3)")
@@ -891,9 +924,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             work = Path(tempfile.mkdtemp(prefix="cpf-bench-rt-"))
         try:
-            results = [bench_fleet_realtime(work, args.vehicles, args.duration, args.speed,
-                                            args.topology, parse_nice(args.nice),
-                                            args.tdma_slot, via_shim=v) for v in variants]
+            results = []
+            for v in variants:
+                fig = bench_fleet_realtime(work, args.vehicles, args.duration, args.speed,
+                                           args.topology, parse_nice(args.nice),
+                                           args.tdma_slot, via_shim=v)
+                if args.floor:
+                    fig["floor"] = bench_floor(args.vehicles, args.duration, args.speed,
+                                               fig["jitter_p99_ms"])
+                results.append(fig)
         finally:
             if args.keep is None:
                 shutil.rmtree(work, ignore_errors=True)

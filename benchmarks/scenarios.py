@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+#: The integration step of :func:`line_fleet_toml` (s).
+LINE_DT = 0.05
+
 
 def line_fleet_toml(
     n: int,
     *,
     duration: float = 300.0,
-    dt: float = 0.05,
+    dt: float = LINE_DT,
     h: float = 10.0,
     telemetry_period: float = 1.0,
     topology: str = "ring",
