@@ -135,6 +135,7 @@ def sender(port: int, vid: int, n: int, instants: int, period: float, rx: str,
             f"{PREFIX}/start", lambda smp: starts.put(float(smp.payload.to_string())))
         token = s.liveliness().declare_token(f"{PREFIX}/alive/{vid}")
         wall0 = starts.get(timeout=60.0)
+        cpu0 = time.process_time()
         chi_pad = b"x" * (CHI_BYTES - 40)
         state = b"y" * STATE_BYTES
         for k in range(1, instants + 1):
@@ -160,7 +161,8 @@ def sender(port: int, vid: int, n: int, instants: int, period: float, rx: str,
                     sub.recv()
                     drained[0] += 1
         result = json.dumps({"vid": vid, "jitter_ns": jitter_ns,
-                             "received": len(got) + drained[0]})
+                             "received": len(got) + drained[0],
+                             "cpu_s": time.process_time() - cpu0})
         result_q = s.declare_queryable(f"{PREFIX}/{vid}/result",
                                        lambda query: query.reply(query.key_expr, result))
         finished = threading.Event()
@@ -195,13 +197,15 @@ def listener(port: int, expected: int) -> int:
         sub2 = s.declare_subscriber(f"{PREFIX}/*/state", on_any)
         end_sub = s.declare_subscriber(f"{PREFIX}/end", lambda _smp: finished.set())
         token = s.liveliness().declare_token(f"{PREFIX}/alive/listener")
+        cpu0 = time.process_time()  # (idle until the start)
         if expected:
             all_in.wait()  # (the parent's deadline bounds this: it kills what is late)
+        cpu = time.process_time() - cpu0
         token2 = s.liveliness().declare_token(f"{PREFIX}/finished/listener")
         finished.wait(timeout=RECEIPT_WAIT_S)
         for d in (token2, token, end_sub, sub, sub2):
             d.undeclare()
-    print(json.dumps({"listener": count[0]}), flush=True)
+    print(json.dumps({"listener": count[0], "cpu_s": cpu}), flush=True)
     return 0
 
 
@@ -216,6 +220,8 @@ class FloorRun:
     by_rank_p50_ms: list[float]  # p50 of the k-th sender to stamp at the same instant
     by_rank_p99_ms: list[float]
     received: int  # chi the senders received from each other (callback and fifo)
+    cpu_s: float  # CPU of all its processes from the start to the last receipt, s
+    span_s: float  # wall time of the instants (their number times the period), s
 
     def figures(self, period: float) -> dict[str, Any]:
         """Its figures for ``--json`` (ms); ``late_over_period``: stamps more than one
@@ -224,7 +230,8 @@ class FloorRun:
                 "p99_ms": pct(self.jitter_ms, 99), "max_ms": max(self.jitter_ms),
                 "late_over_period": sum(1 for j in self.jitter_ms if j > period * 1e3),
                 "by_rank_p50_ms": self.by_rank_p50_ms,
-                "by_rank_p99_ms": self.by_rank_p99_ms, "received": self.received}
+                "by_rank_p99_ms": self.by_rank_p99_ms, "received": self.received,
+                "cpu_s": self.cpu_s, "cores": self.cpu_s / self.span_s}
 
 
 def free_port() -> int:
@@ -284,6 +291,7 @@ def run_floor(n: int, instants: int, period: float, rx: str, prewake: float) -> 
                 if not cond.wait_for(lambda: len(alive) == n + 1, timeout=60.0):
                     raise FloorError(f"only {len(alive)} of {n + 1} "
                                      "processes ready within 60 s")
+            own0 = time.process_time()
             s.put(f"{PREFIX}/start", repr(time.time()))
             with cond:
                 if not cond.wait_for(lambda: len(finished) == n + 1 and receipts[0] >= puts,
@@ -291,6 +299,7 @@ def run_floor(n: int, instants: int, period: float, rx: str, prewake: float) -> 
                     raise FloorError(f"only {len(finished)} of {n + 1} processes finished "
                                      f"and the router's subscriber got {receipts[0]} of "
                                      f"{puts} messages in time")
+            own = time.process_time() - own0
             results = []
             for vid in range(n):
                 replies = list(s.get(f"{PREFIX}/{vid}/result", timeout=10.0))
@@ -299,7 +308,8 @@ def run_floor(n: int, instants: int, period: float, rx: str, prewake: float) -> 
                 results.append(json.loads(replies[0].ok.payload.to_string()))
             s.put(f"{PREFIX}/end", b"")
             out, _ = procs[0].communicate(timeout=30.0)
-            heard = json.loads(out.decode().strip().splitlines()[-1])["listener"]
+            said = json.loads(out.decode().strip().splitlines()[-1])
+            heard = said["listener"]
             for p in procs[1:]:
                 if p.wait(timeout=30.0) != 0:
                     raise FloorError(f"a sender exited {p.returncode}")
@@ -323,14 +333,16 @@ def run_floor(n: int, instants: int, period: float, rx: str, prewake: float) -> 
     for js in per_k:
         for rank, j in enumerate(sorted(js)):
             ranks[rank].append(j / 1e6)
-    return FloorRun(jit, [pct(r, 50) for r in ranks], [pct(r, 99) for r in ranks], received)
+    cpu = own + float(said["cpu_s"]) + sum(float(r["cpu_s"]) for r in results)
+    return FloorRun(jit, [pct(r, 50) for r in ranks], [pct(r, 99) for r in ranks], received,
+                    cpu, instants * period)
 
 
 def describe(rx: str, fig: dict[str, Any]) -> str:
     """One line of a floor run's figures."""
     return (f"rx {rx:8s} jitter p50 {fig['p50_ms']:6.3f}  p90 {fig['p90_ms']:6.3f}  p99 "
             f"{fig['p99_ms']:6.3f}  max {fig['max_ms']:7.3f} ms; over one period: "
-            f"{fig['late_over_period']}; p99 by rank: "
+            f"{fig['late_over_period']}; {fig['cores']:.2f} cores; p99 by rank: "
             + " ".join(f"{x:.2f}" for x in fig["by_rank_p99_ms"]))
 
 
