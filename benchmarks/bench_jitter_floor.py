@@ -19,8 +19,10 @@ only what a vehicle must do at its instant, with the fleet's traffic around them
   key and one on its telemetry key (as :class:`cpf.agents.process.Outputs`), subscribed
   to the chi of the ``n - 1`` others (the complete graph's direct edges).  Each waits for
   its instants ``wall0 + k * period`` the way a vehicle does (``SimpleQueue.get`` with a
-  timeout, the timer slack cut to 1 us), then stamps ``time.time_ns()`` into a chi-sized
-  payload, puts it, and puts a telemetry-sized payload.
+  timeout, the timer slack cut to 1 us; a first wake ``--prewake`` before, where it may
+  use ``--work`` of CPU as a vehicle integrates its last step then), then stamps
+  ``time.time_ns()`` into a chi-sized payload, puts it, and puts a telemetry-sized
+  payload.
 
 Jitter = stamp - (wall0 + k * period), the definition of ``bench_realtime.py``.  The
 receivers' callbacks are chosen by ``--rx``: ``callback`` (a Python callback that copies
@@ -95,11 +97,18 @@ def cut_timer_slack() -> bool:
 
 
 # ----------------------------------------------------------------------------- children
+def burn(cpu_s: float) -> None:
+    """Use ``cpu_s`` of this thread's CPU (s): the work a vehicle does off its instant."""
+    end = time.thread_time() + cpu_s
+    while time.thread_time() < end:
+        pass
+
+
 def sender(port: int, vid: int, n: int, instants: int, period: float, rx: str,
-           prewake: float) -> int:
+           prewake: float, work: float) -> int:
     """One sender: wait for the start, then ``instants`` wake-stamp-put rounds, each
     with a first wake ``prewake`` s before the instant (as a vehicle's, which integrates
-    its last step dt then)."""
+    its last step dt then), where it uses ``work`` s of CPU."""
     import zenoh
 
     cut_timer_slack()
@@ -146,6 +155,8 @@ def sender(port: int, vid: int, n: int, instants: int, period: float, rx: str,
                         wake.get(timeout=left)
                     except queue.Empty:
                         pass
+                if work and until < at:
+                    burn(work)
             stamp = time.time_ns()
             if rx != "wake":
                 chi_pub.put(b'{"pad":"%b","wall_ns":%d}' % (chi_pad, stamp))
@@ -248,7 +259,8 @@ def pct(xs: Sequence[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs, dtype=float), q))
 
 
-def run_floor(n: int, instants: int, period: float, rx: str, prewake: float) -> FloorRun:
+def run_floor(n: int, instants: int, period: float, rx: str, prewake: float,
+              work: float = 0.0) -> FloorRun:
     import zenoh
 
     port = free_port()
@@ -286,7 +298,7 @@ def run_floor(n: int, instants: int, period: float, rx: str, prewake: float) -> 
             for vid in range(n):
                 procs.append(subprocess.Popen(
                     [*me, "--sender", str(port), str(vid), str(n), str(instants),
-                     repr(period), rx, repr(prewake)], env=env))
+                     repr(period), rx, repr(prewake), repr(work)], env=env))
             with cond:
                 if not cond.wait_for(lambda: len(alive) == n + 1, timeout=60.0):
                     raise FloorError(f"only {len(alive)} of {n + 1} "
@@ -360,6 +372,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--prewake", type=float, default=0.05, metavar="S",
                     help="first wake this long before each instant (default 0.05 s: a "
                     "vehicle's last step dt in bench_realtime's scenario)")
+    ap.add_argument("--work", type=float, default=0.0, metavar="S",
+                    help="CPU each sender uses at its first wake, per instant (default 0; "
+                    "a vehicle's step and outputs: see BENCHMARKS.md)")
     ap.add_argument("--repeats", type=int, default=1, help="runs per --rx (alternating)")
     ap.add_argument("--json", type=Path, default=None, metavar="FILE")
     args = ap.parse_args(argv)
@@ -371,6 +386,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error(f"--period {args.period} must lie in [0.005, 10] s")
     if not 0.0 <= args.prewake < args.period:
         ap.error(f"--prewake {args.prewake} must lie in [0, --period)")
+    if not 0.0 <= args.work < args.prewake or (args.work and not args.prewake):
+        ap.error(f"--work {args.work} must lie in [0, --prewake)")
     if not 1 <= args.repeats <= 100:
         ap.error(f"--repeats {args.repeats} must lie in [1, 100]")
     variants = args.rx or ["callback"]
@@ -380,8 +397,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     figures: dict[str, list[dict[str, Any]]] = {v: [] for v in variants}
     for rep in range(args.repeats):
         for rx in variants:
-            fig = run_floor(args.vehicles, args.instants, args.period, rx,
-                            args.prewake).figures(args.period)
+            fig = run_floor(args.vehicles, args.instants, args.period, rx, args.prewake,
+                            args.work).figures(args.period)
             figures[rx].append(fig)
             print(f"  [{rep + 1}] {describe(rx, fig)}", flush=True)
     if args.json is not None:
@@ -392,8 +409,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--sender":
-        p, v, nn, k, per, mode, pre = sys.argv[2:9]
-        sys.exit(sender(int(p), int(v), int(nn), int(k), float(per), mode, float(pre)))
+        p, v, nn, k, per, mode, pre, wk = sys.argv[2:10]
+        sys.exit(sender(int(p), int(v), int(nn), int(k), float(per), mode, float(pre),
+                        float(wk)))
     if len(sys.argv) > 1 and sys.argv[1] == "--listener":
         sys.exit(listener(int(sys.argv[2]), int(sys.argv[3])))
     try:
