@@ -39,7 +39,7 @@ A. **Fleet run** (real processes): ``line_fleet_toml(n, h = 1 s, topology "compl
    same instant t_k (all vehicles share the grid t0 + k h), which shows the queueing of
    n vehicles on the machine's cores.
 
-E. **The jitter floor** (``--floor``, after each fleet run of A): ``bench_jitter_floor.py``
+E. **The jitter floor** (``--floor``, after A's run with direct edges): ``bench_jitter_floor.py``
    with the same n, instants and pacing: n bare processes that only wake, stamp and put
    at the fleet's instants, with the fleet's traffic around them (``callback``) and
    without any puts (``wake``).  What the fleet's jitter cannot go below on the machine.
@@ -353,20 +353,23 @@ def bench_floor(n: int, duration: float, speed: float, fleet_p99_ms: float | Non
     """E: the jitter floor of the same shape, measured after the fleet run: n bare
     senders (``bench_jitter_floor.py``) at the fleet's instants (h = 1 s at ``speed``,
     first wake one step dt of ``line_fleet_toml`` before each), with the fleet's traffic
-    (``callback``) and with the wakes alone (``wake``)."""
-    from benchmarks.bench_jitter_floor import FloorError, describe, run_floor
+    (``callback``) and with the wakes alone (``wake``).  A floor run that fails is
+    recorded as its error (the fleet's figures are kept)."""
+    from benchmarks.bench_jitter_floor import FloorError, Rx, describe, run_floor
 
     period, instants = 1.0 / speed, max(1, round(duration))
     prewake = LINE_DT / speed  # a vehicle's first wake: one step dt before
     print(f"== E. the jitter floor: {n} bare senders (no cpf at the instant), {instants} "
           f"instants {period * 1e3:.1f} ms apart, the same traffic (bench_jitter_floor.py)")
     out: dict[str, Any] = {}
-    for rx in ("callback", "wake"):
+    for rx in (Rx.CALLBACK, Rx.WAKE):
         try:
             fig = run_floor(n, instants, period, rx, prewake).figures(period)
         except FloorError as exc:
-            raise BenchError(f"jitter floor ({rx}): {exc}") from exc
-        out[rx] = fig
+            print(f"   rx {rx.value}: FAILED: {exc}")
+            out[rx.value] = {"error": str(exc)}
+            continue
+        out[rx.value] = fig
         ratio = ("" if fleet_p99_ms is None else
                  f"; the fleet's p99 / this p99 = {fleet_p99_ms / fig['p99_ms']:.2f}")
         print(f"   {describe(rx, fig)}{ratio}")
@@ -892,14 +895,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--compare-via-shim", action="store_true",
                     help="A twice, side by side: direct edges, then --via-shim")
     ap.add_argument("--json", type=Path, default=None, metavar="FILE",
-                    help="also write the figures of A (and D) as JSON to FILE")
+                    help="also write the figures of A (with E's under 'floor') and D as "
+                         "JSON to FILE")
     ap.add_argument("--floor", action="store_true",
-                    help="E: after each fleet run, the jitter floor of the same shape "
-                         "(bench_jitter_floor.py), side by side")
+                    help="E: after A's run with direct edges, the jitter floor of the "
+                         "same shape (bench_jitter_floor.py), side by side; complete "
+                         "topology, no TDMA")
     ap.add_argument("--keep-up", type=int, default=0, metavar="R",
                     help="D: R runs each of direct edges and --via-shim, alternating, at "
                          "--speed for --duration (e.g. --speed 60 --duration 600 --keep-up 3)")
     args = ap.parse_args(argv)
+    if args.floor:
+        # the floor is the complete graph's all-at-one-instant pattern, paced as A
+        if args.topology != "complete" or args.tdma_slot is not None:
+            ap.error("--floor needs --topology complete and no --tdma-slot")
+        if not 0.1 <= args.speed <= 200.0:
+            ap.error(f"--floor needs --speed in [0.1, 200] (h / speed at least 5 ms), not "
+                     f"{args.speed}")
+        if args.keep_up or args.skip_fleet or args.via_shim:
+            ap.error("--floor runs after A with direct edges: not with --keep-up, "
+                     "--skip-fleet or --via-shim (--compare-via-shim: after the first)")
     if args.router_side is not None:
         return router_side_child(args.router_side, args.vehicles)
     print(f"bench_realtime: {time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} cores, "
@@ -925,19 +940,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             work = Path(tempfile.mkdtemp(prefix="cpf-bench-rt-"))
         try:
             results = []
+            failed = 0
             for v in variants:
                 fig = bench_fleet_realtime(work, args.vehicles, args.duration, args.speed,
                                            args.topology, parse_nice(args.nice),
                                            args.tdma_slot, via_shim=v)
-                if args.floor:
+                if args.floor and not v:  # (after the direct edges' run: the fleet's own)
                     fig["floor"] = bench_floor(args.vehicles, args.duration, args.speed,
                                                fig["jitter_p99_ms"])
+                    failed += sum("error" in f for f in fig["floor"].values())
                 results.append(fig)
         finally:
             if args.keep is None:
                 shutil.rmtree(work, ignore_errors=True)
         if args.json is not None:
             args.json.write_text(json.dumps(results, indent=2) + "\n")
+        if failed:
+            print(f"bench_realtime: {failed} floor run(s) failed (see E above)",
+                  file=sys.stderr)
+            return 1
     print(f"bench_realtime: done in {time.perf_counter() - t0:.0f} s")
     return 0
 

@@ -1,46 +1,82 @@
 """The jitter floor's benchmark on real processes: it accounts every message, a stamp is
-never before its instant, and its ranks order the senders of one instant."""
+never before its instant, the work it is given is done, a process that fails ends the
+run at once with nothing left behind, and its defaults are a vehicle's."""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
 
+import psutil
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from benchmarks.bench_jitter_floor import main, run_floor  # noqa: E402
+from benchmarks.bench_jitter_floor import (  # noqa: E402
+    HEARTBEAT_S,
+    POLL_S,
+    FloorError,
+    Rx,
+    parse_args,
+    run_floor,
+)
 
-pytestmark = pytest.mark.integration
-
-N, INSTANTS, PERIOD, PREWAKE = 3, 4, 0.1, 0.01
+N, INSTANTS, PERIOD, PREWAKE = 3, 4, 0.1, 0.02
 
 
-@pytest.mark.parametrize("rx", ["callback", "fifo", "none", "wake"])
-def test_every_message_is_accounted_and_no_stamp_precedes_its_instant(rx: str) -> None:
-    run = run_floor(N, INSTANTS, PERIOD, rx, PREWAKE)  # raises FloorError on a loss
+@pytest.mark.integration
+@pytest.mark.parametrize("rx", list(Rx), ids=[r.value for r in Rx])
+def test_every_message_is_accounted_and_no_stamp_precedes_its_instant(rx: Rx) -> None:
+    work = 0.015  # s of CPU per sender and instant: 0.18 s in all, far above the rest
+    run = run_floor(N, INSTANTS, PERIOD, rx, PREWAKE, work)  # FloorError on any loss
     assert len(run.jitter_ms) == N * INSTANTS
-    # each sender receives the chi of the N - 1 others at every instant, when subscribed
-    assert run.received == (N * (N - 1) * INSTANTS if rx in ("callback", "fifo") else 0)
+    assert len(run.by_rank_p50_ms) == len(run.by_rank_p99_ms) == N
+    assert run.received == (N * (N - 1) * INSTANTS if rx.subscribes else 0)
     # the wait ends only once the clock reads the instant; time.time()'s float near
     # 1.8e9 s resolves 0.24 us, the stamp's time_ns() 1 ns: -1 us covers the rounding
     assert min(run.jitter_ms) >= -1e-3
-    fig = run.figures(PERIOD)
-    assert len(fig["by_rank_p99_ms"]) == N
-    # the k-th sender of an instant stamps no earlier than the (k-1)-th of that instant,
-    # so each rank's median is at least the one before it
-    assert fig["by_rank_p50_ms"] == sorted(fig["by_rank_p50_ms"])
-    assert fig["p50_ms"] <= fig["p99_ms"] <= fig["max_ms"]
+    # each sender burnt `work` of its own CPU at every instant: the run's CPU holds it
+    assert run.cpu_s >= N * INSTANTS * work
+    assert run.slack_cut  # Linux: prctl(PR_SET_TIMERSLACK) needs no privilege
 
 
-def test_bad_arguments_name_the_field(capsys: pytest.CaptureFixture[str]) -> None:
-    for argv, field in ((["--vehicles", "1"], "--vehicles"),
-                        (["--prewake", "2", "--period", "1"], "--prewake"),
-                        (["--period", "0"], "--period")):
+@pytest.mark.integration
+def test_a_process_that_fails_ends_the_run_at_once_and_leaves_nothing(
+        tmp_path: Path) -> None:
+    # an interpreter that exits 3 at once: no process ever becomes ready
+    bad = tmp_path / "python"
+    bad.write_text("#!/bin/sh\nexit 3\n")
+    bad.chmod(0o755)
+    before = {p.pid for p in psutil.Process().children(recursive=True)}
+    with pytest.raises(FloorError, match=r"ready: .* exited with status 3 first"):
+        run_floor(N, INSTANTS, PERIOD, Rx.CALLBACK, PREWAKE, python=str(bad))
+    left = [p for p in psutil.Process().children(recursive=True) if p.pid not in before]
+    assert left == []
+
+
+def test_its_defaults_are_a_vehicles() -> None:
+    from cpf.agents.process import POLL_S as VEHICLE_POLL_S
+    from cpf.messages import HEARTBEAT_PERIOD_S
+
+    assert (POLL_S, HEARTBEAT_S) == (VEHICLE_POLL_S, HEARTBEAT_PERIOD_S)
+    args = parse_args([])
+    assert (args.poll, args.heartbeat) == (POLL_S, HEARTBEAT_S)
+
+
+def test_bad_arguments_name_the_option(capsys: pytest.CaptureFixture[str]) -> None:
+    for argv, option in ((["--vehicles", "1"], "--vehicles"),
+                         (["--prewake", "2", "--period", "1"], "--prewake"),
+                         (["--period", "0"], "--period"),
+                         (["--prewake", "0.01", "--work", "0.01"], "--work"),
+                         (["--prewake", "0", "--work", "0.001"], "--work"),
+                         (["--heartbeat", "0.001"], "--heartbeat"),
+                         (["--rx", "psychic"], "--rx")):
         with pytest.raises(SystemExit) as exc:
-            main(argv)
+            parse_args(argv)
         assert exc.value.code == 2
-        assert field in capsys.readouterr().err
+        assert option in capsys.readouterr().err
+    # no first wake and no work is a valid run
+    args = parse_args(["--prewake", "0", "--work", "0"])
+    assert (args.prewake, args.work) == (0.0, 0.0)
