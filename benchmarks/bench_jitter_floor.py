@@ -117,6 +117,7 @@ class SenderSpec:
     work: float  # CPU s used at the first wake
     poll: float  # longest single wait, s
     heartbeat: float  # wall s between heartbeats (0: none)
+    receipt_wait: float  # wall s to wait for the last receipts, and for the end (x3)
 
 
 def _scouting_off() -> dict[str, Any]:
@@ -265,7 +266,7 @@ def sender(spec: SenderSpec) -> int:
                         got.add()
 
             threading.Thread(target=drain, daemon=True).start()
-        got.full.wait(timeout=RECEIPT_WAIT_S)
+        got.full.wait(timeout=spec.receipt_wait)
         extra = 0
         if rx is Rx.FIFO and got.full.is_set():  # anything beyond the expected count
             extra = sum(1 for sub in subs for _ in iter(sub.try_recv, None))
@@ -277,7 +278,8 @@ def sender(spec: SenderSpec) -> int:
         finished = threading.Event()
         end_sub = s.declare_subscriber(f"{PREFIX}/end", lambda _smp: finished.set())
         token2 = s.liveliness().declare_token(f"{PREFIX}/finished/{spec.vid}")
-        finished.wait(timeout=RECEIPT_WAIT_S)
+        # (the others may each wait spec.receipt_wait for their last receipts first)
+        finished.wait(timeout=3 * spec.receipt_wait)
         done.set()
         if beat.is_alive():
             beat.join()
@@ -288,10 +290,11 @@ def sender(spec: SenderSpec) -> int:
     return 0
 
 
-def listener(port: int, expected: int, give_up_s: float) -> int:
+def listener(port: int, expected: int, give_up_s: float, receipt_wait: float) -> int:
     """The logger's receipt: a subscriber on every chi and telemetry key, its callback
     takes the time; finished once it has ``expected`` messages or ``give_up_s`` after
-    its start (the parent then finds the count short).  Prints its count and CPU."""
+    the start could have come (the parent then finds the count short); it ends at the
+    parent's end, or that long again without it.  Prints its count and CPU."""
     import zenoh
 
     child_setup()
@@ -308,10 +311,11 @@ def listener(port: int, expected: int, give_up_s: float) -> int:
         end_sub = s.declare_subscriber(f"{PREFIX}/end", lambda _smp: finished.set())
         token = s.liveliness().declare_token(f"{PREFIX}/alive/listener")
         cpu0 = time.process_time()  # (idle until the start)
-        count.full.wait(timeout=give_up_s)
+        count.full.wait(timeout=START_WAIT_S + give_up_s)
         cpu = time.process_time() - cpu0
         token2 = s.liveliness().declare_token(f"{PREFIX}/finished/listener")
-        finished.wait(timeout=RECEIPT_WAIT_S)
+        # (with nothing to hear, finished before the run: the end comes after it)
+        finished.wait(timeout=START_WAIT_S + give_up_s + 3 * receipt_wait)
         decl: list[Any] = [token2, token, end_sub, *subs]
         for d in decl:
             d.undeclare()
@@ -358,9 +362,11 @@ def pct(xs: Sequence[float], q: float) -> float:
 
 def run_floor(n: int, instants: int, period: float, rx: Rx, prewake: float,
               work: float = 0.0, *, poll: float = POLL_S, heartbeat: float = HEARTBEAT_S,
-              python: str = sys.executable) -> FloorRun:
+              python: str = sys.executable, receipt_wait: float = RECEIPT_WAIT_S
+              ) -> FloorRun:
     """One floor run of ``n`` senders (see the module's docstring); ``python``: the
-    interpreter of its processes."""
+    interpreter of its processes; ``receipt_wait``: how long each waits for messages
+    still on their way after the last instant (s)."""
     import zenoh
 
     port = free_port()
@@ -370,7 +376,7 @@ def run_floor(n: int, instants: int, period: float, rx: Rx, prewake: float,
     cond = threading.Condition()
     puts = 0 if rx is Rx.WAKE else 2 * n * instants
     receipts = Counter(puts)
-    give_up_s = LEAD_S + instants * period + RECEIPT_WAIT_S
+    give_up_s = LEAD_S + instants * period + receipt_wait
 
     def on_token(sample: Any) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -408,11 +414,12 @@ def run_floor(n: int, instants: int, period: float, rx: Rx, prewake: float,
                 for kind in ("chi", "state", "hb")]
         try:
             procs["listener"] = subprocess.Popen(
-                [*me, "--listener", str(port), str(puts), repr(give_up_s)], env=env,
+                [*me, "--listener", str(port), str(puts), repr(give_up_s),
+                 repr(receipt_wait)], env=env,
                 stdout=subprocess.PIPE)
             for vid in range(n):
                 spec = SenderSpec(port, vid, n, instants, period, rx.value, prewake, work,
-                                  poll, heartbeat)
+                                  poll, heartbeat, receipt_wait)
                 procs[f"sender {vid}"] = subprocess.Popen(
                     [*me, "--sender", json.dumps(asdict(spec))], env=env)
             for name, p in procs.items():
@@ -422,7 +429,7 @@ def run_floor(n: int, instants: int, period: float, rx: Rx, prewake: float,
             s.put(f"{PREFIX}/start", repr(time.time()))
             wait_for(f"{n + 1} processes finished and {puts} messages at the router",
                      lambda: len(finished) == n + 1 and receipts.full.is_set(),
-                     give_up_s + RECEIPT_WAIT_S)
+                     give_up_s + receipt_wait)
             own = time.process_time() - own0
             results = []
             for vid in range(n):
@@ -551,8 +558,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 if __name__ == "__main__":
     if len(sys.argv) > 2 and sys.argv[1] == "--sender":
         sys.exit(sender(SenderSpec(**json.loads(sys.argv[2]))))
-    if len(sys.argv) > 4 and sys.argv[1] == "--listener":
-        sys.exit(listener(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])))
+    if len(sys.argv) > 5 and sys.argv[1] == "--listener":
+        sys.exit(listener(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]),
+                          float(sys.argv[5])))
     try:
         sys.exit(main())
     except FloorError as exc:

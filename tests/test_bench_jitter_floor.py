@@ -43,6 +43,14 @@ def test_every_message_is_accounted_and_no_stamp_precedes_its_instant(rx: Rx) ->
 
 
 @pytest.mark.integration
+def test_a_run_longer_than_the_receipt_wait_ends_well() -> None:
+    # the listener of a `wake` run has nothing to hear: it is finished before the run
+    # and must still wait for the end (it once gave up after the receipt wait, mid-run)
+    run = run_floor(N, 6, PERIOD, Rx.WAKE, PREWAKE, receipt_wait=0.2)
+    assert len(run.jitter_ms) == N * 6
+
+
+@pytest.mark.integration
 def test_a_process_that_fails_ends_the_run_at_once_and_leaves_nothing(
         tmp_path: Path) -> None:
     # an interpreter that exits 3 at once: no process ever becomes ready
