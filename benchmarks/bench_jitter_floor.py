@@ -11,7 +11,9 @@ Usage::
 10 vehicles on a complete graph, h = 1 s): wall_ns of a chi minus its instant.  This
 script measures the same for ``n`` bare processes (the interpreter with ``-S`` and
 ``zenoh``; nothing of ``cpf``) that only do what a vehicle must do around its instant,
-with the fleet's traffic around them:
+with the fleet's traffic around them.  Their sessions take the fleet's own
+configurations (:mod:`cpf.network.zenoh_config`, without credentials and ACL), built
+in this process and passed to the children as JSON:
 
 * a router session in this process (as the shim's), whose own subscriber on every chi,
   telemetry and heartbeat key only takes the time (the shim's and its router's receipt);
@@ -79,10 +81,12 @@ LEAD_S = 0.5
 #: last instant, or for the end (s); the parent's own waits are bounded likewise.
 START_WAIT_S = 60.0
 RECEIPT_WAIT_S = 30.0
-#: A vehicle's defaults (cpf.agents.process.POLL_S, cpf.messages.HEARTBEAT_PERIOD_S),
-#: written here so that the children import nothing of cpf; a test checks they agree.
+#: A vehicle's defaults (cpf.agents.process.POLL_S, cpf.messages.HEARTBEAT_PERIOD_S,
+#: cpf.agents.process.TIMER_SLACK_NS), written here so that the children import nothing
+#: of cpf; a test checks they agree.
 POLL_S = 0.1
 HEARTBEAT_S = 0.5
+TIMER_SLACK_NS = 1_000
 
 
 class Rx(enum.Enum):
@@ -107,7 +111,7 @@ class FloorError(Exception):
 class SenderSpec:
     """What one sender does (passed to its process as JSON)."""
 
-    port: int
+    config: str  # its Zenoh session's JSON5 (the fleet's client configuration)
     vid: int
     n: int
     instants: int
@@ -118,28 +122,6 @@ class SenderSpec:
     poll: float  # longest single wait, s
     heartbeat: float  # wall s between heartbeats (0: none)
     receipt_wait: float  # wall s to wait for the last receipts, and for the end (x3)
-
-
-def _scouting_off() -> dict[str, Any]:
-    return {"delay": 0, "multicast": {"enabled": False}, "gossip": {"enabled": False}}
-
-
-def router_cfg(port: int) -> Any:
-    import zenoh
-
-    return zenoh.Config.from_json5(json.dumps({
-        "mode": "router", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-        "connect": {"endpoints": []}, "scouting": _scouting_off(),
-        "transport": {"shared_memory": {"enabled": False}}}))
-
-
-def client_cfg(port: int) -> Any:
-    import zenoh
-
-    return zenoh.Config.from_json5(json.dumps({
-        "mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-        "listen": {"endpoints": []}, "scouting": _scouting_off(),
-        "transport": {"shared_memory": {"enabled": False}}}))
 
 
 def _prctl(option: int, arg: int) -> bool:
@@ -155,7 +137,7 @@ def child_setup() -> bool:
     timer slack is cut to 1 us as a vehicle's (cpf.agents.process.cut_timer_slack);
     whether the slack was cut."""
     _prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    return _prctl(29, 1_000)  # PR_SET_TIMERSLACK
+    return _prctl(29, TIMER_SLACK_NS)  # PR_SET_TIMERSLACK
 
 
 class Counter:
@@ -212,7 +194,7 @@ def sender(spec: SenderSpec) -> int:
         _ = sample.payload.to_bytes(), time.time()
         got.add()
 
-    with zenoh.open(client_cfg(spec.port)) as s:
+    with zenoh.open(zenoh.Config.from_json5(spec.config)) as s:
         chi_pub, state_pub = (
             s.declare_publisher(f"{PREFIX}/{spec.vid}/{kind}",
                                 congestion_control=zenoh.CongestionControl.BLOCK,
@@ -290,7 +272,7 @@ def sender(spec: SenderSpec) -> int:
     return 0
 
 
-def listener(port: int, expected: int, give_up_s: float, receipt_wait: float) -> int:
+def listener(config: str, expected: int, give_up_s: float, receipt_wait: float) -> int:
     """The logger's receipt: a subscriber on every chi and telemetry key, its callback
     takes the time; finished once it has ``expected`` messages or ``give_up_s`` after
     the start could have come (the parent then finds the count short); it ends at the
@@ -305,7 +287,7 @@ def listener(port: int, expected: int, give_up_s: float, receipt_wait: float) ->
         _ = sample.payload.to_bytes(), time.time()
         count.add()
 
-    with zenoh.open(client_cfg(port)) as s:
+    with zenoh.open(zenoh.Config.from_json5(config)) as s:
         subs = [s.declare_subscriber(f"{PREFIX}/*/{kind}", on_any)
                 for kind in ("chi", "state")]
         end_sub = s.declare_subscriber(f"{PREFIX}/end", lambda _smp: finished.set())
@@ -346,14 +328,6 @@ class FloorRun:
                 "slack_cut": self.slack_cut}
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as sk:
-        sk.bind(("127.0.0.1", 0))
-        return int(sk.getsockname()[1])
-
-
 def pct(xs: Sequence[float], q: float) -> float:
     import numpy as np
 
@@ -369,7 +343,15 @@ def run_floor(n: int, instants: int, period: float, rx: Rx, prewake: float,
     still on their way after the last instant (s)."""
     import zenoh
 
-    port = free_port()
+    from cpf.network.zenoh_config import (
+        client_config_dict,
+        free_tcp_port,
+        router_config_dict,
+    )
+
+    # the fleet's own configurations (no ACL, no credentials); the children get the JSON
+    port = free_tcp_port()
+    client = json.dumps(client_config_dict(port, user=None, password=None))
     alive: set[str] = set()
     finished: set[str] = set()
     exited: dict[str, int] = {}
@@ -408,17 +390,18 @@ def run_floor(n: int, instants: int, period: float, rx: Rx, prewake: float,
     me = [python, "-S", str(Path(__file__).resolve())]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
     procs: dict[str, subprocess.Popen[bytes]] = {}
-    with zenoh.open(router_cfg(port)) as s:
+    router = router_config_dict(port, credentials_file=None, acl=None)
+    with zenoh.open(zenoh.Config.from_json5(json.dumps(router))) as s:
         watch = s.liveliness().declare_subscriber(f"{PREFIX}/**", on_token, history=True)
         subs = [s.declare_subscriber(f"{PREFIX}/*/{kind}", on_any)
                 for kind in ("chi", "state", "hb")]
         try:
             procs["listener"] = subprocess.Popen(
-                [*me, "--listener", str(port), str(puts), repr(give_up_s),
+                [*me, "--listener", client, str(puts), repr(give_up_s),
                  repr(receipt_wait)], env=env,
                 stdout=subprocess.PIPE)
             for vid in range(n):
-                spec = SenderSpec(port, vid, n, instants, period, rx.value, prewake, work,
+                spec = SenderSpec(client, vid, n, instants, period, rx.value, prewake, work,
                                   poll, heartbeat, receipt_wait)
                 procs[f"sender {vid}"] = subprocess.Popen(
                     [*me, "--sender", json.dumps(asdict(spec))], env=env)
@@ -559,7 +542,7 @@ if __name__ == "__main__":
     if len(sys.argv) > 2 and sys.argv[1] == "--sender":
         sys.exit(sender(SenderSpec(**json.loads(sys.argv[2]))))
     if len(sys.argv) > 5 and sys.argv[1] == "--listener":
-        sys.exit(listener(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]),
+        sys.exit(listener(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]),
                           float(sys.argv[5])))
     try:
         sys.exit(main())

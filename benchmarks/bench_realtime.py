@@ -485,6 +485,9 @@ class ShimPorts:
     def grant(self, vid: int, n: int, data: bytes) -> None:
         raise BenchError("no grants in realtime")
 
+    def probe(self, vid: int) -> None:
+        raise BenchError("no inbox probes in the micro-benchmarks (the shim is not started)")
+
 
 def bench_fleet_of(n: int, topology: str, name: str) -> Any:
     """A realtime fleet of n vehicles (h = 1 s) for the micro-benchmarks."""
@@ -779,9 +782,10 @@ def _srcs(msg: Any) -> list[int]:
     from cpf.messages import InboxBatch
 
     items = msg.items if isinstance(msg, InboxBatch) else (msg,)
-    if not all(isinstance(d, Delivery) for d in items):
+    deliveries = [d for d in items if isinstance(d, Delivery)]
+    if len(deliveries) != len(items):
         raise BenchError(f"burst: not a delivery on an inbox: {msg!r}")
-    return [d.src for d in items]
+    return [d.src for d in deliveries]
 
 
 def bench_burst(n: int, bursts: int, gap: float, *, in_process: bool) -> None:

@@ -17,6 +17,7 @@ if str(ROOT) not in sys.path:
 from benchmarks.bench_jitter_floor import (  # noqa: E402
     HEARTBEAT_S,
     POLL_S,
+    TIMER_SLACK_NS,
     FloorError,
     Rx,
     parse_args,
@@ -66,11 +67,28 @@ def test_a_process_that_fails_ends_the_run_at_once_and_leaves_nothing(
 
 def test_its_defaults_are_a_vehicles() -> None:
     from cpf.agents.process import POLL_S as VEHICLE_POLL_S
+    from cpf.agents.process import TIMER_SLACK_NS as VEHICLE_SLACK_NS
     from cpf.messages import HEARTBEAT_PERIOD_S
 
-    assert (POLL_S, HEARTBEAT_S) == (VEHICLE_POLL_S, HEARTBEAT_PERIOD_S)
+    assert (POLL_S, HEARTBEAT_S, TIMER_SLACK_NS) == (
+        VEHICLE_POLL_S, HEARTBEAT_PERIOD_S, VEHICLE_SLACK_NS)
     args = parse_args([])
     assert (args.poll, args.heartbeat) == (POLL_S, HEARTBEAT_S)
+
+
+def test_bench_realtime_refuses_a_floor_it_does_not_model(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from benchmarks.bench_realtime import main as realtime_main
+
+    for argv, says in ((["--floor", "--topology", "ring"], "--topology complete"),
+                       (["--floor", "--tdma-slot", "0.1"], "no --tdma-slot"),
+                       (["--floor", "--speed", "500"], "--speed in [0.1, 200]"),
+                       (["--floor", "--via-shim"], "--via-shim"),
+                       (["--floor", "--keep-up", "2"], "--keep-up")):
+        with pytest.raises(SystemExit) as exc:
+            realtime_main(argv)
+        assert exc.value.code == 2
+        assert says in capsys.readouterr().err
 
 
 def test_bad_arguments_name_the_option(capsys: pytest.CaptureFixture[str]) -> None:
